@@ -1,0 +1,3 @@
+from tsfreq.cli import main
+
+main()

@@ -1,0 +1,114 @@
+"""Dataset adapters: native files in, one timeline table (and an optional dense pose table) out.
+
+Each dataset lives in its own module, ``tsfreq.adapters.<name>``, exposing
+
+* ``index_dataset(root: Path, options: IndexOptions) -> IndexResult`` and
+* a fixture generator module ``tsfreq.adapters.<name>_fixture`` with
+  ``generate(out: Path) -> Path`` that writes a small dataset in the *native* layout
+  (used by the tests and the bundled sample data) and returns the dataset root.
+
+Modules are imported lazily through :data:`ADAPTERS`, so adding a dataset touches one
+place and a missing optional dependency of one adapter does not break the others.
+"""
+
+from __future__ import annotations
+
+import importlib
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import ModuleType
+from typing import Any
+
+import pyarrow as pa
+
+from tsfreq.errors import OptionError
+
+
+@dataclass(frozen=True)
+class DatasetInfo:
+    """Static facts about a dataset that the operators and the CLI need."""
+
+    name: str
+    nominal_hz: float
+    default_sweep_hz: tuple[float, ...]
+    camera_roles: tuple[str, ...]  # the full rig, in canonical role order
+
+
+ADAPTERS: dict[str, DatasetInfo] = {
+    "pave": DatasetInfo(
+        "pave", 30.0, (2, 4, 6, 8, 10, 12, 15, 18, 20), ("front", "front_left", "front_right", "front_tele")
+    ),
+    "nuscenes": DatasetInfo(
+        "nuscenes",
+        12.0,
+        (2, 4, 6, 8, 10, 12),
+        ("front", "front_left", "front_right", "rear_left", "rear", "rear_right"),
+    ),
+    "waymo": DatasetInfo(
+        "waymo",
+        10.0,
+        (2, 4, 6, 8, 10),
+        ("front", "front_left", "front_right", "side_left", "side_right", "rear_left", "rear", "rear_right"),
+    ),
+}
+
+
+@dataclass
+class IndexOptions:
+    """Options shared by all adapters; adapter-specific ones go in ``extra``."""
+
+    split_file: Path | None = None
+    val_fraction: float = 0.2
+    workers: int = 1
+    on_corrupt: str = "error"  # "error" or "skip"
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def as_record(self) -> dict[str, Any]:
+        """Options as plain JSON values, for manifest sidecars (no absolute paths)."""
+        record: dict[str, Any] = {
+            "val_fraction": self.val_fraction,
+            "on_corrupt": self.on_corrupt,
+            "split_file": self.split_file.name if self.split_file else None,
+        }
+        record.update({k: v for k, v in sorted(self.extra.items())})
+        return record
+
+
+@dataclass
+class IndexResult:
+    """What an adapter hands to the operators."""
+
+    dataset: str
+    timeline: pa.Table  # tsfreq.schema.TIMELINE, sorted by (scene_id, frame)
+    poses: pa.Table | None  # tsfreq.schema.POSES, sorted by (scene_id, t_us), or None
+    fingerprint: dict[str, Any]  # content fingerprint of the native inputs (no absolute paths)
+    skipped: dict[str, int] = field(default_factory=dict)  # counted, never silent
+    notes: list[str] = field(default_factory=list)
+
+
+def dataset_info(name: str) -> DatasetInfo:
+    """The registered dataset called ``name``, or a clear error listing the known ones."""
+    try:
+        return ADAPTERS[name]
+    except KeyError:
+        known = ", ".join(sorted(ADAPTERS))
+        raise OptionError(f"--dataset: unknown dataset {name!r}; known datasets: {known}") from None
+
+
+def adapter_module(name: str) -> ModuleType:
+    """Import ``tsfreq.adapters.<name>`` (the reader)."""
+    dataset_info(name)
+    return importlib.import_module(f"tsfreq.adapters.{name}")
+
+
+def fixture_module(name: str) -> ModuleType:
+    """Import ``tsfreq.adapters.<name>_fixture`` (the native-layout generator)."""
+    dataset_info(name)
+    return importlib.import_module(f"tsfreq.adapters.{name}_fixture")
+
+
+def index_dataset(name: str, root: Path, options: IndexOptions | None = None) -> IndexResult:
+    """Read the native dataset ``name`` under ``root`` into a timeline."""
+    module = adapter_module(name)
+    result: IndexResult = module.index_dataset(Path(root), options or IndexOptions())
+    return result

@@ -1,0 +1,394 @@
+"""PAVE reader: ``data.json`` frame groups and ``images/`` into a timeline.
+
+What the release gives and how it is read (facts in shared formats.md, PAVE section):
+
+* ``data.json`` is one array of frame groups with Unix-millisecond timestamps; both
+  published key layouts are accepted (``driver_intent``/``driver_mode`` and
+  ``drive_intent``/``drive_mode``). Groups are sorted by the JSON timestamp, never by the
+  time embedded in image names (it is off by whole hours in published examples).
+* Nothing names a drive, so drives are recovered by time continuity: a new scene starts
+  wherever consecutive groups are more than ``gap_s`` apart (default 1.0 s, i.e. about
+  30 missing frames at 30 fps; shorter holes stay inside the scene as gaps).
+* Up to four cameras per group; a camera whose image file is absent is left out of that
+  frame (and counted), so the operators drop anchors that need it instead of padding.
+* The 20 Hz trajectory (6 s past, 5 s future, vehicle frame at the image time) becomes the
+  embedded ``past``/``future``; heading is derived from the trajectory's own path
+  tangent (held through stretches slower than 0.5 m/s) relative to the tangent at
+  dt = 0, because the origin is the front bumper, whose path direction differs from the
+  vehicle's heading by a near-constant slip angle in a turn; the ego state at the frame
+  is the trajectory interpolated at dt = 0.
+* ``driver_intent`` 1/2/3 maps to straight/left/right (anything else: unknown).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import re
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import orjson
+import pyarrow as pa
+
+from tsfreq.adapters import IndexOptions, IndexResult
+from tsfreq.errors import InputError
+from tsfreq.schema import CALIBRATION, CAMERA, TRAJECTORY_POINT
+from tsfreq.splits import assign_splits
+from tsfreq.timeline import finalize_timeline
+
+DEFAULT_GAP_S = 1.0
+SLOW_SPEED_MPS = 0.5
+CAMERA_ROLE = {"front_wide": "front", "front_tele": "front_tele", "left_wide": "front_left", "right_wide": "front_right"}
+INTENT_COMMAND = {1: "straight", 2: "left", 3: "right"}
+_NUMBER = re.compile(r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?")
+
+
+def find_data_json(root: Path) -> Path:
+    """``root/data.json``, or the single ``root/PAVE_*/data.json``."""
+    if not root.is_dir():
+        raise InputError(f"{root}: dataset root not found")
+    direct = root / "data.json"
+    if direct.is_file():
+        return direct
+    nested = sorted(root.glob("PAVE_*/data.json"))
+    if len(nested) == 1:
+        return nested[0]
+    if not nested:
+        raise InputError(f"{root}: no data.json here nor in a PAVE_*/ folder")
+    raise InputError(f"{root}: several PAVE releases ({', '.join(str(p.parent.name) for p in nested)}); pick one")
+
+
+def jpeg_size(path: Path) -> tuple[int, int] | None:
+    """(width, height) from a JPEG's SOF marker, reading only the header."""
+    try:
+        with open(path, "rb") as handle:
+            head = handle.read(65536)
+    except OSError:
+        return None
+    if head[:2] != b"\xff\xd8":
+        return None
+    pos = 2
+    while pos + 9 < len(head):
+        if head[pos] != 0xFF:
+            return None
+        marker = head[pos + 1]
+        if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
+            pos += 2
+            continue
+        length = int.from_bytes(head[pos + 2 : pos + 4], "big")
+        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
+            height = int.from_bytes(head[pos + 5 : pos + 7], "big")
+            width = int.from_bytes(head[pos + 7 : pos + 9], "big")
+            return width, height
+        if marker == 0xDA:
+            return None
+        pos += 2 + length
+    return None
+
+
+def _numbers(value: Any, origin: str) -> list[float] | None:
+    """Flatten a calibration entry given as nested lists, a string or null."""
+    if value is None:
+        return None
+    if isinstance(value, str):
+        return [float(v) for v in _NUMBER.findall(value)] or None
+    if isinstance(value, (int, float)):
+        return [float(value)]
+    if isinstance(value, list):
+        flat: list[float] = []
+        for item in value:
+            inner = _numbers(item, origin)
+            if inner:
+                flat.extend(inner)
+        return flat or None
+    raise InputError(f"{origin}: calibration value of type {type(value).__name__} is not a list or string")
+
+
+def _intrinsic_matrix(values: list[float] | None) -> list[float] | None:
+    if values is None:
+        return None
+    if len(values) == 9:
+        return values
+    if len(values) == 4:  # fx, fy, cx, cy
+        fx, fy, cx, cy = values
+        return [fx, 0.0, cx, 0.0, fy, cy, 0.0, 0.0, 1.0]
+    return None
+
+
+def _extrinsic_matrix(values: list[float] | None) -> list[float] | None:
+    if values is None:
+        return None
+    if len(values) == 16:
+        return values
+    if len(values) == 12:
+        return [*values, 0.0, 0.0, 0.0, 1.0]
+    return None
+
+
+def _safe_image_uri(name: Any, origin: str, root: Path) -> str:
+    if not isinstance(name, str) or not name:
+        raise InputError(f"{origin}: image_name must be a non-empty string")
+    rel = name if "/" in name else f"images/{name}"
+    if os.path.isabs(name) or ".." in Path(rel).parts or "\\" in name:
+        raise InputError(f"{origin}: image_name {name!r} escapes the dataset root {root}")
+    return rel
+
+
+def _field(record: dict[str, Any], keys: tuple[str, ...], origin: str, required: bool = True) -> Any:
+    for key in keys:
+        if key in record:
+            return record[key]
+    if required:
+        raise InputError(f"{origin}: missing {' or '.join(repr(k) for k in keys)}")
+    return None
+
+
+def _derive_heading(dt_s: np.ndarray, x: np.ndarray, y: np.ndarray, starts: np.ndarray) -> np.ndarray:
+    """Path-tangent heading per point, vectorised over all groups (``starts``: group offsets)."""
+    n = len(x)
+    heading = np.zeros(n)
+    if n == 0:
+        return heading
+    group = np.repeat(np.arange(len(starts) - 1), np.diff(starts))
+    prev = np.arange(n) - 1
+    nxt = np.arange(n) + 1
+    prev[starts[:-1]] = starts[:-1]  # one-sided differences at group ends
+    nxt[starts[1:] - 1] = starts[1:] - 1
+    nxt = np.minimum(nxt, n - 1)
+    dx, dy = x[nxt] - x[prev], y[nxt] - y[prev]
+    span = dt_s[nxt] - dt_s[prev]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        speed = np.hypot(dx, dy) / span
+    reliable = np.isfinite(speed) & (speed >= SLOW_SPEED_MPS)
+    raw = np.arctan2(dy, dx)
+    # hold the last reliable heading through slow stretches (forward, then backward fill)
+    idx = np.where(reliable, np.arange(n), -1)
+    seg_start = starts[group]
+    idx = np.maximum.accumulate(np.where(idx >= seg_start, idx, -1))
+    fwd_ok = idx >= seg_start
+    back = np.where(reliable, np.arange(n), n)
+    back = np.minimum.accumulate(back[::-1])[::-1]
+    seg_end = starts[group + 1]
+    back_ok = back < seg_end
+    heading = np.where(fwd_ok, raw[np.clip(idx, 0, n - 1)], np.where(back_ok, raw[np.clip(back, 0, n - 1)], 0.0))
+    return heading
+
+
+def _interp_at_zero(dt_s: np.ndarray, values: np.ndarray, starts: np.ndarray) -> np.ndarray:
+    """Each group's trajectory value at dt = 0 (NaN where 0 is outside the trajectory)."""
+    out = np.full(len(starts) - 1, np.nan)
+    if len(dt_s) == 0:
+        return out
+    group = np.repeat(np.arange(len(starts) - 1), np.diff(starts))
+    key = group * 1e4 + dt_s  # dt within +-6 s, so groups never overlap in key space
+    targets = np.arange(len(starts) - 1) * 1e4
+    hi = np.searchsorted(key, targets, side="left")
+    has_points = np.diff(starts) > 0
+    inside = has_points & (hi < starts[1:]) & (hi >= starts[:-1])
+    lo = np.where(inside & (hi > starts[:-1]), hi - 1, hi)
+    hi_c, lo_c = np.clip(hi, 0, len(key) - 1), np.clip(lo, 0, len(key) - 1)
+    exact = inside & (dt_s[hi_c] == 0.0)
+    between = inside & (dt_s[lo_c] < 0.0) & (dt_s[hi_c] > 0.0)
+    span = dt_s[hi_c] - dt_s[lo_c]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        w = np.where(span > 0, -dt_s[lo_c] / span, 0.0)
+    interp = values[lo_c] * (1 - w) + values[hi_c] * w
+    out[exact] = values[hi_c][exact]
+    out[between] = interp[between]
+    return out
+
+
+def index_dataset(root: Path, options: IndexOptions) -> IndexResult:
+    data_path = find_data_json(Path(root))
+    base = data_path.parent
+    gap_s = float(options.extra.get("gap_s", DEFAULT_GAP_S))
+    if gap_s <= 0:
+        raise InputError(f"--gap-s: {gap_s} must be positive")
+    raw = data_path.read_bytes()
+    try:
+        groups = orjson.loads(raw)
+    except orjson.JSONDecodeError as exc:
+        raise InputError(f"{data_path}: not valid JSON ({exc})") from exc
+    if not isinstance(groups, list):
+        raise InputError(f"{data_path}: expected a top-level array of frame groups, got {type(groups).__name__}")
+
+    images_on_disk = set()
+    image_dir = base / "images"
+    if image_dir.is_dir():
+        with os.scandir(image_dir) as entries:
+            images_on_disk = {f"images/{e.name}" for e in entries if e.is_file()}
+    skipped: dict[str, int] = {}
+
+    def skip(reason: str, count: int = 1) -> None:
+        skipped[reason] = skipped.get(reason, 0) + count
+
+    stamps: list[int] = []
+    source_ids: list[str] = []
+    commands: list[str] = []
+    cameras: list[list[dict[str, Any]]] = []
+    calibrations: list[list[dict[str, Any]]] = []
+    traj_offsets = [0]
+    traj_cols: dict[str, list[float]] = {k: [] for k in ("t", "x", "y", "vx", "vy", "ax", "ay")}
+    size_cache: dict[str, tuple[int, int] | None] = {}
+    for i, group in enumerate(groups):
+        origin = f"{data_path} record {i}"
+        if not isinstance(group, dict):
+            raise InputError(f"{origin}: frame group is a {type(group).__name__}, not an object")
+        fgid = _field(group, ("framegroup_id",), origin)
+        origin = f"{data_path} record {i} (framegroup_id={fgid})"
+        stamp = _field(group, ("timestamp",), origin)
+        if isinstance(stamp, bool) or not isinstance(stamp, (int, float)) or not np.isfinite(stamp):
+            raise InputError(f"{origin}: timestamp {stamp!r} is not a number of milliseconds")
+        stamps.append(int(round(stamp)))
+        source_ids.append(str(fgid))
+        intent = _field(group, ("driver_intent", "drive_intent"), origin, required=False)
+        commands.append(INTENT_COMMAND.get(intent, "unknown") if isinstance(intent, int) else "unknown")
+        frames = _field(group, ("frames",), origin)
+        if not isinstance(frames, list):
+            raise InputError(f"{origin}: 'frames' must be a list")
+        group_cams: list[dict[str, Any]] = []
+        group_calib: list[dict[str, Any]] = []
+        for j, frame in enumerate(frames):
+            f_origin = f"{origin} frames[{j}]"
+            if not isinstance(frame, dict):
+                raise InputError(f"{f_origin}: not an object")
+            camera = _field(frame, ("camera_type",), f_origin)
+            role = CAMERA_ROLE.get(camera)
+            if role is None:
+                skip(f"unknown_camera_type:{camera}")
+                continue
+            uri = _safe_image_uri(_field(frame, ("image_name",), f_origin), f_origin, base)
+            if uri not in images_on_disk:
+                skip("image_file_missing")
+                continue
+            if uri not in size_cache:
+                size_cache[uri] = jpeg_size(base / uri)
+            size = size_cache[uri]
+            if size is None:
+                skip("image_not_jpeg")
+                continue
+            group_cams.append(
+                {"name": camera, "role": role, "uri": uri, "t_us": int(round(stamp)) * 1000,
+                 "width": size[0], "height": size[1], "byte_offset": None, "byte_length": None}
+            )
+            calib = frame.get("camera_calibration") or {}
+            if not isinstance(calib, dict):
+                raise InputError(f"{f_origin}: camera_calibration must be an object or null")
+            k = _intrinsic_matrix(_numbers(calib.get("intrinsic"), f_origin))
+            ext = _extrinsic_matrix(_numbers(calib.get("extrinsic"), f_origin))
+            if k is not None and ext is not None:
+                group_calib.append(
+                    {"name": camera, "role": role, "width": size[0], "height": size[1], "intrinsic": k,
+                     "distortion": _numbers(calib.get("distortion"), f_origin) or [], "extrinsic": ext}
+                )
+            else:
+                skip("calibration_missing")
+        cameras.append(group_cams)
+        calibrations.append(group_calib)
+        trajectory = _field(group, ("trajectory",), origin, required=False) or []
+        if not isinstance(trajectory, list):
+            raise InputError(f"{origin}: 'trajectory' must be a list")
+        try:
+            points = sorted(
+                (float(p["timestamp"]), float(p["x_m"]), float(p["y_m"]), float(p["vx_mps"]), float(p["vy_mps"]),
+                 float(p["ax_mps2"]), float(p["ay_mps2"]))
+                for p in trajectory
+            )
+        except (KeyError, TypeError, ValueError) as exc:
+            raise InputError(f"{origin}: malformed trajectory point ({exc!r})") from exc
+        for point in points:
+            for key, value in zip(("t", "x", "y", "vx", "vy", "ax", "ay"), point, strict=True):
+                traj_cols[key].append(value)
+        traj_offsets.append(traj_offsets[-1] + len(points))
+
+    n = len(stamps)
+    stamp_arr = np.asarray(stamps, dtype=np.int64)
+    starts = np.asarray(traj_offsets, dtype=np.int64)
+    cols = {k: np.asarray(v, dtype=np.float64) for k, v in traj_cols.items()}
+    group_of_point = np.repeat(np.arange(n), np.diff(starts))
+    dt_s = (cols["t"] - stamp_arr[group_of_point]) / 1000.0 if n else np.zeros(0)
+    heading = _derive_heading(dt_s, cols["x"], cols["y"], starts)
+    heading_at_zero = np.nan_to_num(_interp_at_zero(dt_s, heading, starts))
+    heading = heading - heading_at_zero[group_of_point]  # relative to the path direction at the frame
+    ego = {k: _interp_at_zero(dt_s, cols[k], starts) for k in ("vx", "vy", "ax", "ay")}
+
+    # drives by time continuity, in JSON-timestamp order
+    order = np.argsort(stamp_arr, kind="stable")
+    sorted_stamps = stamp_arr[order]
+    duplicate = np.concatenate([[False], np.diff(sorted_stamps) == 0])
+    if duplicate.any():
+        skip("duplicate_timestamp", int(duplicate.sum()))
+    new_drive = np.concatenate([[True], np.diff(sorted_stamps) > gap_s * 1000])
+    drive_no = np.cumsum(new_drive) - 1
+    first_of_drive = order[new_drive]
+    scene_of_sorted = np.array([f"pave-{source_ids[g]}" for g in first_of_drive], dtype=object)[drive_no]
+    scene_ids = np.empty(n, dtype=object)
+    scene_ids[order] = scene_of_sorted
+    keep = np.ones(n, bool)
+    keep[order[duplicate]] = False
+
+    membership, unlisted = assign_splits(set(scene_ids.tolist()), options.split_file, options.val_fraction)
+    if unlisted:
+        skip("scene_not_in_split_file", len(unlisted))
+    keep &= np.array([s in membership for s in scene_ids], dtype=bool) if n else keep
+
+    point_struct = pa.StructArray.from_arrays(
+        [pa.array(dt_s), pa.array(cols["x"]), pa.array(cols["y"]), pa.array(heading), pa.array(cols["vx"]),
+         pa.array(cols["vy"]), pa.array(cols["ax"]), pa.array(cols["ay"])],
+        fields=list(TRAJECTORY_POINT),
+    )
+    is_past = dt_s <= 0.0
+    past_idx = np.flatnonzero(is_past)
+    future_idx = np.flatnonzero(~is_past)
+    past_counts = np.bincount(group_of_point[past_idx], minlength=n)
+    future_counts = np.bincount(group_of_point[future_idx], minlength=n)
+    past = pa.ListArray.from_arrays(
+        pa.array(np.concatenate([[0], np.cumsum(past_counts)]).astype(np.int32)), point_struct.take(past_idx)
+    )
+    future = pa.ListArray.from_arrays(
+        pa.array(np.concatenate([[0], np.cumsum(future_counts)]).astype(np.int32)), point_struct.take(future_idx)
+    )
+    speed = np.hypot(ego["vx"], ego["vy"])
+    table = pa.table(
+        {
+            "dataset": pa.array(["pave"] * n, pa.string()),
+            "split": pa.array([membership.get(s, "") for s in scene_ids], pa.string()),
+            "scene_id": pa.array(scene_ids.tolist(), pa.string()),
+            "t_us": pa.array(stamp_arr * 1000, pa.int64()),
+            "source_id": pa.array(source_ids, pa.string()),
+            "cameras": pa.array(cameras, pa.list_(CAMERA)),
+            "speed": pa.array(speed),
+            "vx": pa.array(ego["vx"]),
+            "vy": pa.array(ego["vy"]),
+            "ax": pa.array(ego["ax"]),
+            "ay": pa.array(ego["ay"]),
+            "x": pa.nulls(n, pa.float64()),
+            "y": pa.nulls(n, pa.float64()),
+            "yaw": pa.nulls(n, pa.float64()),
+            "command": pa.array(commands, pa.string()),
+            "command_source": pa.array(["driver_intent"] * n, pa.string()),
+            "past": past,
+            "future": future,
+            "calibrations": pa.array(calibrations, pa.list_(CALIBRATION)),
+        }
+    ).filter(pa.array(keep))
+    timeline = finalize_timeline(table, str(data_path))
+    fingerprint = {
+        "data.json": {"bytes": len(raw), "sha256": hashlib.sha256(raw).hexdigest()},
+        "images": _listing_fingerprint(base, sorted(images_on_disk)),
+    }
+    notes = [f"drives split where consecutive frame groups are more than {gap_s:g} s apart"]
+    return IndexResult("pave", timeline, None, fingerprint, skipped, notes)
+
+
+def _listing_fingerprint(base: Path, uris: list[str]) -> dict[str, Any]:
+    """Count, total size and a hash of (name, size) for every image: cheap, and catches edits."""
+    digest = hashlib.sha256()
+    total = 0
+    for uri in uris:
+        size = (base / uri).stat().st_size
+        total += size
+        digest.update(f"{uri}\0{size}\n".encode())
+    return {"files": len(uris), "bytes": total, "listing_sha256": digest.hexdigest()}

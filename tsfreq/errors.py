@@ -1,0 +1,32 @@
+"""One error hierarchy: every user-facing failure names the file, record or option at fault.
+
+The CLI maps :class:`TsfreqError` subclasses to exit codes (2: bad input or usage,
+1: a failed check such as a verify mismatch) and prints only the message, so the
+message must be enough for a user to act on.
+"""
+
+from __future__ import annotations
+
+
+class TsfreqError(Exception):
+    """Base class of every error tsfreq raises on purpose."""
+
+    exit_code = 2
+
+
+class InputError(TsfreqError):
+    """A native dataset file is missing, malformed or unsafe (names the file and record)."""
+
+
+class OptionError(TsfreqError):
+    """A command-line or API option has an invalid value (names the option)."""
+
+
+class ContractError(TsfreqError):
+    """A model contract is unknown or its definition is invalid."""
+
+
+class VerifyError(TsfreqError):
+    """A manifest, hash or rebuild does not match what was recorded."""
+
+    exit_code = 1

@@ -1,0 +1,1 @@
+"""Operators from timeline to manifests: Sample_f, Valid_m, contracts, writing, hashing, verifying."""

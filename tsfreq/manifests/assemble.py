@@ -1,0 +1,77 @@
+"""Assemble manifest and dropped tables from Sample_f anchors and Valid_m frame results."""
+
+from __future__ import annotations
+
+import numpy as np
+import polars as pl
+import pyarrow as pa
+import pyarrow.compute as pc
+
+from tsfreq.manifests.validity import FrameValidity
+from tsfreq.schema import DROPPED, MANIFEST
+
+_BASE_COLUMNS = (
+    "dataset", "split", "scene_id", "frame", "t_us", "source_id", "command", "command_source",
+    "speed", "vx", "vy", "ax", "ay", "x", "y", "yaw",
+)
+
+
+def assemble(
+    timeline: pa.Table, anchors: pl.DataFrame, sampling_dropped: pl.DataFrame, validity: FrameValidity,
+    model: str, split: str, dataset: str,
+) -> tuple[pa.Table, pa.Table]:
+    """(manifest, dropped) for one (model, split, hz) from anchors over ``timeline`` rows."""
+    anchors = anchors.sort("scene_idx", "t_us", "replica")
+    rows = anchors["row"].to_numpy().astype(np.int64)
+    reasons = validity.reason[rows] if len(rows) else np.zeros(0, dtype=object)
+    ok = np.array([r is None for r in reasons], dtype=bool)
+    kept_rows = pa.array(rows[ok], pa.int64())
+    kept = anchors.filter(pl.Series(ok))
+    base = timeline.select(list(_BASE_COLUMNS)).take(kept_rows)
+    content = validity.content.take(kept_rows)
+    sample_id = pc.binary_join_element_wise(
+        pa.array([dataset] * len(kept_rows), pa.string()), base["scene_id"], pc.cast(base["t_us"], pa.string()), "/"
+    )
+    columns: dict[str, pa.Array | pa.ChunkedArray] = {
+        "sample_id": sample_id,
+        "model": pa.array([model] * len(kept_rows), pa.string()),
+    }
+    for name in ("hz", "replica", "phase_s", "grid_t_us", "snap_error_us"):
+        columns[name] = kept[name].to_arrow()
+    for name in base.column_names:
+        columns[name] = base[name]
+    for name in content.column_names:
+        columns[name] = content[name]
+    manifest = pa.table({f.name: columns[f.name] for f in MANIFEST}).cast(MANIFEST)
+
+    invalid = anchors.filter(pl.Series(~ok)).with_columns(
+        reason=pl.Series(reasons[~ok].tolist(), dtype=pl.String),
+        detail=pl.Series(validity.detail[rows[~ok]].tolist() if (~ok).any() else [], dtype=pl.String),
+    )
+    sampled = sampling_dropped.with_columns(
+        detail=pl.when(pl.col("reason") == "no_native_frame")
+        .then(pl.lit("no native frame within the snap tolerance"))
+        .otherwise(pl.lit("frame already taken by an earlier grid point")),
+    )
+    cols = ["scene_idx", "scene_id", "grid_t_us", "frame", "t_us", "reason", "detail", "hz", "replica", "phase_s"]
+    dropped_df = pl.concat([invalid.select(cols), sampled.select(cols)], how="vertical_relaxed").sort(
+        "scene_idx", "grid_t_us", "replica"
+    )
+    n = dropped_df.height
+    dropped = pa.table(
+        {
+            "dataset": pa.array([dataset] * n, pa.string()),
+            "split": pa.array([split] * n, pa.string()),
+            "scene_id": dropped_df["scene_id"].to_arrow(),
+            "model": pa.array([model] * n, pa.string()),
+            "hz": dropped_df["hz"].to_arrow(),
+            "replica": dropped_df["replica"].to_arrow(),
+            "phase_s": dropped_df["phase_s"].to_arrow(),
+            "grid_t_us": dropped_df["grid_t_us"].to_arrow(),
+            "frame": dropped_df["frame"].to_arrow(),
+            "t_us": dropped_df["t_us"].to_arrow(),
+            "reason": dropped_df["reason"].to_arrow(),
+            "detail": dropped_df["detail"].to_arrow(),
+        }
+    ).cast(DROPPED)
+    return manifest, dropped

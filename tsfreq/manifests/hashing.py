@@ -1,0 +1,75 @@
+"""Content hashes of Arrow tables that do not depend on how the table was stored.
+
+A Parquet file's bytes depend on the writer (version, page sizes, compression), so the
+file sha256 alone cannot say whether two manifests *mean* the same thing. The content
+hash walks the logical values instead: the schema as text, the row count, and for every
+column its validity and values in a canonical little-endian layout (list lengths rather
+than offsets, values under nulls zeroed, NaN canonicalised), recursing into lists and
+structs. Equal logical tables give equal hashes whatever wrote them.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+
+HASH_VERSION = 1
+
+
+def _update_validity(digest: Any, array: pa.Array) -> None:
+    if array.null_count:
+        valid = array.is_valid().to_numpy(zero_copy_only=False)
+        digest.update(b"V" + np.packbits(valid).tobytes())
+    else:
+        digest.update(b"A")
+
+
+def _update_array(digest: Any, array: pa.Array) -> None:
+    kind = array.type
+    digest.update(str(kind).encode())
+    _update_validity(digest, array)
+    if pa.types.is_dictionary(kind):
+        _update_array(digest, array.cast(kind.value_type))
+    elif pa.types.is_list(kind) or pa.types.is_large_list(kind) or pa.types.is_fixed_size_list(kind):
+        lengths = pc.fill_null(pc.list_value_length(array), 0).to_numpy(zero_copy_only=False)
+        digest.update(lengths.astype("<i8").tobytes())
+        _update_array(digest, array.flatten())
+    elif pa.types.is_struct(kind):
+        for child in array.flatten():
+            _update_array(digest, child)
+    elif pa.types.is_string(kind) or pa.types.is_large_string(kind) or pa.types.is_binary(kind):
+        filled = pc.fill_null(array.cast(pa.large_binary()), b"")
+        offset_buf, data_buf = filled.buffers()[1], filled.buffers()[2]
+        offsets = np.frombuffer(offset_buf, dtype="<i8")[filled.offset : filled.offset + len(filled) + 1]
+        digest.update((offsets - offsets[0]).astype("<i8").tobytes() if len(offsets) else b"")
+        if data_buf is not None and len(offsets):
+            digest.update(memoryview(data_buf)[offsets[0] : offsets[-1]])
+    elif pa.types.is_boolean(kind):
+        digest.update(np.packbits(pc.fill_null(array, False).to_numpy(zero_copy_only=False)).tobytes())
+    elif pa.types.is_floating(kind):
+        values = pc.fill_null(array, 0.0).to_numpy(zero_copy_only=False).astype("<f8")
+        values = np.where(np.isnan(values), np.nan, values)
+        digest.update(values.tobytes())
+    elif pa.types.is_integer(kind) or pa.types.is_temporal(kind):
+        values = pc.fill_null(array.cast(pa.int64()), 0).to_numpy(zero_copy_only=False)
+        digest.update(values.astype("<i8").tobytes())
+    elif pa.types.is_null(kind):
+        digest.update(len(array).to_bytes(8, "little"))
+    else:
+        raise TypeError(f"content_hash: unsupported column type {kind}")
+
+
+def content_hash(table: pa.Table) -> str:
+    """sha256 over the logical contents of ``table`` (schema, rows, values)."""
+    digest = hashlib.sha256()
+    digest.update(f"tsfreq-content-hash-v{HASH_VERSION}\n".encode())
+    for field in table.schema:
+        digest.update(f"{field.name}:{field.type}\n".encode())
+    digest.update(table.num_rows.to_bytes(8, "little"))
+    for column in table.columns:
+        _update_array(digest, column.combine_chunks() if column.num_chunks != 1 else column.chunk(0))
+    return digest.hexdigest()

@@ -1,0 +1,376 @@
+"""Valid_m: which native frames can be an anchor for a contract, and with what content.
+
+Everything a contract asks of an anchor (camera roles, context frames at fixed offsets,
+a reconstruction frame, calibrations, an ego history and a future covered by the
+trajectory) depends only on the anchor's frame and on absolute-time windows around it.
+So validity and content are evaluated once per frame of the split
+(:func:`evaluate_frames`) and a frequency's manifest is those frames' rows taken at
+Sample_f's anchors. This makes the core invariant structural: changing f changes which
+anchors are kept, never what a kept sample contains.
+
+Trajectory points come from the frame's embedded past/future where the dataset ships
+them, otherwise from the dense pose track (or the timeline's global poses), transformed
+into the anchor's ego frame. Points are interpolated linearly inside the trajectory,
+never extrapolated: a window the trajectory does not cover drops the anchor.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import polars as pl
+import pyarrow as pa
+import pyarrow.compute as pc
+
+from tsfreq.manifests.contracts import Contract
+from tsfreq.manifests.sampling import FrameIndex, snap_times
+from tsfreq.schema import CAMERA_ROLES, CONTEXT_FRAME, TRAJECTORY_FIELDS, TRAJECTORY_POINT
+
+COVERAGE_EPS_S = 1e-6
+_ROLE_BIT = {role: 1 << i for i, role in enumerate(CAMERA_ROLES)}
+
+
+@dataclass
+class FrameValidity:
+    """Per frame of the split: the first failed check (or null) and the sample content."""
+
+    reason: np.ndarray  # object array of reason codes, None where valid
+    detail: np.ndarray  # object array of human-readable details
+    content: pa.Table  # one row per frame (valid or not): the contract-specific columns
+
+
+def role_mask(lists: pa.ChunkedArray | pa.Array, n: int) -> np.ndarray:
+    """Bitmask of the canonical roles present in each row's list of camera structs."""
+    array = lists.combine_chunks() if isinstance(lists, pa.ChunkedArray) else lists
+    mask = np.zeros(n, np.int64)
+    if len(array) == 0:
+        return mask
+    parents = pc.list_parent_indices(array).to_numpy()
+    roles = pc.struct_field(array.flatten(), "role").to_numpy(zero_copy_only=False)
+    for role, bit in _ROLE_BIT.items():
+        hit = parents[roles == role]
+        if len(hit):
+            mask[np.unique(hit)] |= bit
+    return mask
+
+
+def select_roles(lists: pa.ChunkedArray | pa.Array, roles: tuple[str, ...]) -> pa.ListArray:
+    """Each row's list restricted to ``roles``, ordered as ``roles`` (first entry per role)."""
+    array = lists.combine_chunks() if isinstance(lists, pa.ChunkedArray) else lists
+    n = len(array)
+    flat = array.flatten()
+    parents = pc.list_parent_indices(array).to_numpy()
+    rank_of = {r: i for i, r in enumerate(roles)}
+    role_values = pc.struct_field(flat, "role").to_numpy(zero_copy_only=False)
+    rank = np.array([rank_of.get(r, -1) for r in role_values], np.int64) if len(role_values) else np.zeros(0, int)
+    keep = rank >= 0
+    idx = np.flatnonzero(keep)
+    order = idx[np.lexsort((rank[idx], parents[idx]))]
+    # first entry per (row, role)
+    pr = parents[order] * (len(roles) + 1) + rank[order]
+    first = np.concatenate([[True], pr[1:] != pr[:-1]]) if len(pr) else np.zeros(0, bool)
+    order = order[first]
+    counts = np.bincount(parents[order], minlength=n)
+    offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int32)
+    return pa.ListArray.from_arrays(pa.array(offsets), flat.take(pa.array(order, pa.int64())))
+
+
+def _segment_interp(
+    key_t: np.ndarray, values: np.ndarray, starts: np.ndarray, seg: np.ndarray, q: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Interpolate per segment: query times ``q`` in segments ``seg`` over sorted ``key_t``.
+
+    Returns (values at q [len(q), values.shape[1]], covered mask). Segments are the
+    ranges starts[i]:starts[i+1] of ``key_t``, each sorted ascending.
+    """
+    out = np.full((len(q), values.shape[1]), np.nan)
+    lo_bound, hi_bound = starts[seg], starts[seg + 1]
+    nonempty = hi_bound > lo_bound
+    covered = np.zeros(len(q), bool)
+    if not len(key_t):
+        return out, covered
+    t_first = key_t[np.clip(lo_bound, 0, len(key_t) - 1)]
+    t_last = key_t[np.clip(hi_bound - 1, 0, len(key_t) - 1)]
+    covered = nonempty & (q >= t_first - COVERAGE_EPS_S) & (q <= t_last + COVERAGE_EPS_S)
+    qc = np.clip(q, t_first, t_last)
+    # search within each segment: offset keys by segment so one global searchsorted works
+    span = float(np.max(np.abs(key_t))) * 2 + 10.0 if len(key_t) else 10.0
+    seg_of_key = np.repeat(np.arange(len(starts) - 1), np.diff(starts))
+    global_key = seg_of_key * span + key_t
+    pos = np.searchsorted(global_key, seg * span + qc, side="right")
+    hi = np.clip(pos, lo_bound + 1, np.maximum(hi_bound - 1, lo_bound + 1))
+    hi = np.minimum(hi, len(key_t) - 1)
+    lo = np.maximum(hi - 1, 0)
+    t_lo, t_hi = key_t[lo], key_t[hi]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        w = np.where(t_hi > t_lo, (qc - t_lo) / (t_hi - t_lo), 0.0)
+    w = np.clip(w, 0.0, 1.0)[:, None]
+    single = (hi_bound - lo_bound) == 1
+    interp = values[lo] * (1 - w) + values[hi] * w
+    interp[single] = values[np.clip(lo_bound[single], 0, len(key_t) - 1)]
+    out[covered] = interp[covered]
+    return out, covered
+
+
+def _interp_heading(values: np.ndarray, heading_col: int) -> np.ndarray:
+    """Columns to interpolate: heading replaced by its (cos, sin) pair, appended."""
+    h = values[:, heading_col]
+    return np.column_stack([values, np.cos(h), np.sin(h)])
+
+
+def embedded_points(timeline: pa.Table, offsets: list[float]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Points at ``offsets`` from each frame's embedded past+future.
+
+    Returns (points [n, K, 8] in TRAJECTORY_FIELDS order, covered [n, K], available [n]).
+    """
+    n = timeline.num_rows
+    past = timeline["past"].combine_chunks()
+    future = timeline["future"].combine_chunks()
+    available = (past.is_valid().to_numpy(zero_copy_only=False) | future.is_valid().to_numpy(zero_copy_only=False))
+    merged_parts = []
+    seg_parts = []
+    for lists in (past, future):
+        flat = lists.flatten()
+        parents = pc.list_parent_indices(lists).to_numpy()
+        cols = np.column_stack(
+            [pc.struct_field(flat, f).to_numpy(zero_copy_only=False).astype(np.float64) for f in TRAJECTORY_FIELDS]
+        ) if len(flat) else np.zeros((0, len(TRAJECTORY_FIELDS)))
+        merged_parts.append(cols)
+        seg_parts.append(parents)
+    values = np.concatenate(merged_parts)
+    seg_of_point = np.concatenate(seg_parts)
+    order = np.lexsort((values[:, 0], seg_of_point))
+    values, seg_of_point = values[order], seg_of_point[order]
+    starts = np.concatenate([[0], np.cumsum(np.bincount(seg_of_point, minlength=n))])
+    k = len(offsets)
+    q = np.tile(np.asarray(offsets, np.float64), n)
+    seg = np.repeat(np.arange(n), k)
+    data = _interp_heading(values[:, 1:], TRAJECTORY_FIELDS.index("heading") - 1)
+    out, covered = _segment_interp(values[:, 0], data, starts, seg, q)
+    points = np.empty((n * k, len(TRAJECTORY_FIELDS)))
+    points[:, 0] = q
+    points[:, 1:] = out[:, : len(TRAJECTORY_FIELDS) - 1]
+    h = TRAJECTORY_FIELDS.index("heading")
+    points[:, h] = np.arctan2(out[:, -1], out[:, -2])
+    return points.reshape(n, k, -1), covered.reshape(n, k), available
+
+
+def _segment_gradient(t: np.ndarray, v: np.ndarray, starts: np.ndarray) -> np.ndarray:
+    """d v / d t within each segment (central inside, one-sided at the ends)."""
+    n = len(t)
+    if n == 0:
+        return np.zeros_like(v)
+    prev = np.arange(n) - 1
+    nxt = np.arange(n) + 1
+    prev[starts[:-1][starts[:-1] < n]] = starts[:-1][starts[:-1] < n]
+    ends = starts[1:][starts[1:] > 0] - 1
+    nxt[ends] = ends
+    nxt = np.minimum(nxt, n - 1)
+    prev = np.maximum(prev, 0)
+    dt = t[nxt] - t[prev]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        g = (v[nxt] - v[prev]) / dt[:, None] if v.ndim == 2 else (v[nxt] - v[prev]) / dt
+    return np.where(np.isfinite(g), g, 0.0)
+
+
+def pose_points(
+    timeline: pa.Table, poses: pa.Table | None, scene_idx: np.ndarray, n_scenes: int, scene_ids: list[str],
+    offsets: list[float],
+) -> tuple[np.ndarray, np.ndarray]:
+    """Points at ``offsets`` from the global pose track, in each frame's ego frame.
+
+    Uses the dense pose table where there is one, else the timeline's own x, y, yaw.
+    Returns (points [n, K, 8], covered [n, K]).
+    """
+    n, k = timeline.num_rows, len(offsets)
+    if poses is not None and poses.num_rows:
+        track = pl.from_arrow(poses.select(["scene_id", "t_us", "x", "y", "yaw"]))
+    else:
+        track = pl.from_arrow(timeline.select(["scene_id", "t_us", "x", "y", "yaw"]))
+    assert isinstance(track, pl.DataFrame)
+    ids = pl.DataFrame({"scene_id": scene_ids, "scene_idx": np.arange(n_scenes)})
+    track = (
+        track.drop_nulls(["x", "y", "yaw"])
+        .join(ids, on="scene_id", how="inner")
+        .sort("scene_idx", "t_us")
+        .unique(["scene_idx", "t_us"], keep="first", maintain_order=True)
+    )
+    seg_of_pose = track["scene_idx"].to_numpy().astype(np.int64)
+    starts = np.concatenate([[0], np.cumsum(np.bincount(seg_of_pose, minlength=n_scenes))])
+    t_s = track["t_us"].to_numpy() / 1e6
+    yaw = track["yaw"].to_numpy()
+    # unwrap yaw per scene
+    dyaw = np.diff(yaw, prepend=yaw[:1] if len(yaw) else yaw)
+    dyaw = (dyaw + np.pi) % (2 * np.pi) - np.pi
+    dyaw[starts[:-1][starts[:-1] < len(yaw)]] = 0.0
+    seg_base = np.repeat(yaw[np.clip(starts[:-1], 0, max(len(yaw) - 1, 0))], np.diff(starts)) if len(yaw) else yaw
+    yaw_u = seg_base + _segmented_cumsum(dyaw, starts)
+    xy = np.column_stack([track["x"].to_numpy(), track["y"].to_numpy()])
+    vel = _segment_gradient(t_s, xy, starts)
+    acc = _segment_gradient(t_s, vel, starts)
+    data = np.column_stack([xy, yaw_u, vel, acc])
+    frame_t = timeline["t_us"].to_numpy() / 1e6
+    q = (frame_t[:, None] + np.asarray(offsets)[None, :]).ravel()
+    seg = np.repeat(scene_idx.astype(np.int64), k)
+    at_q, covered = _segment_interp(t_s, data, starts, seg, q)
+    at_0, covered0 = _segment_interp(t_s, data, starts, scene_idx.astype(np.int64), frame_t)
+    at_0 = np.repeat(at_0, k, axis=0)
+    c, s = np.cos(-at_0[:, 2]), np.sin(-at_0[:, 2])
+
+    def to_ego(u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return c * u - s * v, s * u + c * v
+
+    px, py = to_ego(at_q[:, 0] - at_0[:, 0], at_q[:, 1] - at_0[:, 1])
+    pvx, pvy = to_ego(at_q[:, 3], at_q[:, 4])
+    pax, pay = to_ego(at_q[:, 5], at_q[:, 6])
+    heading = (at_q[:, 2] - at_0[:, 2] + np.pi) % (2 * np.pi) - np.pi
+    points = np.column_stack([np.tile(np.asarray(offsets, float), n), px, py, heading, pvx, pvy, pax, pay])
+    return points.reshape(n, k, -1), (covered & np.repeat(covered0, k)).reshape(n, k)
+
+
+def _segmented_cumsum(values: np.ndarray, starts: np.ndarray) -> np.ndarray:
+    total = np.cumsum(values)
+    if not len(values):
+        return total
+    seg_start = np.repeat(starts[:-1], np.diff(starts))
+    base = np.where(seg_start > 0, total[np.clip(seg_start - 1, 0, None)], 0.0)
+    return total - base
+
+
+def _points_column(points: np.ndarray) -> pa.ListArray:
+    n, k, _ = points.shape
+    flat = points.reshape(n * k, -1)
+    struct = pa.StructArray.from_arrays(
+        [pa.array(flat[:, i]) for i in range(flat.shape[1])], fields=list(TRAJECTORY_POINT)
+    )
+    return pa.ListArray.from_arrays(pa.array(np.arange(n + 1, dtype=np.int32) * k), struct)
+
+
+def _context_column(
+    offsets: list[float], rows: np.ndarray, ok: np.ndarray, timeline: pa.Table, cams: pa.ListArray
+) -> pa.ListArray:
+    """list<CONTEXT_FRAME> with one entry per offset (rows [n, K]; invalid entries are nulls)."""
+    n, k = rows.shape
+    safe = np.where(ok, rows, 0).ravel()
+    frames = timeline["frame"].combine_chunks().take(pa.array(safe))
+    times = timeline["t_us"].combine_chunks().take(pa.array(safe))
+    struct = pa.StructArray.from_arrays(
+        [pa.array(np.tile(np.asarray(offsets, float), n)), frames, times, cams.take(pa.array(safe))],
+        fields=list(CONTEXT_FRAME),
+        mask=pa.array(~ok.ravel()),
+    )
+    return pa.ListArray.from_arrays(pa.array(np.arange(n + 1, dtype=np.int32) * k), struct)
+
+
+def evaluate_frames(
+    timeline: pa.Table,
+    index: FrameIndex,
+    contract: Contract,
+    rig: tuple[str, ...],
+    poses: pa.Table | None,
+) -> FrameValidity:
+    """Run every Valid_m check of ``contract`` on every frame of one split's ``timeline``."""
+    n = timeline.num_rows
+    roles = contract.roles(rig)
+    required = sum(_ROLE_BIT[r] for r in roles)
+    cam_mask = role_mask(timeline["cameras"], n)
+    calib_mask = role_mask(timeline["calibrations"], n)
+    scene_of_row = np.empty(n, np.int64)
+    frames_np = index.frames.select("row", "scene_idx").to_numpy()
+    scene_of_row[frames_np[:, 0]] = frames_np[:, 1]
+
+    checks: list[tuple[str, np.ndarray, np.ndarray]] = []  # (reason, failed, detail)
+
+    def add(reason: str, failed: np.ndarray, detail: np.ndarray | str) -> None:
+        det = np.full(n, detail, dtype=object) if isinstance(detail, str) else detail
+        checks.append((reason, failed, det))
+
+    def missing_roles(mask: np.ndarray) -> np.ndarray:
+        names = np.full(len(mask), "", dtype=object)
+        for role in roles:
+            lacks = (mask & _ROLE_BIT[role]) == 0
+            names[lacks] = names[lacks] + (role + " ")
+        return np.array([f"missing roles: {s.strip()}" if s else "" for s in names], dtype=object)
+
+    add("missing_camera", (cam_mask & required) != required, missing_roles(cam_mask))
+    if contract.requires_calibration:
+        add("missing_calibration", (calib_mask & required) != required, missing_roles(calib_mask))
+
+    # context frames (and the reconstruction frame) snapped with Sample_f's rule
+    def resolve(offsets: list[float]) -> tuple[np.ndarray, np.ndarray, pl.DataFrame]:
+        k = len(offsets)
+        base_t = timeline["t_us"].to_numpy()
+        q = pl.DataFrame(
+            {
+                "scene_idx": np.repeat(scene_of_row, k).astype(np.uint32),
+                "q_t_us": (base_t[:, None] + np.round(np.asarray(offsets) * 1e6).astype(np.int64)[None, :]).ravel(),
+            }
+        )
+        margin = int(max(abs(o) for o in offsets) * 1e6) + 1
+        snapped = snap_times(index, q, margin_us=margin)
+        rows = snapped["row"].fill_null(-1).to_numpy().astype(np.int64).reshape(n, k)
+        return rows, rows >= 0, snapped
+
+    ctx_offsets = list(contract.context_offsets_s)
+    ctx_rows, ctx_ok, ctx_snap = resolve(ctx_offsets)
+    q_t = ctx_snap["q_t_us"].to_numpy().reshape(n, len(ctx_offsets))
+    lo = (ctx_snap["t0"].to_numpy() - ctx_snap["tolerance_us"].to_numpy()).reshape(n, -1)
+    hi = (ctx_snap["t1"].to_numpy() + ctx_snap["tolerance_us"].to_numpy()).reshape(n, -1)
+    outside = (~ctx_ok) & ((q_t < lo) | (q_t > hi))
+    add("context_out_of_scene", outside.any(axis=1), "context frame outside the scene")
+    add("no_context_frame", ((~ctx_ok) & ~outside).any(axis=1), "no native frame near a context time")
+    ctx_cam_ok = np.where(ctx_ok, (cam_mask[np.clip(ctx_rows, 0, None)] & required) == required, True)
+    add("context_missing_camera", (~ctx_cam_ok).any(axis=1), "a context frame lacks a required camera")
+
+    recon_rows = np.full(n, -1, np.int64)
+    if contract.recon_offset_s is not None:
+        r_rows, r_ok, r_snap = resolve([contract.recon_offset_s])
+        r_q = r_snap["q_t_us"].to_numpy()
+        r_out = (~r_ok[:, 0]) & (
+            (r_q > r_snap["t1"].to_numpy() + r_snap["tolerance_us"].to_numpy())
+            | (r_q < r_snap["t0"].to_numpy() - r_snap["tolerance_us"].to_numpy())
+        )
+        add("recon_out_of_scene", r_out, "reconstruction frame outside the scene")
+        add("no_recon_frame", (~r_ok[:, 0]) & ~r_out, "no native frame near the reconstruction time")
+        r_cam = np.where(r_ok[:, 0], (cam_mask[np.clip(r_rows[:, 0], 0, None)] & required) == required, True)
+        add("context_missing_camera", ~r_cam, "the reconstruction frame lacks a required camera")
+        recon_rows = r_rows[:, 0]
+
+    # trajectories: embedded where shipped, else the pose track
+    hist_off, fut_off = contract.history_offsets_s(), contract.future_offsets_s()
+    all_off = hist_off + fut_off
+    points, covered, available = embedded_points(timeline, all_off)
+    if not available.all():
+        scene_ids = index.scenes["scene_id"].to_list()
+        p_points, p_cov = pose_points(timeline, poses, scene_of_row, len(scene_ids), scene_ids, all_off)
+        points = np.where(available[:, None, None], points, p_points)
+        covered = np.where(available[:, None], covered, p_cov)
+    nh = len(hist_off)
+    add("history_short", ~covered[:, :nh].all(axis=1), f"trajectory does not reach {hist_off[0]:g} s")
+    add("future_short", ~covered[:, nh:].all(axis=1), f"trajectory does not reach +{fut_off[-1]:g} s")
+    ego = np.column_stack([timeline[c].to_numpy(zero_copy_only=False).astype(float) for c in ("speed", "vx", "vy", "ax", "ay")])
+    finite = np.isfinite(ego).all(axis=1) & np.isfinite(points).all(axis=(1, 2))
+    add("nonfinite_state", ~finite, "NaN or infinite ego state or trajectory value")
+
+    reason = np.full(n, None, dtype=object)
+    detail = np.full(n, None, dtype=object)
+    for code, failed, det in reversed(checks):  # the first check in order wins
+        reason[failed] = code
+        detail[failed] = det[failed]
+
+    cams = select_roles(timeline["cameras"], roles)
+    calibs = select_roles(timeline["calibrations"], roles)
+    recon_ok = recon_rows >= 0
+    recon_col = _context_column([contract.recon_offset_s or 0.0], recon_rows[:, None], recon_ok[:, None], timeline, cams)
+    recon_flat = recon_col.flatten() if contract.recon_offset_s is not None else pa.nulls(n, CONTEXT_FRAME)
+    content = pa.table(
+        {
+            "context_frames": _context_column(ctx_offsets, ctx_rows, ctx_ok, timeline, cams),
+            "recon_frame": recon_flat,
+            "calibrations": calibs,
+            "history": _points_column(np.nan_to_num(points[:, :nh], nan=0.0)),
+            "future": _points_column(np.nan_to_num(points[:, nh:], nan=0.0)),
+        }
+    )
+    return FrameValidity(reason, detail, content)

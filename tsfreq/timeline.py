@@ -1,0 +1,123 @@
+"""Timeline tables: finalising what an adapter built, and reading and writing them.
+
+Adapters build their columns however suits the native format, then call
+:func:`finalize_timeline`, which casts to :data:`tsfreq.schema.TIMELINE`, sorts by
+(scene_id, t_us), numbers frames in time order and refuses tables that break the
+invariants every operator relies on (one frame per timestamp per scene, no null times).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import polars as pl
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
+
+from tsfreq import __version__
+from tsfreq.adapters import IndexResult
+from tsfreq.errors import InputError
+from tsfreq.io import atomic_write_json, file_sha256, write_parquet
+from tsfreq.schema import POSES, TIMELINE, TIMELINE_SCHEMA_VERSION
+
+
+def finalize_timeline(table: pa.Table, origin: str) -> pa.Table:
+    """Cast, sort and number frames; ``origin`` names the input in error messages."""
+    missing = [name for name in TIMELINE.names if name not in table.column_names and name != "frame"]
+    if missing:
+        raise InputError(f"{origin}: adapter produced no column(s) {missing}")
+    if table.num_rows and pc.any(pc.is_null(table["t_us"])).as_py():
+        raise InputError(f"{origin}: frames without a timestamp")
+    order = pc.sort_indices(table, sort_keys=[("scene_id", "ascending"), ("t_us", "ascending")])
+    table = table.take(order)
+    scene = pl.from_arrow(table.select(["scene_id", "t_us"]))
+    assert isinstance(scene, pl.DataFrame)
+    numbered = scene.with_columns(frame=pl.int_range(pl.len()).over("scene_id").cast(pl.Int32))
+    dupes = numbered.filter(pl.struct("scene_id", "t_us").is_duplicated())
+    if dupes.height:
+        first = dupes.row(0, named=True)
+        raise InputError(
+            f"{origin}: {dupes.height} frames share a timestamp within a scene "
+            f"(first: scene {first['scene_id']!r}, t_us {first['t_us']})"
+        )
+    columns = {name: table[name] for name in TIMELINE.names if name != "frame"}
+    columns["frame"] = numbered["frame"].to_arrow()
+    return pa.table({name: columns[name] for name in TIMELINE.names}).cast(TIMELINE)
+
+
+def empty_poses() -> pa.Table:
+    return POSES.empty_table()
+
+
+def scene_gap_stats(timeline: pa.Table) -> pl.DataFrame:
+    """Per scene: first and last frame time, frame count and the median native gap (µs)."""
+    frame = pl.from_arrow(timeline.select(["scene_id", "t_us"]))
+    assert isinstance(frame, pl.DataFrame)
+    return (
+        frame.sort("scene_id", "t_us")
+        .group_by("scene_id", maintain_order=True)
+        .agg(
+            t0=pl.col("t_us").min(),
+            t1=pl.col("t_us").max(),
+            n_frames=pl.len(),
+            median_gap_us=pl.col("t_us").diff().median(),
+        )
+    )
+
+
+def native_rate_hz(timeline: pa.Table) -> float:
+    """The dataset's native camera rate: 1 / median of all within-scene frame gaps."""
+    frame = pl.from_arrow(timeline.select(["scene_id", "t_us"]))
+    assert isinstance(frame, pl.DataFrame)
+    gaps = frame.sort("scene_id", "t_us").select(pl.col("t_us").diff().over("scene_id")).drop_nulls()
+    if gaps.height == 0:
+        return float("nan")
+    return float(1e6 / np.median(gaps.to_series().to_numpy()))
+
+
+def timeline_dir(out: Path, dataset: str) -> Path:
+    return out / "timeline" / f"dataset={dataset}"
+
+
+def write_index(result: IndexResult, folder: Path, options: dict[str, Any]) -> dict[str, Any]:
+    """Write timeline.parquet, poses.parquet (if any) and index.json into ``folder``."""
+    from tsfreq.manifests.hashing import content_hash  # hashing has no upward imports
+
+    folder.mkdir(parents=True, exist_ok=True)
+    write_parquet(folder / "timeline.parquet", result.timeline)
+    files = {"timeline.parquet": file_sha256(folder / "timeline.parquet")}
+    record: dict[str, Any] = {
+        "tsfreq_version": __version__,
+        "timeline_schema_version": TIMELINE_SCHEMA_VERSION,
+        "dataset": result.dataset,
+        "frames": result.timeline.num_rows,
+        "scenes": len(pc.unique(result.timeline["scene_id"])),
+        "native_rate_hz": round(native_rate_hz(result.timeline), 6),
+        "timeline_content_hash": content_hash(result.timeline),
+        "fingerprint": result.fingerprint,
+        "skipped": dict(sorted(result.skipped.items())),
+        "notes": result.notes,
+        "options": options,
+    }
+    if result.poses is not None:
+        write_parquet(folder / "poses.parquet", result.poses)
+        files["poses.parquet"] = file_sha256(folder / "poses.parquet")
+        record["poses"] = result.poses.num_rows
+        record["poses_content_hash"] = content_hash(result.poses)
+    record["files"] = files
+    atomic_write_json(folder / "index.json", record)
+    return record
+
+
+def read_timeline(folder: Path) -> tuple[pa.Table, pa.Table | None]:
+    """Read a timeline folder written by :func:`write_index`."""
+    path = folder / "timeline.parquet"
+    if not path.is_file():
+        raise InputError(f"{path}: no timeline here (run `tsfreq index` first)")
+    timeline = pq.read_table(path).cast(TIMELINE)
+    poses_path = folder / "poses.parquet"
+    poses = pq.read_table(poses_path).cast(POSES) if poses_path.is_file() else None
+    return timeline, poses
