@@ -20,6 +20,19 @@ import pyarrow.compute as pc
 HASH_VERSION = 1
 
 
+def type_signature(kind: pa.DataType) -> str:
+    """A type's text without container field names (Parquet renames list items)."""
+    if pa.types.is_list(kind) or pa.types.is_large_list(kind) or pa.types.is_fixed_size_list(kind):
+        return f"list<{type_signature(kind.value_type)}>"
+    if pa.types.is_struct(kind):
+        return "struct<" + ",".join(f"{f.name}:{type_signature(f.type)}" for f in kind) + ">"
+    if pa.types.is_dictionary(kind):
+        return type_signature(kind.value_type)
+    if pa.types.is_large_string(kind):
+        return "string"
+    return str(kind)
+
+
 def _update_validity(digest: Any, array: pa.Array) -> None:
     if array.null_count:
         valid = array.is_valid().to_numpy(zero_copy_only=False)
@@ -30,7 +43,7 @@ def _update_validity(digest: Any, array: pa.Array) -> None:
 
 def _update_array(digest: Any, array: pa.Array) -> None:
     kind = array.type
-    digest.update(str(kind).encode())
+    digest.update(type_signature(kind).encode())
     _update_validity(digest, array)
     if pa.types.is_dictionary(kind):
         _update_array(digest, array.cast(kind.value_type))
@@ -68,7 +81,7 @@ def content_hash(table: pa.Table) -> str:
     digest = hashlib.sha256()
     digest.update(f"tsfreq-content-hash-v{HASH_VERSION}\n".encode())
     for field in table.schema:
-        digest.update(f"{field.name}:{field.type}\n".encode())
+        digest.update(f"{field.name}:{type_signature(field.type)}\n".encode())
     digest.update(table.num_rows.to_bytes(8, "little"))
     for column in table.columns:
         _update_array(digest, column.combine_chunks() if column.num_chunks != 1 else column.chunk(0))

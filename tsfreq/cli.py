@@ -1,0 +1,284 @@
+"""The ``tsfreq`` command line: a thin typer shell over the library functions.
+
+Each command parses options, calls one library function and renders its result (rich
+tables for people, ``--json`` for machines). Failures raised as TsfreqError print their
+message and exit 2 (bad input) or 1 (a failed check). Further command groups register
+themselves from ``tsfreq.commands.<name>`` modules (see :data:`COMMAND_MODULES`).
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+import sys
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from tsfreq import __version__
+from tsfreq.errors import TsfreqError
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, help="Temporal sampling frequency for E2E driving data.")
+console = Console(stderr=True)
+out_console = Console()
+
+COMMAND_MODULES = ("stats", "training")
+"""Optional command modules: each exposes ``register(app)``; absent modules are skipped."""
+
+
+def emit_json(value: Any) -> None:
+    sys.stdout.write(json.dumps(value, indent=2, sort_keys=True, default=str) + "\n")
+
+
+def run_guarded(fn: Any) -> Any:
+    try:
+        return fn()
+    except TsfreqError as exc:
+        console.print(f"[bold red]error:[/] {exc}", highlight=False, soft_wrap=True)
+        raise typer.Exit(exc.exit_code) from None
+
+
+def _index_options(split_file: Path | None, val_fraction: float, workers: int, on_corrupt: str,
+                   extra: dict[str, Any]) -> Any:
+    from tsfreq.adapters import IndexOptions
+    from tsfreq.errors import OptionError
+
+    if on_corrupt not in ("error", "skip"):
+        raise OptionError(f"--on-corrupt: {on_corrupt!r} must be 'error' or 'skip'")
+    if workers < 1:
+        raise OptionError(f"--workers: {workers} must be at least 1")
+    return IndexOptions(split_file=split_file, val_fraction=val_fraction, workers=workers, on_corrupt=on_corrupt,
+                        extra={k: v for k, v in extra.items() if v is not None})
+
+
+DatasetOpt = Annotated[str, typer.Option("--dataset", "-d", help="pave, nuscenes or waymo")]
+RootOpt = Annotated[Path | None, typer.Option("--root", help="Dataset root (default: the bundled sample)")]
+SplitFileOpt = Annotated[Path | None, typer.Option("--split-file", help="JSON/TOML {split: [scene, ...]}")]
+ValFractionOpt = Annotated[float, typer.Option("--val-fraction", help="Default split: share of scenes in val")]
+WorkersOpt = Annotated[int, typer.Option("--workers", help="Parallel workers for indexing")]
+OnCorruptOpt = Annotated[str, typer.Option("--on-corrupt", help="error (default) or skip and count")]
+GapOpt = Annotated[float | None, typer.Option("--gap-s", help="PAVE: new drive after a gap longer than this (s)")]
+JsonOpt = Annotated[bool, typer.Option("--json", help="Print machine-readable JSON")]
+
+
+@app.command()
+def index(
+    dataset: DatasetOpt,
+    out: Annotated[Path, typer.Option("--out", help="Output folder")] = Path("manifests"),
+    root: RootOpt = None,
+    split_file: SplitFileOpt = None,
+    val_fraction: ValFractionOpt = 0.2,
+    workers: WorkersOpt = 1,
+    on_corrupt: OnCorruptOpt = "error",
+    gap_s: GapOpt = None,
+    as_json: JsonOpt = False,
+) -> None:
+    """Read a native dataset into OUT/timeline/dataset=<d>/ (timeline, poses, index.json)."""
+
+    def work() -> dict[str, Any]:
+        from tsfreq.adapters import index_dataset
+        from tsfreq.io import staging_dir, replace_dir
+        from tsfreq.sample_data import bundled_root
+        from tsfreq.timeline import timeline_dir, write_index
+
+        options = _index_options(split_file, val_fraction, workers, on_corrupt, {"gap_s": gap_s})
+        dataset_root = root if root is not None else bundled_root(dataset)
+        result = index_dataset(dataset, dataset_root, options)
+        with staging_dir(out) as stage:
+            record = write_index(result, stage / "timeline", {"index": options.as_record()})
+            replace_dir(stage / "timeline", timeline_dir(out, dataset))
+        return record
+
+    record = run_guarded(work)
+    if as_json:
+        emit_json(record)
+        return
+    table = Table(title=f"timeline: {dataset}")
+    for key in ("frames", "scenes", "native_rate_hz", "timeline_content_hash"):
+        table.add_row(key, str(record[key]))
+    for key, value in record["skipped"].items():
+        table.add_row(f"skipped: {key}", str(value))
+    out_console.print(table)
+
+
+@app.command("build-manifest")
+def build_manifest(
+    dataset: DatasetOpt,
+    hz: Annotated[str | None, typer.Option("--hz", help="e.g. 2,4,8 or 7.5 or 2,4,...,20 (default: the study's sweep)")] = None,
+    model: Annotated[list[str] | None, typer.Option("--model", "-m", help="Contract(s); repeat or comma-separate")] = None,
+    out: Annotated[Path, typer.Option("--out", help="Output folder")] = Path("manifests"),
+    root: RootOpt = None,
+    phase: Annotated[float, typer.Option("--phase", help="Grid offset in seconds, in [0, 1/f)")] = 0.0,
+    phases: Annotated[int, typer.Option("--phases", help="Build N phase-shifted replicas")] = 1,
+    val_hz: Annotated[float | None, typer.Option("--val-hz", help="Val split frequency (default: highest --hz)")] = None,
+    tolerance: Annotated[float, typer.Option("--tolerance", help="Snap tolerance, x the scene's median gap")] = 0.55,
+    contracts: Annotated[Path | None, typer.Option("--contracts", help="TOML file overriding contracts")] = None,
+    split_file: SplitFileOpt = None,
+    val_fraction: ValFractionOpt = 0.2,
+    workers: WorkersOpt = 1,
+    on_corrupt: OnCorruptOpt = "error",
+    gap_s: GapOpt = None,
+    as_json: JsonOpt = False,
+) -> None:
+    """Build one verified manifest per (model, split, frequency) under OUT."""
+    from rich.progress import Progress
+
+    def work() -> Any:
+        from tsfreq.adapters import dataset_info
+        from tsfreq.manifests.builder import BuildOptions, build_manifests, parse_hz
+
+        info = dataset_info(dataset)
+        freqs = parse_hz(hz) if hz else list(info.default_sweep_hz)
+        models = [m.strip() for item in (model or []) for m in item.split(",") if m.strip()] or None
+        options = BuildOptions(
+            dataset=dataset, hz=[float(f) for f in freqs], out=out, root=root, models=models, phase_s=phase,
+            phases=phases, val_hz=val_hz, tolerance_factor=tolerance, contracts_file=contracts,
+            index=_index_options(split_file, val_fraction, workers, on_corrupt, {"gap_s": gap_s}),
+        )
+        with Progress(console=console, transient=True, disable=as_json) as bar:
+            task = bar.add_task(f"building {dataset}", total=None)
+            return build_manifests(options, progress=lambda s: bar.advance(task))
+
+    report = run_guarded(work)
+    if as_json:
+        emit_json({
+            "out": str(report.out), "dataset": report.dataset, "native_hz": report.native_hz,
+            "frames": report.frames, "scenes": report.scenes, "skipped": report.skipped,
+            "partitions": [p.__dict__ for p in report.partitions],
+        })
+        return
+    table = Table(title=f"{report.dataset}: {report.frames} frames, {report.scenes} scenes, native {report.native_hz:.2f} Hz")
+    for col in ("model", "split", "hz", "anchors", "dropped", "content hash"):
+        table.add_column(col, justify="right" if col in ("hz", "anchors", "dropped") else "left")
+    for p in report.partitions:
+        table.add_row(p.model, p.split, p.hz, str(p.rows), str(p.dropped_rows), p.content_hash[:16])
+    out_console.print(table)
+    if report.skipped:
+        out_console.print("skipped while indexing: " + ", ".join(f"{k}={v}" for k, v in sorted(report.skipped.items())))
+    out_console.print(f"wrote {len(report.partitions)} partitions and release.json to {report.out}")
+
+
+@app.command()
+def verify(
+    out: Annotated[Path, typer.Argument(help="Manifest folder")],
+    rebuild: Annotated[bool, typer.Option("--rebuild", help="Also rebuild from the inputs and compare")] = False,
+    root: Annotated[list[str] | None, typer.Option("--root", help="DATASET=DIR for rebuilds from a dataset root")] = None,
+    as_json: JsonOpt = False,
+) -> None:
+    """Re-hash every partition (and with --rebuild, rebuild and compare); exit 1 on any mismatch."""
+
+    def work() -> Any:
+        from tsfreq.errors import OptionError
+        from tsfreq.manifests.verify import verify_hashes, verify_rebuild
+
+        roots = {}
+        for item in root or []:
+            if "=" not in item:
+                raise OptionError(f"--root {item!r}: use DATASET=DIR")
+            name, path = item.split("=", 1)
+            roots[name] = Path(path)
+        report = verify_hashes(out)
+        if rebuild:
+            again = verify_rebuild(out, roots)
+            report.checked += again.checked
+            report.failures.extend(again.failures)
+        return report
+
+    report = run_guarded(work)
+    if as_json:
+        emit_json({"ok": report.ok, "checked": report.checked, "failures": report.failures})
+    else:
+        for failure in report.failures:
+            console.print(f"[bold red]mismatch:[/] {failure}", highlight=False, soft_wrap=True)
+        status = "[green]ok[/]" if report.ok else f"[red]{len(report.failures)} failure(s)[/]"
+        out_console.print(f"verified {report.checked} partition checks: {status}")
+    if not report.ok:
+        raise typer.Exit(1)
+
+
+@app.command("sample-data")
+def sample_data(
+    dataset: DatasetOpt,
+    out: Annotated[Path, typer.Option("--out", help="Where to write the sample")] = Path("sample-data"),
+) -> None:
+    """Write the bundled sample of DATASET in its native layout under OUT."""
+
+    def work() -> Path:
+        from tsfreq.sample_data import write_sample
+
+        return write_sample(dataset, out)
+
+    path = run_guarded(work)
+    out_console.print(f"wrote the {dataset} sample to {path}")
+
+
+@app.command()
+def golden(
+    check: Annotated[bool, typer.Option("--check", help="Compare instead of writing")] = False,
+    to: Annotated[Path, typer.Option("--to", help="Folder of the committed cards")] = Path("manifests"),
+    dataset: Annotated[list[str] | None, typer.Option("--dataset", "-d")] = None,
+) -> None:
+    """Write (or --check) the golden release cards of the bundled samples."""
+
+    def work() -> list[str]:
+        from tsfreq.manifests.golden import check_cards, write_cards
+
+        return check_cards(to, dataset) if check else write_cards(to, dataset)
+
+    lines = run_guarded(work)
+    for line in lines:
+        out_console.print(line, highlight=False)
+    if check and any(line.startswith("DIFF") for line in lines):
+        raise typer.Exit(1)
+
+
+@app.command()
+def contracts(
+    file: Annotated[Path | None, typer.Option("--contracts", help="TOML overrides")] = None,
+    as_json: JsonOpt = False,
+) -> None:
+    """List the model contracts (Valid_m requirements)."""
+    from tsfreq.manifests.contracts import load_contracts
+
+    found = run_guarded(lambda: load_contracts(file))
+    if as_json:
+        emit_json({name: c.as_record() for name, c in found.items()})
+        return
+    table = Table(title="model contracts")
+    for col in ("name", "cameras", "context offsets (s)", "history", "future", "calibration", "recon (s)"):
+        table.add_column(col)
+    for c in found.values():
+        table.add_row(
+            c.name, c.cameras if isinstance(c.cameras, str) else ", ".join(c.cameras),
+            ", ".join(f"{o:g}" for o in c.context_offsets_s), f"{c.history_steps} x {c.history_step_s:g} s",
+            f"{c.future_steps} x {c.future_step_s:g} s", "yes" if c.requires_calibration else "no",
+            "" if c.recon_offset_s is None else f"{c.recon_offset_s:g}",
+        )
+    out_console.print(table)
+
+
+@app.command()
+def version() -> None:
+    """Print the tsfreq version."""
+    out_console.print(__version__)
+
+
+def _register_optional_commands() -> None:
+    for name in COMMAND_MODULES:
+        try:
+            module = importlib.import_module(f"tsfreq.commands.{name}")
+        except ModuleNotFoundError as exc:
+            if exc.name == f"tsfreq.commands.{name}":
+                continue
+            raise
+        module.register(app)
+
+
+_register_optional_commands()
+
+
+def main() -> None:
+    app()
