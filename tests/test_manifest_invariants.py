@@ -157,3 +157,11 @@ def test_a_failed_build_leaves_no_partial_output(tmp_path: Path) -> None:
     with pytest.raises(OptionError):
         build_manifests(BuildOptions("pave", [2.0, 50.0], out))
     assert not out.exists() or not any(p for p in out.iterdir() if not p.name.startswith("."))
+
+
+def test_processing_scenes_in_chunks_changes_no_content_hash(pave_build, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    small = build_manifests(BuildOptions("pave", [4.0, 20.0], tmp_path, root=_root(pave_build), chunk_frames=100))
+    whole = {p.path: p.content_hash for p in pave_build.partitions}
+    for part in small.partitions:
+        if part.path in whole:
+            assert part.content_hash == whole[part.path], part.path

@@ -69,6 +69,29 @@ def write_parquet(path: Path, table: pa.Table) -> None:
         raise
 
 
+class PartitionWriter:
+    """Streams tables into one Parquet file with :data:`PARQUET_OPTIONS`, in call order.
+
+    Used inside a staging folder (the folder, not the file, is published atomically), so
+    a build of any size holds only one chunk of rows in memory at a time.
+    """
+
+    def __init__(self, path: Path, schema: pa.Schema) -> None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        options = {k: v for k, v in PARQUET_OPTIONS.items() if k != "row_group_size"}
+        self.path = path
+        self.rows = 0
+        self._writer = pq.ParquetWriter(path, schema, **options)
+
+    def write(self, table: pa.Table) -> None:
+        if table.num_rows:
+            self._writer.write_table(table, row_group_size=PARQUET_OPTIONS["row_group_size"])
+            self.rows += table.num_rows
+
+    def close(self) -> None:
+        self._writer.close()
+
+
 def file_sha256(path: Path) -> str:
     digest = hashlib.sha256()
     with open(path, "rb") as handle:

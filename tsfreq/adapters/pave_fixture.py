@@ -123,8 +123,8 @@ def _image(frame: int, camera: int, lateral: float, rng: np.random.Generator) ->
         x = centre + lane
         dash = (frame // 4) % 2
         cv2.line(img, (x, IMAGE_H - 1), (IMAGE_W // 2 + lane // 4, IMAGE_H // 2), (240, 240, 240), 1 + dash)
-    img = cv2.add(img, rng.integers(0, 12, img.shape, dtype=np.uint8))
-    ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 70])
+    noisy: np.ndarray = cv2.add(img, rng.integers(0, 12, img.shape, dtype=np.uint8))
+    ok, buf = cv2.imencode(".jpg", noisy, [cv2.IMWRITE_JPEG_QUALITY, 70])
     assert ok
     return bytes(buf.tobytes())
 
@@ -209,7 +209,7 @@ def _drive_groups(drive: Drive, drive_index: int, image_dir: Path, rng: np.rando
                 {
                     "image_name": name,
                     "camera_type": camera,
-                    "camera_calibration": _calibration(cam, 2 if i % 151 == 7 else (i + cam) % 2),
+                    "camera_calibration": _calibration(cam, 2 if i % 151 == 7 else int(i + cam) % 2),
                     "annotations": [],
                 }
             )

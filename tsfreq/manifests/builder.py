@@ -16,14 +16,15 @@ from typing import Any
 import numpy as np
 import polars as pl
 import pyarrow as pa
+import pyarrow.parquet as pq
 
 from tsfreq import __version__
 from tsfreq.adapters import IndexOptions, dataset_info, index_dataset
 from tsfreq.errors import OptionError
-from tsfreq.io import atomic_write_json, file_sha256, replace_dir, staging_dir, write_parquet
+from tsfreq.io import PartitionWriter, atomic_write_json, file_sha256, replace_dir, staging_dir
 from tsfreq.manifests.assemble import assemble
 from tsfreq.manifests.contracts import Contract, resolve_contracts
-from tsfreq.manifests.hashing import content_hash
+from tsfreq.manifests.hashing import content_hash_parquet
 from tsfreq.manifests.sampling import (
     DEFAULT_TOLERANCE_FACTOR,
     build_frame_index,
@@ -33,7 +34,7 @@ from tsfreq.manifests.sampling import (
     sample_anchors,
 )
 from tsfreq.manifests.validity import evaluate_frames
-from tsfreq.schema import MANIFEST_SCHEMA_VERSION, TIMELINE_SCHEMA_VERSION
+from tsfreq.schema import DROPPED, MANIFEST, MANIFEST_SCHEMA_VERSION, TIMELINE_SCHEMA_VERSION
 from tsfreq.timeline import native_rate_hz, timeline_dir, write_index
 
 TRAIN, VAL = "train", "val"
@@ -82,6 +83,7 @@ class BuildOptions:
     tolerance_factor: float = DEFAULT_TOLERANCE_FACTOR
     contracts_file: Path | None = None
     index: IndexOptions = field(default_factory=IndexOptions)
+    chunk_frames: int = 50_000  # scenes are processed in chunks of about this many frames
 
     def as_record(self) -> dict[str, Any]:
         """The options that define the build (no absolute paths)."""
@@ -167,35 +169,34 @@ def build_manifests(options: BuildOptions, progress: Any = None) -> BuildReport:
             "fingerprint": result.fingerprint,
             "timeline_content_hash": index_record["timeline_content_hash"],
         }
-        splits = pl.from_arrow(timeline.select(["split"]))
-        assert isinstance(splits, pl.DataFrame)
+        writers: dict[str, tuple[PartitionWriter, PartitionWriter]] = {}
+        partitions: list[tuple[str, Contract, float, str]] = []
         for split, hz_list in plan.items():
-            mask = (splits["split"] == split).to_numpy()
-            split_tl = timeline.filter(pa.array(mask))
-            frame_df = pl.from_arrow(split_tl.select(["scene_id", "frame", "t_us"]))
-            assert isinstance(frame_df, pl.DataFrame)
-            index = build_frame_index(frame_df, options.tolerance_factor)
-            sampled = {}
-            for hz in hz_list:
-                parts = [
-                    sample_anchors(index, hz, phase, replica)
-                    for replica, phase in enumerate(phase_offsets(hz, options.phase_s, options.phases))
-                ]
-                sampled[hz] = (pl.concat([p[0] for p in parts]), pl.concat([p[1] for p in parts]))
             for contract in contracts:
-                validity = evaluate_frames(split_tl, index, contract, info.camera_roles, result.poses)
                 for hz in hz_list:
-                    anchors, dropped_grid = sampled[hz]
-                    manifest, dropped = assemble(
-                        split_tl, anchors, dropped_grid, validity, contract.name, split, options.dataset
-                    )
                     rel = partition_path(options.dataset, contract.name, split, hz)
-                    summary = _write_partition(
-                        stage / "partitions" / rel, rel, manifest, dropped, options, contract, hz, split, inputs
+                    folder = stage / "partitions" / rel
+                    writers[rel] = (
+                        PartitionWriter(folder / "manifest.parquet", MANIFEST),
+                        PartitionWriter(folder / "dropped.parquet", DROPPED),
                     )
-                    summaries.append(summary)
-                    if progress is not None:
-                        progress(summary)
+                    partitions.append((rel, contract, hz, split))
+        try:
+            splits = pl.from_arrow(timeline.select(["split"]))
+            assert isinstance(splits, pl.DataFrame)
+            for split, hz_list in plan.items():
+                split_tl = timeline.filter(pa.array((splits["split"] == split).to_numpy()))
+                for chunk in scene_chunks(split_tl, options.chunk_frames):
+                    _build_chunk(chunk, split, hz_list, contracts, options, info.camera_roles, result.poses, writers)
+        finally:
+            for manifest_writer, dropped_writer in writers.values():
+                manifest_writer.close()
+                dropped_writer.close()
+        for rel, contract, hz, split in partitions:
+            summary = _finish_partition(stage / "partitions" / rel, rel, options, contract, hz, split, inputs)
+            summaries.append(summary)
+            if progress is not None:
+                progress(summary)
         _publish(stage, out, options.dataset)
     write_release(out)
     return BuildReport(
@@ -209,26 +210,70 @@ def build_manifests(options: BuildOptions, progress: Any = None) -> BuildReport:
     )
 
 
-def _write_partition(
-    folder: Path, rel: str, manifest: pa.Table, dropped: pa.Table, options: BuildOptions, contract: Contract,
-    hz: float, split: str, inputs: dict[str, Any],
+def scene_chunks(timeline: pa.Table, max_frames: int) -> list[pa.Table]:
+    """Contiguous slices of whole scenes with at most ``max_frames`` frames (one scene may exceed it).
+
+    Sample_f and Valid_m act on each scene independently, so chunking changes neither
+    which anchors are kept nor their content; it bounds memory for datasets of any size.
+    """
+    if timeline.num_rows == 0:
+        return []
+    scenes = pl.from_arrow(timeline.select(["scene_id"]))
+    assert isinstance(scenes, pl.DataFrame)
+    sizes = scenes.group_by("scene_id", maintain_order=True).len()["len"].to_numpy()
+    chunks, start, length = [], 0, 0
+    for size in sizes.tolist():
+        if length and length + size > max_frames:
+            chunks.append(timeline.slice(start, length))
+            start, length = start + length, 0
+        length += size
+    chunks.append(timeline.slice(start, length))
+    return chunks
+
+
+def _build_chunk(
+    chunk: pa.Table, split: str, hz_list: list[float], contracts: list[Contract], options: BuildOptions,
+    rig: tuple[str, ...], poses: pa.Table | None, writers: dict[str, tuple[PartitionWriter, PartitionWriter]],
+) -> None:
+    frame_df = pl.from_arrow(chunk.select(["scene_id", "frame", "t_us"]))
+    assert isinstance(frame_df, pl.DataFrame)
+    index = build_frame_index(frame_df, options.tolerance_factor)
+    sampled = {}
+    for hz in hz_list:
+        parts = [
+            sample_anchors(index, hz, phase, replica)
+            for replica, phase in enumerate(phase_offsets(hz, options.phase_s, options.phases))
+        ]
+        sampled[hz] = (pl.concat([p[0] for p in parts]), pl.concat([p[1] for p in parts]))
+    for contract in contracts:
+        validity = evaluate_frames(chunk, index, contract, rig, poses)
+        for hz in hz_list:
+            anchors, dropped_grid = sampled[hz]
+            manifest, dropped = assemble(chunk, anchors, dropped_grid, validity, contract.name, split, options.dataset)
+            manifest_writer, dropped_writer = writers[partition_path(options.dataset, contract.name, split, hz)]
+            manifest_writer.write(manifest)
+            dropped_writer.write(dropped)
+
+
+def _finish_partition(
+    folder: Path, rel: str, options: BuildOptions, contract: Contract, hz: float, split: str, inputs: dict[str, Any],
 ) -> PartitionSummary:
-    write_parquet(folder / "manifest.parquet", manifest)
-    write_parquet(folder / "dropped.parquet", dropped)
-    reasons = pl.from_arrow(dropped.select(["reason"]))
+    dropped = pq.read_table(folder / "dropped.parquet", columns=["reason"])
+    reasons = pl.from_arrow(dropped)
     assert isinstance(reasons, pl.DataFrame)
     by_reason = {r: int(c) for r, c in reasons.group_by("reason").len().sort("reason").iter_rows()}
-    mhash = content_hash(manifest)
+    rows = pq.ParquetFile(folder / "manifest.parquet").metadata.num_rows
+    mhash = content_hash_parquet(folder / "manifest.parquet")
     record = {
         "tsfreq_version": __version__,
         "manifest_schema_version": MANIFEST_SCHEMA_VERSION,
         "timeline_schema_version": TIMELINE_SCHEMA_VERSION,
         "partition": {"dataset": options.dataset, "model": contract.name, "split": split, "hz": canonical_hz(hz)},
-        "rows": manifest.num_rows,
+        "rows": rows,
         "dropped_rows": dropped.num_rows,
         "dropped_by_reason": by_reason,
         "content_hash": mhash,
-        "dropped_content_hash": content_hash(dropped),
+        "dropped_content_hash": content_hash_parquet(folder / "dropped.parquet"),
         "files": {
             "manifest.parquet": file_sha256(folder / "manifest.parquet"),
             "dropped.parquet": file_sha256(folder / "dropped.parquet"),
@@ -238,7 +283,7 @@ def _write_partition(
         "inputs": inputs,
     }
     atomic_write_json(folder / "manifest.json", record)
-    return PartitionSummary(rel, options.dataset, contract.name, split, canonical_hz(hz), manifest.num_rows,
+    return PartitionSummary(rel, options.dataset, contract.name, split, canonical_hz(hz), rows,
                             dropped.num_rows, mhash, by_reason)
 
 

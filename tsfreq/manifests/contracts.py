@@ -11,11 +11,12 @@ contract (``[mine] extends = "e2edriver"``).
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import asdict, dataclass
 from importlib import resources
 from pathlib import Path
 from typing import Any
+
+import tomllib
 
 from tsfreq.errors import ContractError
 from tsfreq.schema import CAMERA_ROLES

@@ -11,6 +11,7 @@ structs. Equal logical tables give equal hashes whatever wrote them.
 from __future__ import annotations
 
 import hashlib
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -76,13 +77,36 @@ def _update_array(digest: Any, array: pa.Array) -> None:
         raise TypeError(f"content_hash: unsupported column type {kind}")
 
 
+def _header(digest: Any, schema: pa.Schema, num_rows: int) -> None:
+    digest.update(f"tsfreq-content-hash-v{HASH_VERSION}\n".encode())
+    for field in schema:
+        digest.update(f"{field.name}:{type_signature(field.type)}\n".encode())
+    digest.update(num_rows.to_bytes(8, "little"))
+
+
+def _update_column(digest: Any, column: pa.ChunkedArray) -> None:
+    if column.num_chunks == 0:
+        column = pa.chunked_array([pa.array([], column.type)])
+    _update_array(digest, column.combine_chunks() if column.num_chunks != 1 else column.chunk(0))
+
+
 def content_hash(table: pa.Table) -> str:
     """sha256 over the logical contents of ``table`` (schema, rows, values)."""
     digest = hashlib.sha256()
-    digest.update(f"tsfreq-content-hash-v{HASH_VERSION}\n".encode())
-    for field in table.schema:
-        digest.update(f"{field.name}:{type_signature(field.type)}\n".encode())
-    digest.update(table.num_rows.to_bytes(8, "little"))
+    _header(digest, table.schema, table.num_rows)
     for column in table.columns:
-        _update_array(digest, column.combine_chunks() if column.num_chunks != 1 else column.chunk(0))
+        _update_column(digest, column)
+    return digest.hexdigest()
+
+
+def content_hash_parquet(path: str | Path) -> str:
+    """:func:`content_hash` of a Parquet file, reading one column at a time (bounded memory)."""
+    import pyarrow.parquet as pq
+
+    parquet = pq.ParquetFile(path)
+    schema = parquet.schema_arrow
+    digest = hashlib.sha256()
+    _header(digest, schema, parquet.metadata.num_rows)
+    for name in schema.names:
+        _update_column(digest, parquet.read(columns=[name])[name])
     return digest.hexdigest()

@@ -54,8 +54,8 @@ def build_frame_index(timeline: pl.DataFrame, tolerance_factor: float = DEFAULT_
         .with_columns(tolerance_us=pl.col("median_gap_us") * tolerance_factor)
     )
     frames = frames.join(scenes.select("scene_id", "scene_idx", "t0"), on="scene_id", how="left")
-    longest = int(scenes["t1"].max() - scenes["t0"].min()) if scenes.height else 0  # type: ignore[operator]
-    return FrameIndex(frames.drop("t0"), scenes, span_us=0 if not scenes.height else longest)
+    longest = int(scenes.select((pl.col("t1") - pl.col("t0")).max()).item() or 0) if scenes.height else 0
+    return FrameIndex(frames.drop("t0"), scenes, span_us=longest)
 
 
 def snap_times(index: FrameIndex, queries: pl.DataFrame, margin_us: int) -> pl.DataFrame:

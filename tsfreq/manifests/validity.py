@@ -17,6 +17,7 @@ never extrapolated: a window the trajectory does not cover drops the anchor.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import polars as pl
@@ -282,7 +283,8 @@ def evaluate_frames(
 
     checks: list[tuple[str, np.ndarray, np.ndarray]] = []  # (reason, failed, detail)
 
-    def add(reason: str, failed: np.ndarray, detail: np.ndarray | str) -> None:
+    def add(reason: str, failed: Any, detail: np.ndarray | str) -> None:
+        failed = np.asarray(failed, dtype=bool)
         det = np.full(n, detail, dtype=object) if isinstance(detail, str) else detail
         checks.append((reason, failed, det))
 
@@ -360,7 +362,12 @@ def evaluate_frames(
         detail[failed] = det[failed]
 
     cams = select_roles(timeline["cameras"], roles)
-    calibs = select_roles(timeline["calibrations"], roles)
+    # calibrations travel only with contracts that use them: they are the widest column
+    calibs = (
+        select_roles(timeline["calibrations"], roles)
+        if contract.requires_calibration
+        else pa.nulls(n, timeline.schema.field("calibrations").type)
+    )
     recon_ok = recon_rows >= 0
     recon_col = _context_column([contract.recon_offset_s or 0.0], recon_rows[:, None], recon_ok[:, None], timeline, cams)
     recon_flat = recon_col.flatten() if contract.recon_offset_s is not None else pa.nulls(n, CONTEXT_FRAME)

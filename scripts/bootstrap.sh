@@ -1,0 +1,14 @@
+#!/usr/bin/env bash
+# Create .venv (once) and install tsfreq with the given extras into it.
+# Usage: scripts/bootstrap.sh [extras]   e.g. scripts/bootstrap.sh train,test
+set -euo pipefail
+cd "$(dirname "$0")/.."
+PYTHON="${PYTHON:-python3}"
+if [ ! -x .venv/bin/python ]; then
+  "$PYTHON" -m venv .venv
+fi
+extras="${1:-}"
+spec="."
+if [ -n "$extras" ]; then spec=".[${extras}]"; fi
+# torch is pinned (==2.13.0, the CPU build on this machine's install path) in the train extra.
+.venv/bin/python -m pip install --quiet --disable-pip-version-check -e "$spec"

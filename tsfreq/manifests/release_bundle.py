@@ -1,0 +1,212 @@
+"""Release bundles: one deterministic tar.gz of a verified manifest folder, and its reader.
+
+A bundle holds every partition (manifest.parquet, dropped.parquet, manifest.json),
+``release.json``, each dataset's ``timeline/dataset=<d>/index.json`` and ``build.json``
+(what the manifests were built from, with which options; the timeline Parquet itself is
+left out, since the manifests carry everything a trainer reads), and ``CARD.md``, a
+human-readable card of the same facts. The same folder gives the same bytes on every
+run: members are sorted, with fixed mtimes, owners and modes, and the gzip header has no
+name or time. :func:`opened_release` lets every command that reads a manifest folder
+(``verify``, ``stats``, ``query``) take a bundle instead, by extracting it to a
+temporary folder after checking that every member is a plain file at a path a tsfreq
+folder can contain.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import gzip
+import io
+import json
+import os
+import re
+import shutil
+import tarfile
+import tempfile
+import zlib
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from tsfreq.errors import InputError, VerifyError
+from tsfreq.io import file_sha256
+from tsfreq.manifests.verify import load_release, verify_hashes
+
+CARD_NAME = "CARD.md"
+ARCHIVE_MTIME = 0  # every member's mtime: the bytes must not depend on when files were written
+ARCHIVE_MEMBER = re.compile(
+    r"^(release\.json|CARD\.md"
+    r"|timeline/dataset=[^/]+/(index|build)\.json"
+    r"|dataset=[^/]+/model=[^/]+/split=[^/]+/hz=[^/]+/(manifest\.parquet|dropped\.parquet|manifest\.json))$"
+)
+"""The only paths a bundle may contain (no links, folders or anything outside the layout)."""
+
+
+@dataclass(frozen=True)
+class BundleSummary:
+    path: Path
+    members: int
+    partitions: int
+    bytes: int
+    sha256: str
+
+
+def bundle_members(out: Path, release: dict[str, Any]) -> list[str]:
+    """Relative paths of every file a bundle of ``out`` holds (the card excluded), sorted."""
+    members = ["release.json"]
+    for dataset in sorted(release.get("datasets", {})):
+        for name in ("index.json", "build.json"):
+            rel = f"timeline/dataset={dataset}/{name}"
+            if (out / rel).is_file():
+                members.append(rel)
+    for entry in release["partitions"]:
+        members.extend(f"{entry['path']}/{name}" for name in ("manifest.parquet", "dropped.parquet", "manifest.json"))
+    return sorted(members)
+
+
+def _json_block(value: Any) -> list[str]:
+    return ["```json", json.dumps(value, indent=2, sort_keys=True), "```"]
+
+
+def render_card(out: Path, release: dict[str, Any]) -> str:
+    """The Markdown card: inputs and their fingerprints, build options, partitions with hashes."""
+    lines = [
+        "# tsfreq manifest release",
+        "",
+        f"Built by tsfreq {release.get('tsfreq_version')} (manifest schema v{release.get('manifest_schema_version')}).",
+        "Check this bundle with `tsfreq verify <bundle>.tar.gz`; compare your copy of a dataset",
+        "with the input fingerprints below before rebuilding with the recorded options.",
+        "",
+    ]
+    for dataset, meta in sorted(release.get("datasets", {}).items()):
+        inputs = meta.get("inputs", {})
+        index_path = out / "timeline" / f"dataset={dataset}" / "index.json"
+        index = json.loads(index_path.read_text()) if index_path.is_file() else {}
+        lines += [f"## Dataset `{dataset}`", ""]
+        if index:
+            lines.append(
+                f"Timeline: {index.get('frames')} frames in {index.get('scenes')} scenes, native "
+                f"{index.get('native_rate_hz')} Hz; skipped while indexing: "
+                + (", ".join(f"{k}={v}" for k, v in sorted(index.get("skipped", {}).items())) or "nothing")
+                + "."
+            )
+            lines += [f"- {note}" for note in index.get("notes", [])]
+            lines.append("")
+        lines += [f"Timeline content hash: `{inputs.get('timeline_content_hash')}`", ""]
+        lines += ["### Input fingerprint", "", *_json_block(inputs.get("fingerprint")), ""]
+        lines += ["### Build options", "", *_json_block(meta.get("build")), ""]
+        lines += [
+            "### Partitions",
+            "",
+            "| model | split | hz | anchors | dropped | content hash | dropped content hash |",
+            "|---|---|---:|---:|---:|---|---|",
+        ]
+        for p in release["partitions"]:
+            if p["dataset"] == dataset:
+                lines.append(
+                    f"| {p['model']} | {p['split']} | {p['hz']} | {p['rows']} | {p['dropped_rows']} "
+                    f"| `{p['content_hash']}` | `{p['dropped_content_hash']}` |"
+                )
+        lines.append("")
+    lines += [
+        "## Files",
+        "",
+        "sha256 of every file in this bundle except this card (also recorded in release.json",
+        "and the partition sidecars).",
+        "",
+        "| file | sha256 |",
+        "|---|---|",
+    ]
+    lines += [f"| `{rel}` | `{file_sha256(out / rel)}` |" for rel in bundle_members(out, release)]
+    return "\n".join(lines) + "\n"
+
+
+def _tar_info(name: str, size: int) -> tarfile.TarInfo:
+    info = tarfile.TarInfo(name)
+    info.size = size
+    info.mtime = ARCHIVE_MTIME
+    info.mode = 0o644
+    info.uid = info.gid = 0
+    info.uname = info.gname = ""
+    return info
+
+
+def write_bundle(out: Path, to: Path) -> BundleSummary:
+    """Verify ``out`` (every hash, as ``tsfreq verify``) and write its bundle to ``to``."""
+    out, to = Path(out), Path(to)
+    release = load_release(out)
+    if not release.get("partitions"):
+        raise InputError(f"{out}: release.json lists no partitions; nothing to release")
+    report = verify_hashes(out)
+    if not report.ok:
+        shown = "; ".join(report.failures[:5])
+        raise VerifyError(f"{out}: not released, {len(report.failures)} verify failure(s): {shown}")
+    card = render_card(out, release).encode()
+    members = bundle_members(out, release)
+    to.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{to.name}.", suffix=".tmp", dir=to.parent)
+    try:
+        with (
+            os.fdopen(fd, "wb") as raw,
+            gzip.GzipFile(filename="", mode="wb", fileobj=raw, mtime=0, compresslevel=6) as gz,
+            tarfile.open(fileobj=gz, mode="w", format=tarfile.PAX_FORMAT) as tar,
+        ):
+            for rel in sorted([*members, CARD_NAME]):
+                if rel == CARD_NAME:
+                    tar.addfile(_tar_info(rel, len(card)), fileobj=io.BytesIO(card))
+                    continue
+                path = out / rel
+                with open(path, "rb") as handle:
+                    tar.addfile(_tar_info(rel, path.stat().st_size), fileobj=handle)
+        os.replace(tmp, to)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+    return BundleSummary(to, len(members) + 1, len(release["partitions"]), to.stat().st_size, file_sha256(to))
+
+
+def extract_bundle(archive: Path, dest: Path) -> Path:
+    """Extract a bundle into ``dest`` after checking every member; returns ``dest``.
+
+    Refuses (InputError, naming the member) anything but regular files at paths of the
+    tsfreq layout, duplicates, and an archive without ``release.json``, so extraction can
+    never write outside ``dest`` or plant a link.
+    """
+    archive, dest = Path(archive), Path(dest)
+    try:
+        with tarfile.open(archive, mode="r:gz") as tar:
+            members = tar.getmembers()
+            seen: set[str] = set()
+            for member in members:
+                if not member.isreg() or not ARCHIVE_MEMBER.match(member.name):
+                    raise InputError(f"{archive}: member {member.name!r} is not part of a tsfreq release bundle")
+                if member.name in seen:
+                    raise InputError(f"{archive}: member {member.name!r} appears twice")
+                seen.add(member.name)
+            if "release.json" not in seen:
+                raise InputError(f"{archive}: no release.json (is this a `tsfreq release` bundle?)")
+            for member in members:
+                target = dest / member.name
+                target.parent.mkdir(parents=True, exist_ok=True)
+                source = tar.extractfile(member)
+                assert source is not None  # regular files always have a reader
+                with source, open(target, "wb") as handle:
+                    shutil.copyfileobj(source, handle, 1 << 20)
+    except (tarfile.TarError, gzip.BadGzipFile, zlib.error, EOFError) as exc:
+        raise InputError(f"{archive}: not a readable tar.gz release bundle ({exc})") from None
+    return dest
+
+
+@contextlib.contextmanager
+def opened_release(path: Path) -> Iterator[Path]:
+    """A manifest folder for ``path``: the folder itself, or a bundle extracted to a temp dir."""
+    path = Path(path)
+    if path.is_dir():
+        yield path
+        return
+    if not path.is_file():
+        raise InputError(f"{path}: manifest folder or release bundle not found")
+    with tempfile.TemporaryDirectory(prefix="tsfreq-bundle-") as scratch:
+        yield extract_bundle(path, Path(scratch))

@@ -1,0 +1,375 @@
+"""Statistics of a manifest folder, computed by DuckDB straight from the Parquet partitions.
+
+:func:`open_stats` opens an in-memory DuckDB over a manifest folder with four base
+relations: the views ``manifests``, ``dropped`` and ``timeline`` over the Parquet files
+(hive partitioning, so ``dataset``, ``model``, ``split`` and ``hz`` come from the partition
+path), and a small ``partitions`` table built from ``release.json`` and each partition's
+``manifest.json`` (paths, counts, hashes, the contract's window lengths). It then runs
+``stats.sql``, which defines every statistic as one named view, so the numbers a user
+reads in ``tsfreq stats`` and the ones their own ``tsfreq query`` sees are the same SQL.
+
+Before any query the partition files are checked against the sha256 recorded in their
+sidecars and in ``release.json`` (a changed file raises :class:`VerifyError`). Only the
+file hashes are checked, not the content hashes that ``tsfreq verify`` recomputes from
+the rows: equal file bytes imply equal content, and reading every table into memory to
+re-hash it would cost more than the statistics themselves.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import re
+from collections.abc import Iterator
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import duckdb
+import pyarrow as pa
+
+from tsfreq.errors import InputError, OptionError, VerifyError
+from tsfreq.io import file_sha256
+from tsfreq.manifests.builder import list_partitions
+from tsfreq.manifests.verify import load_release
+from tsfreq.schema import DROPPED, MANIFEST, TIMELINE
+from tsfreq.timeline import timeline_dir
+
+
+class QueryError(OptionError):
+    """A user's SQL statement failed to parse, bind or run (exit 2)."""
+
+
+STATS_VIEW = "stats"
+PARTITION_KEYS = ("dataset", "model", "split", "hz")
+PARTITION_TYPES = {"dataset": "VARCHAR", "model": "VARCHAR", "split": "VARCHAR", "hz": "DOUBLE"}
+"""Types of the partition-path keys: ``hz`` is DOUBLE so that 7.5 Hz and 10 Hz share a column."""
+
+PARTITIONS = pa.schema(
+    [
+        pa.field("path", pa.string()),
+        pa.field("dataset", pa.string()),
+        pa.field("model", pa.string()),
+        pa.field("split", pa.string()),
+        pa.field("hz", pa.float64()),
+        pa.field("hz_label", pa.string()),  # the partition folder's canonical spelling, e.g. "7.5"
+        pa.field("rows", pa.int64()),
+        pa.field("dropped_rows", pa.int64()),
+        pa.field("content_hash", pa.string()),
+        pa.field("dropped_content_hash", pa.string()),
+        pa.field("history_s", pa.float64()),  # (history_steps - 1) * history_step_s
+        pa.field("future_s", pa.float64()),  # future_steps * future_step_s
+    ]
+)
+"""The ``partitions`` table: one row per partition listed in ``release.json``."""
+
+
+@dataclass(frozen=True)
+class ManifestFolder:
+    """A verified manifest folder: its release record and the sidecar of every partition."""
+
+    out: Path
+    release: dict[str, Any]
+    sidecars: dict[str, dict[str, Any]]  # partition path -> manifest.json
+
+    @property
+    def datasets(self) -> list[str]:
+        return sorted({s["partition"]["dataset"] for s in self.sidecars.values()})
+
+
+def load_folder(out: Path) -> ManifestFolder:
+    """Read ``release.json`` and every sidecar; refuse an empty folder or changed files."""
+    out = Path(out)
+    release = load_release(out)
+    listed = [p["path"] for p in release.get("partitions", [])]
+    if not listed:
+        raise InputError(f"{out}: release.json lists no partitions (build some with `tsfreq build-manifest`)")
+    failures = check_partition_files(out, release)
+    if failures:
+        shown = "; ".join(failures[:5]) + (f"; and {len(failures) - 5} more" if len(failures) > 5 else "")
+        raise VerifyError(f"{out}: {len(failures)} partition file check(s) failed: {shown} (run `tsfreq verify`)")
+    sidecars = {rel: json.loads((out / rel / "manifest.json").read_text()) for rel in listed}
+    return ManifestFolder(out, release, sidecars)
+
+
+def check_partition_files(out: Path, release: dict[str, Any]) -> list[str]:
+    """File-level hash checks of every listed partition (the cheap half of ``verify``).
+
+    Each Parquet file's sha256 against its sidecar and ``release.json``, each sidecar's
+    sha256 against ``release.json``, and partitions on disk but not listed. Returns one
+    message per failure, naming the partition.
+    """
+    failures = []
+    listed = {p["path"]: p for p in release.get("partitions", [])}
+    for rel in sorted(set(list_partitions(out)) - set(listed)):
+        failures.append(f"{rel}: partition on disk but not in release.json")
+    for rel, entry in sorted(listed.items()):
+        folder = out / rel
+        sidecar_path = folder / "manifest.json"
+        if not sidecar_path.is_file():
+            failures.append(f"{rel}: listed in release.json but missing")
+            continue
+        if file_sha256(sidecar_path) != entry["files"].get("manifest.json"):
+            failures.append(f"{rel}: manifest.json differs from the sha256 in release.json")
+            continue
+        sidecar = json.loads(sidecar_path.read_text())
+        for name in ("manifest.parquet", "dropped.parquet"):
+            path = folder / name
+            if not path.is_file():
+                failures.append(f"{rel}: {name} missing")
+                continue
+            digest = file_sha256(path)
+            if digest != sidecar["files"].get(name) or digest != entry["files"].get(name):
+                failures.append(f"{rel}: {name} sha256 does not match its sidecar / release.json")
+    return failures
+
+
+def partitions_table(folder: ManifestFolder) -> pa.Table:
+    """The ``partitions`` table (see :data:`PARTITIONS`) from the release and sidecars."""
+    columns: dict[str, list[Any]] = {name: [] for name in PARTITIONS.names}
+    for entry in folder.release["partitions"]:
+        contract = folder.sidecars[entry["path"]]["contract"]
+        columns["path"].append(entry["path"])
+        for key in ("dataset", "model", "split", "rows", "dropped_rows", "content_hash", "dropped_content_hash"):
+            columns[key].append(entry[key])
+        columns["hz"].append(float(entry["hz"]))
+        columns["hz_label"].append(entry["hz"])
+        columns["history_s"].append((contract["history_steps"] - 1) * contract["history_step_s"])
+        columns["future_s"].append(contract["future_steps"] * contract["future_step_s"])
+    return pa.table(columns, schema=PARTITIONS)
+
+
+def _sql_string(value: str) -> str:
+    return "'" + value.replace("'", "''") + "'"
+
+
+def _parquet_view(name: str, files: list[Path], columns: list[str], keys: tuple[str, ...]) -> str:
+    """A view over ``files`` with hive partitioning and exactly ``columns``.
+
+    Selecting the schema's columns by name keeps out any ``key=value`` folder above the
+    manifest folder, which hive partitioning would otherwise add as a column.
+    """
+    listed = ", ".join(_sql_string(str(f)) for f in files)
+    selected = ", ".join(f'"{c}"' for c in columns)
+    types = ", ".join(f"{_sql_string(k)}: {PARTITION_TYPES[k]}" for k in keys)
+    return (
+        f"CREATE VIEW {name} AS SELECT {selected} FROM read_parquet([{listed}], "
+        f"hive_partitioning = true, hive_types = {{{types}}})"
+    )
+
+
+def _empty_view(con: duckdb.DuckDBPyConnection, name: str, schema: pa.Schema) -> None:
+    con.register(f"_empty_{name}", schema.empty_table())
+    con.execute(f"CREATE VIEW {name} AS SELECT * FROM _empty_{name}")
+
+
+def stats_sql() -> str:
+    """The text of ``stats.sql`` (shipped as package data)."""
+    return resources.files("tsfreq.manifests").joinpath("stats.sql").read_text()
+
+
+def open_stats(out: Path, threads: int | None = None) -> duckdb.DuckDBPyConnection:
+    """An in-memory DuckDB over ``out`` with the base relations and every statistic view."""
+    folder = load_folder(Path(out))
+    con = duckdb.connect(":memory:")
+    if threads is not None:
+        con.execute(f"SET threads = {int(threads)}")
+    base = folder.out.resolve()
+    rels = sorted(folder.sidecars)
+    con.execute(_parquet_view("manifests", [base / r / "manifest.parquet" for r in rels], MANIFEST.names, PARTITION_KEYS))
+    con.execute(_parquet_view("dropped", [base / r / "dropped.parquet" for r in rels], DROPPED.names, PARTITION_KEYS))
+    timelines = [timeline_dir(base, d) / "timeline.parquet" for d in folder.datasets]
+    timelines = [t for t in timelines if t.is_file()]
+    if timelines:
+        con.execute(_parquet_view("timeline", timelines, TIMELINE.names, ("dataset",)))
+    else:  # a folder copied without its timelines: the view exists, empty
+        _empty_view(con, "timeline", TIMELINE)
+    con.register("_partitions", partitions_table(folder))
+    con.execute("CREATE TABLE partitions AS SELECT * FROM _partitions")
+    con.unregister("_partitions")
+    con.execute(stats_sql())
+    return con
+
+
+def view_names(con: duckdb.DuckDBPyConnection) -> list[str]:
+    """Every relation a user's query can name (base relations and statistic views)."""
+    rows = con.execute(
+        "SELECT view_name FROM duckdb_views() WHERE NOT internal AND NOT starts_with(view_name, '_') "
+        "UNION SELECT table_name FROM duckdb_tables() WHERE NOT internal ORDER BY 1"
+    ).fetchall()
+    return [r[0] for r in rows]
+
+
+def compute_stats(con: duckdb.DuckDBPyConnection) -> pa.Table:
+    """The ``stats`` view: one row per partition, every statistic as a column."""
+    return con.sql(f"SELECT * FROM {STATS_VIEW}").to_arrow_table()
+
+
+def run_query(con: duckdb.DuckDBPyConnection, sql: str) -> pa.Table:
+    """Run one read-only statement (SELECT, WITH, DESCRIBE, SUMMARIZE, ...) of a user's SQL.
+
+    Anything that would change the database or write files is refused: the views are a
+    window onto the manifests, not a place to keep state.
+    """
+    try:
+        statements = con.extract_statements(sql)
+    except duckdb.Error as exc:
+        raise QueryError(f"query: {_first_line(exc)}") from None
+    if len(statements) != 1:
+        raise QueryError(f"query: expected one SQL statement, got {len(statements)}")
+    kind = statements[0].type
+    if kind not in (duckdb.StatementType.SELECT, duckdb.StatementType.EXPLAIN):
+        raise QueryError(f"query: only read-only statements (SELECT ...) are allowed, got {kind.name}")
+    try:
+        return con.sql(sql).to_arrow_table()
+    except duckdb.Error as exc:
+        raise QueryError(f"query: {_first_line(exc)}; relations: {', '.join(view_names(con))}") from None
+
+
+def _first_line(exc: Exception) -> str:
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
+
+
+def plan_iterations(
+    con: duckdb.DuckDBPyConnection, reference_hz: float, epochs: int, batch_size: int
+) -> pa.Table:
+    """Iteration-matched epochs per training frequency (the ``plan_iterations`` macro)."""
+    if not math.isfinite(reference_hz) or reference_hz <= 0:
+        raise OptionError(f"--reference-hz: {reference_hz:g} is not a positive frequency")
+    if epochs < 1:
+        raise OptionError(f"--epochs: {epochs} must be at least 1")
+    if batch_size < 1:
+        raise OptionError(f"--batch-size: {batch_size} must be at least 1")
+    built = con.sql(
+        "SELECT dataset, model, list(hz_label ORDER BY hz), bool_or(abs(hz - $ref) < 1e-6) "
+        "FROM partitions WHERE split = 'train' GROUP BY ALL ORDER BY ALL",
+        params={"ref": float(reference_hz)},
+    ).fetchall()
+    if not built:
+        raise InputError("plan-iterations: no train partitions in this manifest folder")
+    missing = [f"{d}/{m} (built: {', '.join(hz)} Hz)" for d, m, hz, has_ref in built if not has_ref]
+    if missing:
+        raise OptionError(f"--reference-hz: {reference_hz:g} Hz has no train partition for {'; '.join(missing)}")
+    return con.sql(
+        "SELECT * FROM plan_iterations($ref::DOUBLE, $epochs::BIGINT, $batch::BIGINT)",
+        params={"ref": float(reference_hz), "epochs": int(epochs), "batch": int(batch_size)},
+    ).to_arrow_table()
+
+
+def gap_samples(con: duckdb.DuckDBPyConnection) -> pa.Table:
+    """Every consecutive-anchor gap (s) with its partition key, for histograms."""
+    return con.sql("SELECT dataset, model, split, hz, gap_s FROM anchor_pairs ORDER BY ALL").to_arrow_table()
+
+
+@contextlib.contextmanager
+def stats_session(path: Path, threads: int | None = None) -> Iterator[duckdb.DuckDBPyConnection]:
+    """:func:`open_stats` over a manifest folder or a release bundle, closed on exit."""
+    from tsfreq.manifests.release_bundle import opened_release
+
+    with opened_release(Path(path)) as folder:
+        con = open_stats(folder, threads)
+        try:
+            yield con
+        finally:
+            con.close()
+
+
+def write_csv(con: duckdb.DuckDBPyConnection, table: pa.Table, path: Path) -> None:
+    """Write ``table`` as CSV with a header; nested values (lists, structs, maps) as JSON text."""
+    path = Path(path)
+    if not path.parent.is_dir():
+        raise OptionError(f"--csv {path}: folder {path.parent} does not exist")
+    columns = []
+    for field in table.schema:
+        quoted = '"' + field.name.replace('"', '""') + '"'
+        nested = pa.types.is_nested(field.type)
+        columns.append(f"to_json({quoted})::VARCHAR AS {quoted}" if nested else quoted)
+    con.register("_csv_rows", table)
+    try:
+        con.execute(f"COPY (SELECT {', '.join(columns)} FROM _csv_rows) TO {_sql_string(str(path))} (HEADER, FORMAT csv)")
+    except duckdb.IOException as exc:
+        raise OptionError(f"--csv {path}: cannot write ({_first_line(exc)})") from None
+    finally:
+        con.unregister("_csv_rows")
+
+
+def _file_name(*parts: str) -> str:
+    return "_".join(re.sub(r"[^A-Za-z0-9.-]+", "-", p) for p in parts) + ".png"
+
+
+def plot_stats(con: duckdb.DuckDBPyConnection, to: Path) -> list[Path]:
+    """PNG plots of the train split against frequency, one line per dataset and model.
+
+    ``anchors_vs_hz.png``, ``overlap_vs_hz.png`` (future and history windows),
+    ``displacement_vs_hz.png`` and, per dataset and model, ``gaps_<dataset>_<model>.png``
+    with one gap histogram per frequency (the nominal period 1/f dashed).
+    """
+    try:
+        from matplotlib.figure import Figure
+    except ModuleNotFoundError:
+        raise OptionError("plot: needs matplotlib (pip install matplotlib)") from None
+    import polars as pl
+
+    to = Path(to)
+    to.mkdir(parents=True, exist_ok=True)
+    stats = pl.from_arrow(compute_stats(con))
+    gaps = pl.from_arrow(gap_samples(con))
+    assert isinstance(stats, pl.DataFrame) and isinstance(gaps, pl.DataFrame)
+    train = stats.filter(pl.col("split") == "train").sort("dataset", "model", "hz")
+    if train.is_empty():
+        raise InputError("plot: no train partitions to plot")
+    curves = train.partition_by("dataset", "model", maintain_order=True, as_dict=True)
+    written = []
+
+    def save(fig: Any, name: str) -> None:
+        fig.tight_layout()
+        fig.savefig(to / name, dpi=120)
+        written.append(to / name)
+
+    def line_plot(ax: Any, column: str, ylabel: str, title: str) -> None:
+        for (dataset, model), part in curves.items():
+            ax.plot(part["hz"].to_numpy(), part[column].to_numpy(), marker="o", label=f"{dataset} / {model}")
+        ax.set_xlabel("sampling frequency (Hz)")
+        ax.set_ylabel(ylabel)
+        ax.set_title(title)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize="small")
+
+    fig = Figure(figsize=(7, 4.5))
+    line_plot(fig.add_subplot(), "anchors", "kept anchors (count)", "Training anchors per frequency (train split)")
+    save(fig, "anchors_vs_hz.png")
+
+    fig = Figure(figsize=(12, 4.5))
+    line_plot(fig.add_subplot(1, 2, 1), "future_overlap", "shared fraction of the future window",
+              "Future-window overlap of consecutive anchors")
+    line_plot(fig.add_subplot(1, 2, 2), "history_overlap", "shared fraction of the history window",
+              "History-window overlap of consecutive anchors")
+    save(fig, "overlap_vs_hz.png")
+
+    fig = Figure(figsize=(7, 4.5))
+    line_plot(fig.add_subplot(), "displacement_mean_m", "mean ego displacement (m)",
+              "Ego displacement between consecutive anchors (train split)")
+    save(fig, "displacement_vs_hz.png")
+
+    train_gaps = gaps.filter(pl.col("split") == "train")
+    for (dataset, model), part in curves.items():
+        freqs = part["hz"].to_list()
+        cols = min(4, len(freqs))
+        rows = -(-len(freqs) // cols)
+        fig = Figure(figsize=(3.2 * cols, 2.6 * rows))
+        for i, hz in enumerate(freqs):
+            ax = fig.add_subplot(rows, cols, i + 1)
+            sel = train_gaps.filter((pl.col("dataset") == dataset) & (pl.col("model") == model) & (pl.col("hz") == hz))
+            values_ms = sel["gap_s"].to_numpy() * 1e3
+            if len(values_ms):
+                ax.hist(values_ms, bins=40, color="tab:blue")
+            ax.axvline(1e3 / hz, color="tab:red", linestyle="--", linewidth=1, label="1/f")
+            ax.set_title(f"{hz:g} Hz ({len(values_ms)} gaps)", fontsize="medium")
+            ax.set_xlabel("gap between consecutive anchors (ms)")
+            ax.set_ylabel("pairs (count)")
+        fig.suptitle(f"{dataset} / {model}: anchor gaps per frequency (train split)")
+        save(fig, _file_name("gaps", str(dataset), str(model)))
+    return written
