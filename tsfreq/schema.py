@@ -145,7 +145,7 @@ MANIFEST = pa.schema(
         pa.field("source_id", pa.string()),
         pa.field("context_frames", pa.list_(CONTEXT_FRAME)),
         pa.field("recon_frame", CONTEXT_FRAME),  # null unless the contract asks for one
-        pa.field("calibrations", pa.list_(CALIBRATION)),
+        pa.field("calibrations", pa.list_(CALIBRATION)),  # contract roles; null unless required
         pa.field("history", pa.list_(TRAJECTORY_POINT)),  # contract steps, anchor ego frame
         pa.field("future", pa.list_(TRAJECTORY_POINT)),
         pa.field("command", pa.string()),

@@ -10,10 +10,16 @@ rule would leave ``val`` empty (tiny datasets) does the scene with the smallest 
 from __future__ import annotations
 
 import hashlib
+import sys
 import json
-import tomllib
 from collections.abc import Iterable
 from pathlib import Path
+
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover - Python 3.10
+    import tomli as tomllib
 
 from tsfreq.errors import InputError, OptionError
 

@@ -11,12 +11,17 @@ contract (``[mine] extends = "e2edriver"``).
 from __future__ import annotations
 
 import math
+import sys
 from dataclasses import asdict, dataclass
 from importlib import resources
 from pathlib import Path
 from typing import Any
 
-import tomllib
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover - Python 3.10
+    import tomli as tomllib
 
 from tsfreq.errors import ContractError
 from tsfreq.schema import CAMERA_ROLES
