@@ -10,11 +10,10 @@ rule would leave ``val`` empty (tiny datasets) does the scene with the smallest 
 from __future__ import annotations
 
 import hashlib
-import sys
 import json
+import sys
 from collections.abc import Iterable
 from pathlib import Path
-
 
 if sys.version_info >= (3, 11):
     import tomllib
