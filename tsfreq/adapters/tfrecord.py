@@ -211,8 +211,8 @@ class Record(NamedTuple):
 class TFRecordReader:
     """Iterate a shard's records, checking framing and CRCs (see the module docstring).
 
-    With ``on_corrupt="skip"`` framing failures are collected in :attr:`corrupt` as
-    ``(offset, reason)`` instead of raised: a bad payload CRC skips that record, while a bad
+    With ``on_corrupt="skip"`` framing failures are collected in :attr:`corrupt` instead of
+    raised: a bad payload CRC skips that record, while a bad
     length header or a truncation ends the shard there (nothing after it can be located).
     ``name`` is how the shard is named in messages (a path relative to the dataset root).
     """
@@ -230,7 +230,7 @@ class TFRecordReader:
         self.name = name
         self.crc = crc
         self.on_corrupt = on_corrupt
-        self.corrupt: list[tuple[int, str]] = []
+        self.corrupt: list[CorruptRecordError] = []
         self.records = 0
         self._digest = hashlib.sha256()
 
@@ -252,7 +252,7 @@ class TFRecordReader:
             except CorruptRecordError as exc:
                 if self.on_corrupt != "skip":
                     raise
-                self.corrupt.append((exc.offset, str(exc)))
+                self.corrupt.append(exc)
                 if not exc.resumable:
                     return
                 pos = self._next_offset(pos)
@@ -279,7 +279,9 @@ class TFRecordReader:
         end = pos + HEADER_BYTES + length + FOOTER_BYTES
         if end > self.shard.size:
             raise self.error(
-                pos, f"record of {length} bytes overruns the end of the shard ({self.shard.size} bytes)", False
+                pos,
+                f"record of {length} bytes overruns the end of the shard ({self.shard.size} bytes)",
+                False,
             )
         if self.crc == "header":
             return Record(pos, length, self.shard)
@@ -327,26 +329,31 @@ def decode_varint(buf: bytes | memoryview, pos: int, end: int) -> tuple[int, int
 
 
 def _field_at(buf: bytes | memoryview, pos: int, end: int, base: int) -> tuple[WireField, int]:
-    """Parse the field starting at ``buf[pos]``; positions in the result are ``base``-shifted."""
-    try:
-        key, at = decode_varint(buf, pos, end)
-    except WireFormatError as exc:
-        raise WireFormatError(base + pos, f"bad field tag ({exc.reason})") from None
+    """Parse the field starting at ``buf[pos]``; positions in the result are ``base``-shifted.
+
+    One-byte tags, values and lengths (nearly all of them) take a fast path without a call.
+    """
+    if pos < end and buf[pos] < 0x80:
+        key, at = buf[pos], pos + 1
+    else:
+        try:
+            key, at = decode_varint(buf, pos, end)
+        except WireFormatError as exc:
+            raise WireFormatError(base + pos, f"bad field tag ({exc.reason})") from None
     number, wire_type = key >> 3, key & 7
     if number == 0:
         raise WireFormatError(base + pos, "field number 0")
-    if wire_type == WIRE_VARINT:
-        try:
-            value, after = decode_varint(buf, at, end)
-        except WireFormatError as exc:
-            raise WireFormatError(base + at, f"field {number}: {exc.reason}") from None
-        return WireField(number, wire_type, value, base + at, after - at), after
-    if wire_type == WIRE_LEN:
-        try:
-            length, start = decode_varint(buf, at, end)
-        except WireFormatError as exc:
-            raise WireFormatError(base + at, f"field {number}: bad length ({exc.reason})") from None
-        return WireField(number, wire_type, length, base + start, length), start + length
+    if wire_type in (WIRE_VARINT, WIRE_LEN):
+        if at < end and buf[at] < 0x80:
+            value, after = buf[at], at + 1
+        else:
+            try:
+                value, after = decode_varint(buf, at, end)
+            except WireFormatError as exc:
+                raise WireFormatError(base + at, f"field {number}: {exc.reason}") from None
+        if wire_type == WIRE_VARINT:
+            return WireField(number, wire_type, value, base + at, after - at), after
+        return WireField(number, wire_type, value, base + after, value), after + value
     size = _FIXED_SIZE.get(wire_type)
     if size is None:
         raise WireFormatError(base + pos, f"field {number}: unsupported wire type {wire_type}")
@@ -363,7 +370,9 @@ def iter_fields(buf: bytes | memoryview, start: int = 0, end: int | None = None)
     while pos < stop:
         field, pos = _field_at(buf, pos, stop, 0)
         if pos > stop:
-            raise WireFormatError(field.offset, f"field {field.number} overruns its message by {pos - stop} bytes")
+            raise WireFormatError(
+                field.offset, f"field {field.number} overruns its message by {pos - stop} bytes"
+            )
         yield field
 
 
@@ -380,12 +389,16 @@ def walk_fields(source: ByteSource, start: int, end: int) -> Iterator[WireField]
         field, used = _field_at(head, 0, len(head), pos)
         after = pos + used
         if after > end:
-            raise WireFormatError(field.offset, f"field {field.number} overruns its message by {after - end} bytes")
+            raise WireFormatError(
+                field.offset, f"field {field.number} overruns its message by {after - end} bytes"
+            )
         pos = after
         yield field
 
 
-def group_fields(buf: bytes | memoryview, start: int = 0, end: int | None = None) -> dict[int, list[WireField]]:
+def group_fields(
+    buf: bytes | memoryview, start: int = 0, end: int | None = None
+) -> dict[int, list[WireField]]:
     """All fields of an in-memory message grouped by number, each list in wire order."""
     groups: dict[int, list[WireField]] = {}
     for field in iter_fields(buf, start, end):
@@ -432,9 +445,13 @@ def repeated_floats(buf: bytes | memoryview, fields: Iterable[WireField], kind: 
             singles.append(field.value)
             continue
         if field.wire_type != WIRE_LEN:
-            raise WireFormatError(field.offset, f"field {field.number}: wire type {field.wire_type} for a {kind} list")
+            raise WireFormatError(
+                field.offset, f"field {field.number}: wire type {field.wire_type} for a {kind} list"
+            )
         if field.length % size:
-            raise WireFormatError(field.offset, f"field {field.number}: packed length {field.length} not a multiple of {size}")
+            raise WireFormatError(
+                field.offset, f"field {field.number}: packed length {field.length} not a multiple of {size}"
+            )
         if singles:
             chunks.append(np.array(singles, dtype=bits_dtype).view(dtype))
             singles = []
@@ -449,7 +466,9 @@ def repeated_floats(buf: bytes | memoryview, fields: Iterable[WireField], kind: 
 def read_string(buf: bytes | memoryview, field: WireField) -> str:
     """A length-delimited field's payload as UTF-8 text."""
     if field.wire_type != WIRE_LEN:
-        raise WireFormatError(field.offset, f"field {field.number}: expected a string, got wire type {field.wire_type}")
+        raise WireFormatError(
+            field.offset, f"field {field.number}: expected a string, got wire type {field.wire_type}"
+        )
     try:
         return bytes(buf[field.offset : field.offset + field.length]).decode("utf-8")
     except UnicodeDecodeError:
@@ -500,7 +519,9 @@ def field_float(number: int, value: float) -> bytes:
     return _key(number, WIRE_FIXED32) + _F32_LE.pack(value)
 
 
-def field_repeated(number: int, values: Sequence[float] | np.ndarray, kind: str = "f", packed: bool = True) -> bytes:
+def field_repeated(
+    number: int, values: Sequence[float] | np.ndarray, kind: str = "f", packed: bool = True
+) -> bytes:
     """A repeated float (``kind="f"``) or double (``"d"``) field, packed or one field per value."""
     array = np.asarray(values, dtype="<f4" if kind == "f" else "<f8")
     if packed:

@@ -1,0 +1,264 @@
+"""WOD-E2E indexing: bytes read per record over record size, and records per second.
+
+Generates E2EDFrame shards with eight realistic JPEGs per record (the release's image
+sizes, ~100-200 KB each, the same bytes reused in every record) and indexes them:
+
+* bytes read, counted two independent ways on a 1-worker run: every ``os.pread`` the
+  process makes (wrapped), and the kernel's ``rchar`` for this process (/proc/self/io).
+  Target: at most 2% of the shard bytes. The floor is the records' non-JPEG bytes (what a
+  reader must see to find the images); ``ratio_to_floor`` is bytes read over that floor.
+* records per second, end to end (``index_dataset``: shards, timeline, finalise), with
+  1 and 2 workers (2 includes spawning the pool) against the baseline of ``crc="full"``,
+  which reads and checks every byte as any TFRecord reader that verifies payloads must.
+* CRC-32C throughput of the ``crc32c`` package against a lane-parallel NumPy
+  implementation, the alternative considered for the dependency.
+
+The page cache is warm (the shards were just written), so these are CPU-bound figures.
+Medians over ``--repeats`` runs.
+
+Run: python benchmarks/bench_waymo_index.py [--sequences 3] [--seconds 20] [--shards 8] [--repeats 3]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow.compute as pc
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import emit, median
+
+from tsfreq.adapters import IndexOptions, IndexResult, waymo, waymo_fixture
+from tsfreq.adapters.tfrecord import masked_crc32c
+
+TARGET_READ_FRACTION = 0.02
+
+
+class PreadCounter:
+    """Counts every byte ``os.pread`` returns while active (the adapter reads only through it)."""
+
+    def __init__(self) -> None:
+        self.bytes = 0
+        self.calls = 0
+        self._original: Callable[[int, int, int], bytes] = os.pread
+
+    def __enter__(self) -> PreadCounter:
+        original = self._original
+
+        def counting(fd: int, n: int, pos: int) -> bytes:
+            data = original(fd, n, pos)
+            self.bytes += len(data)
+            self.calls += 1
+            return data
+
+        os.pread = counting
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        os.pread = self._original
+
+
+def rchar() -> int | None:
+    """Bytes this process has read through read-like syscalls, or None off Linux."""
+    try:
+        for line in Path("/proc/self/io").read_text().splitlines():
+            if line.startswith("rchar:"):
+                return int(line.split()[1])
+    except OSError:
+        return None
+    return None
+
+
+def timed(run: Callable[[], IndexResult], repeats: int) -> tuple[float, IndexResult]:
+    times, result = [], None
+    for _ in range(repeats):
+        start = time.perf_counter()
+        result = run()
+        times.append(time.perf_counter() - start)
+    assert result is not None
+    return median(times), result
+
+
+# --------------------------------------------------------------------------- CRC-32C in NumPy
+
+
+def _crc_table() -> np.ndarray:
+    table = np.arange(256, dtype=np.uint32)
+    for _ in range(8):
+        table = np.where(table & 1, (table >> 1) ^ np.uint32(0x82F63B78), table >> 1).astype(np.uint32)
+    return table
+
+
+_TABLE = _crc_table()
+
+
+def numpy_crc32c(data: bytes, lanes: int = 1024) -> int:
+    """CRC-32C with NumPy: ``lanes`` chunks advance in parallel, then combine by GF(2) shifts.
+
+    The CRC register update is affine over GF(2), so the register after chunk i equals
+    Z(register after chunk i-1) xor crc_0(chunk i), where Z feeds one chunk of zero bytes
+    and crc_0 starts from a zero register. Only the baseline for the dependency choice.
+    """
+    raw = np.frombuffer(data, dtype=np.uint8)
+    width = len(raw) // lanes
+    head, body = raw[: len(raw) - width * lanes], raw[len(raw) - width * lanes :].reshape(lanes, width)
+    register = np.uint32(0xFFFFFFFF)
+    for byte in head:
+        register = _TABLE[(register ^ byte) & 0xFF] ^ (register >> np.uint32(8))
+    regs = np.zeros(lanes, dtype=np.uint32)
+    basis = (np.uint32(1) << np.arange(32, dtype=np.uint32)).astype(np.uint32)  # Z applied to each bit
+    for column in range(width):
+        regs = _TABLE[(regs ^ body[:, column]) & 0xFF] ^ (regs >> np.uint32(8))
+        basis = _TABLE[basis & 0xFF] ^ (basis >> np.uint32(8))
+    bits = np.arange(32, dtype=np.uint32)
+    total = int(register)
+    for lane in range(lanes):
+        shifted = np.bitwise_xor.reduce(basis[((total >> bits) & 1).astype(bool)]) if total else 0
+        total = int(shifted) ^ int(regs[lane])
+    return total ^ 0xFFFFFFFF
+
+
+def crc_throughput(sample: bytes, repeats: int) -> tuple[float, float]:
+    """(crc32c package, NumPy) throughput in MB/s on ``sample``, checked to agree."""
+    import crc32c
+
+    assert numpy_crc32c(sample) == crc32c.crc32c(sample)
+    fast, slow = [], []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        for _ in range(20):
+            masked_crc32c(sample)
+        fast.append((time.perf_counter() - start) / 20)
+        start = time.perf_counter()
+        numpy_crc32c(sample)
+        slow.append(time.perf_counter() - start)
+    return len(sample) / median(fast) / 1e6, len(sample) / median(slow) / 1e6
+
+
+# --------------------------------------------------------------------------- the run
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--sequences", type=int, default=3, help="realistic set: 20 s sequences")
+    parser.add_argument("--seconds", type=float, default=20.0)
+    parser.add_argument("--shards", type=int, default=8)
+    parser.add_argument("--scale-sequences", type=int, default=12, help="small-JPEG set for worker scaling")
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--workdir", type=Path, default=None, help="where to write shards (default: temp)")
+    args = parser.parse_args()
+
+    load = os.getloadavg()[0]
+    work = Path(tempfile.mkdtemp(prefix="bench-waymo-", dir=args.workdir))
+    try:
+        start = time.perf_counter()
+        root = waymo_fixture.generate(
+            work / "realistic",
+            sequences=args.sequences,
+            seconds=args.seconds,
+            shards=args.shards,
+            jpeg="realistic",
+        )
+        generate_s = time.perf_counter() - start
+        scale = waymo_fixture.generate(
+            work / "scale", sequences=args.scale_sequences, seconds=args.seconds, shards=args.shards
+        )
+        figures = run(root, scale, args.repeats)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    figures["generate_realistic_s"] = round(generate_s, 2)
+    figures["load_average_at_start"] = round(load, 2)
+    emit("waymo_index", figures)
+
+
+def count_reads(root: Path) -> tuple[IndexResult, PreadCounter, int | None]:
+    """One 1-worker indexing with every pread counted, and the kernel's rchar delta."""
+    waymo.index_dataset(root, IndexOptions())  # warm-up: lazy imports would otherwise show in rchar
+    before = rchar()
+    with PreadCounter() as counter:
+        result = waymo.index_dataset(root, IndexOptions())
+    after = rchar()
+    return result, counter, (after - before) if before is not None and after is not None else None
+
+
+def run(root: Path, scale: Path, repeats: int) -> dict[str, Any]:
+    result, counter, kernel = count_reads(root)
+    records = result.timeline.num_rows
+    shard_bytes = sum(s["size"] for s in result.fingerprint["shards"])
+    jpeg_lengths = pc.struct_field(pc.list_flatten(result.timeline["cameras"]), "byte_length")
+    jpeg_bytes = int(pc.sum(jpeg_lengths).as_py())
+    floor = shard_bytes - jpeg_bytes  # framing + protobuf structure + trajectories + calibrations
+    read_fraction = counter.bytes / shard_bytes
+
+    one_s, _ = timed(lambda: waymo.index_dataset(root, IndexOptions()), repeats)
+    two_s, _ = timed(lambda: waymo.index_dataset(root, IndexOptions(workers=2)), repeats)
+    full_s, _ = timed(lambda: waymo.index_dataset(root, IndexOptions(extra={"crc": "full"})), repeats)
+    scale_one_s, scaled = timed(lambda: waymo.index_dataset(scale, IndexOptions()), repeats)
+    scale_two_s, _ = timed(lambda: waymo.index_dataset(scale, IndexOptions(workers=2)), repeats)
+    scale_records = scaled.timeline.num_rows
+    sample = (root / result.fingerprint["shards"][0]["name"]).read_bytes()[: 1 << 21]
+    crc32c_mbps, numpy_mbps = crc_throughput(sample, repeats)
+
+    print(
+        f"WOD-E2E indexing: {records} records in {len(result.fingerprint['shards'])} shards, "
+        f"{shard_bytes / records / 1e6:.2f} MB per record, {jpeg_bytes / records / 8 / 1e3:.0f} KB per JPEG; "
+        f"{os.cpu_count()} CPUs, load {os.getloadavg()[0]:.1f}, warm page cache, medians of {repeats}"
+    )
+    print(
+        f"{'set, mode':40} {'workers':>7} {'median s':>9} {'records/s':>10} {'read/record':>12} {'read':>9}"
+    )
+    rows = [
+        ("realistic, crc=header", 1, one_s, records, counter.bytes, shard_bytes),
+        ("realistic, crc=header", 2, two_s, records, counter.bytes, shard_bytes),
+        ("realistic, crc=full (baseline)", 1, full_s, records, shard_bytes, shard_bytes),
+        (f"small JPEGs x{scale_records}, crc=header", 1, scale_one_s, scale_records, None, None),
+        (f"small JPEGs x{scale_records}, crc=header", 2, scale_two_s, scale_records, None, None),
+    ]
+    for mode, workers, seconds, count, read, size in rows:
+        per = f"{read / count / 1e3:>10.1f}KB" if read is not None else f"{'':>12}"
+        frac = f"{read / size:>9.3%}" if read is not None and size else f"{'':>9}"
+        print(f"{mode:40} {workers:>7} {seconds:>9.3f} {count / seconds:>10.0f} {per} {frac}")
+    print(
+        f"bytes read (1 worker): {counter.bytes} via {counter.calls} preads"
+        + (f", rchar {kernel}" if kernel is not None else "")
+        + f"; non-JPEG floor {floor / records / 1e3:.1f} KB/record, ratio to floor {counter.bytes / floor:.2f}"
+    )
+    print(f"CRC-32C throughput: crc32c package {crc32c_mbps:.0f} MB/s, NumPy lanes {numpy_mbps:.1f} MB/s")
+    return {
+        "records": records,
+        "shards": len(result.fingerprint["shards"]),
+        "record_bytes_mean": round(shard_bytes / records),
+        "jpeg_bytes_mean": round(jpeg_bytes / records / 8),
+        "bytes_read_per_record": round(counter.bytes / records),
+        "preads_per_record": round(counter.calls / records, 2),
+        "read_fraction": round(read_fraction, 5),
+        "read_fraction_rchar": None if kernel is None else round(kernel / shard_bytes, 5),
+        "target_read_fraction": TARGET_READ_FRACTION,
+        "meets_target": read_fraction <= TARGET_READ_FRACTION,
+        "floor_bytes_per_record": round(floor / records),
+        "ratio_to_floor": round(counter.bytes / floor, 3),
+        "records_per_s_1_worker": round(records / one_s, 1),
+        "records_per_s_2_workers": round(records / two_s, 1),
+        "records_per_s_full_crc": round(records / full_s, 1),
+        "speedup_vs_full_crc": round(full_s / one_s, 2),
+        "scale_records": scale_records,
+        "scale_records_per_s_1_worker": round(scale_records / scale_one_s, 1),
+        "scale_records_per_s_2_workers": round(scale_records / scale_two_s, 1),
+        "crc32c_mb_per_s": round(crc32c_mbps),
+        "numpy_crc_mb_per_s": round(numpy_mbps, 1),
+        "cpu_count": os.cpu_count(),
+        "repeats": repeats,
+    }
+
+
+if __name__ == "__main__":
+    main()
