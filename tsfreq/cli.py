@@ -61,6 +61,7 @@ ValFractionOpt = Annotated[float, typer.Option("--val-fraction", help="Default s
 WorkersOpt = Annotated[int, typer.Option("--workers", help="Parallel workers for indexing")]
 OnCorruptOpt = Annotated[str, typer.Option("--on-corrupt", help="error (default) or skip and count")]
 GapOpt = Annotated[float | None, typer.Option("--gap-s", help="PAVE: new drive after a gap longer than this (s)")]
+CrcOpt = Annotated[str | None, typer.Option("--crc", help="Waymo: header (default; never reads JPEGs) or full")]
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print machine-readable JSON")]
 
 
@@ -74,17 +75,18 @@ def index(
     workers: WorkersOpt = 1,
     on_corrupt: OnCorruptOpt = "error",
     gap_s: GapOpt = None,
+    crc: CrcOpt = None,
     as_json: JsonOpt = False,
 ) -> None:
     """Read a native dataset into OUT/timeline/dataset=<d>/ (timeline, poses, index.json)."""
 
     def work() -> dict[str, Any]:
         from tsfreq.adapters import index_dataset
-        from tsfreq.io import staging_dir, replace_dir
+        from tsfreq.io import replace_dir, staging_dir
         from tsfreq.sample_data import bundled_root
         from tsfreq.timeline import timeline_dir, write_index
 
-        options = _index_options(split_file, val_fraction, workers, on_corrupt, {"gap_s": gap_s})
+        options = _index_options(split_file, val_fraction, workers, on_corrupt, {"gap_s": gap_s, "crc": crc})
         dataset_root = root if root is not None else bundled_root(dataset)
         result = index_dataset(dataset, dataset_root, options)
         with staging_dir(out) as stage:
@@ -121,6 +123,7 @@ def build_manifest(
     workers: WorkersOpt = 1,
     on_corrupt: OnCorruptOpt = "error",
     gap_s: GapOpt = None,
+    crc: CrcOpt = None,
     as_json: JsonOpt = False,
 ) -> None:
     """Build one verified manifest per (model, split, frequency) under OUT."""
@@ -136,7 +139,7 @@ def build_manifest(
         options = BuildOptions(
             dataset=dataset, hz=[float(f) for f in freqs], out=out, root=root, models=models, phase_s=phase,
             phases=phases, val_hz=val_hz, tolerance_factor=tolerance, contracts_file=contracts,
-            index=_index_options(split_file, val_fraction, workers, on_corrupt, {"gap_s": gap_s}),
+            index=_index_options(split_file, val_fraction, workers, on_corrupt, {"gap_s": gap_s, "crc": crc}),
         )
         with Progress(console=console, transient=True, disable=as_json) as bar:
             task = bar.add_task(f"building {dataset}", total=None)
