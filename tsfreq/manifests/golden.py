@@ -22,8 +22,13 @@ from tsfreq.manifests.sampling import canonical_hz
 
 
 def available_datasets() -> list[str]:
-    """Datasets whose fixture generator is installed."""
-    return [d for d in sorted(ADAPTERS) if importlib.util.find_spec(f"tsfreq.adapters.{d}_fixture") is not None]
+    """Datasets whose reader and fixture generator are both installed."""
+    return [
+        d
+        for d in sorted(ADAPTERS)
+        if importlib.util.find_spec(f"tsfreq.adapters.{d}_fixture") is not None
+        and importlib.util.find_spec(f"tsfreq.adapters.{d}") is not None
+    ]
 
 
 def build_card(dataset: str) -> dict[str, Any]:
