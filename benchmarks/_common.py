@@ -12,7 +12,18 @@ RESULTS = Path(__file__).resolve().parent / "results"
 
 
 def peak_rss_mib() -> float:
-    """Peak resident set size of this process, MiB (Linux reports KiB)."""
+    """Peak resident set size of this process, MiB.
+
+    Reads VmHWM from /proc: ``ru_maxrss`` survives exec on Linux, so a child started by a
+    benchmark would otherwise report its parent's peak when that was higher.
+    """
+    try:
+        with open("/proc/self/status") as status:
+            for line in status:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024
+    except OSError:
+        pass
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 

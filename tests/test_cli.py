@@ -115,3 +115,13 @@ def test_contract_overrides_from_toml(tmp_path: Path) -> None:
     path.write_text("[e2edriver]\nfuture_steps = 'x'\n")
     with pytest.raises(ContractError, match="future_steps must be an integer"):
         load_contracts(path)
+
+
+def test_verify_accepts_a_release_bundle(tmp_path: Path) -> None:
+    out = tmp_path / "m"
+    assert invoke("build-manifest", "-d", "pave", "--hz", "4", "-m", "autovla", "--out", str(out)).exit_code == 0
+    bundle = tmp_path / "release.tar.gz"
+    made = invoke("release", str(out), "--to", str(bundle))
+    assert made.exit_code == 0, made.output
+    result = invoke("verify", str(bundle))
+    assert result.exit_code == 0, result.output

@@ -166,7 +166,7 @@ def build_manifest(
 
 @app.command()
 def verify(
-    out: Annotated[Path, typer.Argument(help="Manifest folder")],
+    out: Annotated[Path, typer.Argument(help="Manifest folder or release bundle (.tar.gz)")],
     rebuild: Annotated[bool, typer.Option("--rebuild", help="Also rebuild from the inputs and compare")] = False,
     root: Annotated[list[str] | None, typer.Option("--root", help="DATASET=DIR for rebuilds from a dataset root")] = None,
     as_json: JsonOpt = False,
@@ -175,6 +175,7 @@ def verify(
 
     def work() -> Any:
         from tsfreq.errors import OptionError
+        from tsfreq.manifests.release_bundle import opened_release
         from tsfreq.manifests.verify import verify_hashes, verify_rebuild
 
         roots = {}
@@ -183,11 +184,12 @@ def verify(
                 raise OptionError(f"--root {item!r}: use DATASET=DIR")
             name, path = item.split("=", 1)
             roots[name] = Path(path)
-        report = verify_hashes(out)
-        if rebuild:
-            again = verify_rebuild(out, roots)
-            report.checked += again.checked
-            report.failures.extend(again.failures)
+        with opened_release(out) as folder:  # a manifest folder or a `tsfreq release` bundle
+            report = verify_hashes(folder)
+            if rebuild:
+                again = verify_rebuild(folder, roots)
+                report.checked += again.checked
+                report.failures.extend(again.failures)
         return report
 
     report = run_guarded(work)

@@ -29,7 +29,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from tsfreq.errors import InputError, VerifyError
+from tsfreq.errors import InputError, OptionError, VerifyError
 from tsfreq.io import file_sha256
 from tsfreq.manifests.verify import load_release, verify_hashes
 
@@ -77,6 +77,7 @@ def render_card(out: Path, release: dict[str, Any]) -> str:
         f"Built by tsfreq {release.get('tsfreq_version')} (manifest schema v{release.get('manifest_schema_version')}).",
         "Check this bundle with `tsfreq verify <bundle>.tar.gz`; compare your copy of a dataset",
         "with the input fingerprints below before rebuilding with the recorded options.",
+        "The timelines themselves are not in the bundle; `tsfreq index` rebuilds them from the inputs.",
         "",
     ]
     for dataset, meta in sorted(release.get("datasets", {}).items()):
@@ -102,7 +103,8 @@ def render_card(out: Path, release: dict[str, Any]) -> str:
             "| model | split | hz | anchors | dropped | content hash | dropped content hash |",
             "|---|---|---:|---:|---:|---|---|",
         ]
-        for p in release["partitions"]:
+        ordered = sorted(release["partitions"], key=lambda p: (p["model"], p["split"], float(p["hz"])))
+        for p in ordered:
             if p["dataset"] == dataset:
                 lines.append(
                     f"| {p['model']} | {p['split']} | {p['hz']} | {p['rows']} | {p['dropped_rows']} "
@@ -135,6 +137,8 @@ def _tar_info(name: str, size: int) -> tarfile.TarInfo:
 def write_bundle(out: Path, to: Path) -> BundleSummary:
     """Verify ``out`` (every hash, as ``tsfreq verify``) and write its bundle to ``to``."""
     out, to = Path(out), Path(to)
+    if to.is_dir():
+        raise OptionError(f"--to {to}: is a folder; give the bundle's file name, e.g. {to / 'release.tar.gz'}")
     release = load_release(out)
     if not release.get("partitions"):
         raise InputError(f"{out}: release.json lists no partitions; nothing to release")

@@ -173,9 +173,21 @@ def stats_sql() -> str:
 def open_stats(out: Path, threads: int | None = None) -> duckdb.DuckDBPyConnection:
     """An in-memory DuckDB over ``out`` with the base relations and every statistic view."""
     folder = load_folder(Path(out))
-    con = duckdb.connect(":memory:")
-    if threads is not None:
-        con.execute(f"SET threads = {int(threads)}")
+    # user SQL must not fetch extensions from the network behind the user's back
+    con = duckdb.connect(":memory:", config={"autoinstall_known_extensions": False})
+    try:
+        if threads is not None:
+            con.execute(f"SET threads = {int(threads)}")
+        _create_relations(con, folder)
+        con.execute(stats_sql())
+    except BaseException:
+        con.close()
+        raise
+    return con
+
+
+def _create_relations(con: duckdb.DuckDBPyConnection, folder: ManifestFolder) -> None:
+    """The base relations stats.sql builds on: manifests, dropped, timeline, partitions."""
     base = folder.out.resolve()
     rels = sorted(folder.sidecars)
     con.execute(_parquet_view("manifests", [base / r / "manifest.parquet" for r in rels], MANIFEST.names, PARTITION_KEYS))
@@ -184,13 +196,11 @@ def open_stats(out: Path, threads: int | None = None) -> duckdb.DuckDBPyConnecti
     timelines = [t for t in timelines if t.is_file()]
     if timelines:
         con.execute(_parquet_view("timeline", timelines, TIMELINE.names, ("dataset",)))
-    else:  # a folder copied without its timelines: the view exists, empty
+    else:  # a folder copied without its timelines (a release bundle): the view exists, empty
         _empty_view(con, "timeline", TIMELINE)
     con.register("_partitions", partitions_table(folder))
     con.execute("CREATE TABLE partitions AS SELECT * FROM _partitions")
     con.unregister("_partitions")
-    con.execute(stats_sql())
-    return con
 
 
 def view_names(con: duckdb.DuckDBPyConnection) -> list[str]:
@@ -325,12 +335,13 @@ def plot_stats(con: duckdb.DuckDBPyConnection, to: Path) -> list[Path]:
     written = []
 
     def save(fig: Any, name: str) -> None:
-        fig.tight_layout()
-        fig.savefig(to / name, dpi=120)
+        fig.savefig(to / name, dpi=110)
         written.append(to / name)
 
     def line_plot(ax: Any, column: str, ylabel: str, title: str) -> None:
         for (dataset, model), part in curves.items():
+            if part[column].null_count() == part.height:  # e.g. no history window in the contract
+                continue
             ax.plot(part["hz"].to_numpy(), part[column].to_numpy(), marker="o", label=f"{dataset} / {model}")
         ax.set_xlabel("sampling frequency (Hz)")
         ax.set_ylabel(ylabel)
@@ -338,18 +349,18 @@ def plot_stats(con: duckdb.DuckDBPyConnection, to: Path) -> list[Path]:
         ax.grid(alpha=0.3)
         ax.legend(fontsize="small")
 
-    fig = Figure(figsize=(7, 4.5))
+    fig = Figure(figsize=(7, 4.5), layout="constrained")
     line_plot(fig.add_subplot(), "anchors", "kept anchors (count)", "Training anchors per frequency (train split)")
     save(fig, "anchors_vs_hz.png")
 
-    fig = Figure(figsize=(12, 4.5))
+    fig = Figure(figsize=(12, 4.5), layout="constrained")
     line_plot(fig.add_subplot(1, 2, 1), "future_overlap", "shared fraction of the future window",
               "Future-window overlap of consecutive anchors")
     line_plot(fig.add_subplot(1, 2, 2), "history_overlap", "shared fraction of the history window",
               "History-window overlap of consecutive anchors")
     save(fig, "overlap_vs_hz.png")
 
-    fig = Figure(figsize=(7, 4.5))
+    fig = Figure(figsize=(7, 4.5), layout="constrained")
     line_plot(fig.add_subplot(), "displacement_mean_m", "mean ego displacement (m)",
               "Ego displacement between consecutive anchors (train split)")
     save(fig, "displacement_vs_hz.png")
@@ -359,17 +370,17 @@ def plot_stats(con: duckdb.DuckDBPyConnection, to: Path) -> list[Path]:
         freqs = part["hz"].to_list()
         cols = min(4, len(freqs))
         rows = -(-len(freqs) // cols)
-        fig = Figure(figsize=(3.2 * cols, 2.6 * rows))
+        fig = Figure(figsize=(3.2 * cols, 2.6 * rows), layout="constrained")
         for i, hz in enumerate(freqs):
             ax = fig.add_subplot(rows, cols, i + 1)
             sel = train_gaps.filter((pl.col("dataset") == dataset) & (pl.col("model") == model) & (pl.col("hz") == hz))
             values_ms = sel["gap_s"].to_numpy() * 1e3
             if len(values_ms):
                 ax.hist(values_ms, bins=40, color="tab:blue")
-            ax.axvline(1e3 / hz, color="tab:red", linestyle="--", linewidth=1, label="1/f")
+            ax.axvline(1e3 / hz, color="tab:red", linestyle="--", linewidth=1)
             ax.set_title(f"{hz:g} Hz ({len(values_ms)} gaps)", fontsize="medium")
-            ax.set_xlabel("gap between consecutive anchors (ms)")
+            ax.set_xlabel("gap (ms)")
             ax.set_ylabel("pairs (count)")
-        fig.suptitle(f"{dataset} / {model}: anchor gaps per frequency (train split)")
+        fig.suptitle(f"{dataset} / {model}: gaps between consecutive anchors (train split; dashed: 1/f)")
         save(fig, _file_name("gaps", str(dataset), str(model)))
     return written
