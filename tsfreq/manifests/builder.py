@@ -302,13 +302,21 @@ _PARTITION = re.compile(r"^dataset=[^/]+/model=[^/]+/split=[^/]+/hz=[^/]+$")
 
 
 def list_partitions(out: Path) -> list[str]:
-    """Partition folders under ``out`` (relative paths), sorted."""
+    """Partition folders under ``out`` (relative paths), sorted with frequencies in numeric order."""
     found = []
     for sidecar in out.glob("dataset=*/model=*/split=*/hz=*/manifest.json"):
         rel = sidecar.parent.relative_to(out).as_posix()
         if _PARTITION.match(rel):
             found.append(rel)
-    return sorted(found)
+
+    def key(rel: str) -> tuple[str, float]:
+        head, hz = rel.rsplit("/hz=", 1)
+        try:
+            return head, float(hz)
+        except ValueError:
+            return head, float("inf")
+
+    return sorted(found, key=key)
 
 
 def write_release(out: Path) -> dict[str, Any]:
