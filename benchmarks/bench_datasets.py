@@ -1,0 +1,418 @@
+"""Frames per second of the e2edriver Dataset against a bare decode loop over the same JPEG bytes.
+
+Two sources: the five real camera JPEGs of ../shared/data/waymo/pvps_data_one_frame.tfrecord
+(read in place through byte ranges into the record, as the Waymo adapter's manifests
+address them; skipped cleanly where the file is absent) and the bundled PAVE sample.
+Two sizes: full resolution (spec scale 1) and the contract's reduced size (1/4, decoded
+in the DCT domain). The Dataset runs under a DataLoader with 1 and 2 workers, uint8
+output (normalisation on the GPU) and, for reference, float32 output normalised on the
+CPU. The baseline is the faster of simplejpeg and OpenCV decoding the same bytes from
+memory, one core, in the same run. Rates are medians over rounds; each round times the
+bare loops and every configuration back to back, and ratios are medians of the per-round
+ratios, so that load from other users of a shared machine hits both sides alike.
+
+Also reports the frame-cache hit rate of the multi-frame contracts at 10 Hz versus 2 Hz.
+
+Run: ``python benchmarks/bench_datasets.py`` (``--quick`` for fewer repeats). Last line:
+one JSON object, also written to benchmarks/results/datasets.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import statistics
+import struct
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from tsfreq.manifests.contracts import load_contracts
+from tsfreq.schema import MANIFEST
+
+SHARED = Path(__file__).resolve().parents[1].parent / "shared"
+WAYMO_RECORD = SHARED / "data" / "waymo" / "pvps_data_one_frame.tfrecord"
+RESULTS = Path(__file__).resolve().parent / "results" / "datasets.json"
+BATCH = 2
+
+
+# --------------------------------------------------------------------------- Waymo JPEGs
+
+
+def _varint(buf: bytes, pos: int) -> tuple[int, int]:
+    value = shift = 0
+    while True:
+        byte = buf[pos]
+        pos += 1
+        value |= (byte & 0x7F) << shift
+        shift += 7
+        if byte < 0x80:
+            return value, pos
+
+
+def _fields(buf: bytes, start: int, end: int) -> Any:
+    """(field number, wire type, payload start, payload length) of a protobuf message in buf[start:end]."""
+    pos = start
+    while pos < end:
+        key, pos = _varint(buf, pos)
+        number, wire = key >> 3, key & 7
+        if wire == 0:
+            _, pos = _varint(buf, pos)
+            yield number, wire, pos, 0
+        elif wire == 1:
+            yield number, wire, pos, 8
+            pos += 8
+        elif wire == 5:
+            yield number, wire, pos, 4
+            pos += 4
+        elif wire == 2:
+            length, pos = _varint(buf, pos)
+            yield number, wire, pos, length
+            pos += length
+        else:
+            raise ValueError(f"unsupported wire type {wire} at byte {pos}")
+
+
+def waymo_jpeg_ranges(record: Path) -> list[tuple[int, int]]:
+    """(offset, length) of every camera JPEG in a Waymo Frame TFRecord: Frame.images = 4, CameraImage.image = 2."""
+    data = record.read_bytes()
+    ranges = []
+    pos = 0
+    while pos + 12 <= len(data):
+        (length,) = struct.unpack_from("<Q", data, pos)
+        start = pos + 12
+        for number, wire, off, n in _fields(data, start, start + length):
+            if number == 4 and wire == 2:
+                for inner, inner_wire, ioff, ilen in _fields(data, off, off + n):
+                    if inner == 2 and inner_wire == 2 and data[ioff : ioff + 2] == b"\xff\xd8":
+                        ranges.append((ioff, ilen))
+        pos = start + length + 4
+    return ranges
+
+
+# --------------------------------------------------------------------------- manifests
+
+
+def _trajectory(steps: int, step_s: float, sign: int) -> list[dict[str, float]]:
+    return [{"dt_s": sign * (i * step_s), "x": sign * 10.0 * i * step_s, "y": 0.0, "heading": 0.0, "vx": 10.0,
+             "vy": 0.0, "ax": 0.0, "ay": 0.0} for i in range(steps)]
+
+
+def write_partition(folder: Path, model: str, cameras: list[dict[str, Any]], anchors: int, dataset: str) -> Path:
+    """An e2edriver-shaped partition whose every anchor shows ``cameras`` (one frame at t)."""
+    contract = load_contracts()[model]
+    history = list(reversed(_trajectory(contract.history_steps, contract.history_step_s, -1)))
+    future = [{**p, "dt_s": p["dt_s"] + contract.future_step_s, "x": p["x"] + 10.0 * contract.future_step_s}
+              for p in _trajectory(contract.future_steps, contract.future_step_s, 1)]
+    rows = []
+    for i in range(anchors):
+        t_us = 1_000_000 + i * 100_000
+        rows.append({
+            "sample_id": f"{dataset}/bench/{t_us}", "dataset": dataset, "split": "train", "scene_id": "bench",
+            "model": model, "hz": 10.0, "replica": 0, "phase_s": 0.0, "grid_t_us": t_us, "snap_error_us": 0,
+            "frame": i, "t_us": t_us, "source_id": str(i),
+            "context_frames": [{"offset_s": 0.0, "frame": i, "t_us": t_us,
+                                "cameras": [{**c, "t_us": t_us} for c in cameras]}],
+            "recon_frame": None, "calibrations": [], "history": history, "future": future, "command": "straight",
+            "command_source": "bench", "speed": 10.0, "vx": 10.0, "vy": 0.0, "ax": 0.0, "ay": 0.0,
+            "x": None, "y": None, "yaw": None,
+        })
+    folder.mkdir(parents=True, exist_ok=True)
+    pq.write_table(pa.Table.from_pylist(rows, schema=MANIFEST), folder / "manifest.parquet")
+    (folder / "manifest.json").write_text(json.dumps({"contract": contract.as_record(),
+                                                      "partition": {"model": model, "dataset": dataset}}))
+    return folder
+
+
+# --------------------------------------------------------------------------- timing
+
+
+def rate(run: Callable[[], int]) -> float:
+    """(items returned by ``run``) / seconds it took."""
+    start = time.perf_counter()
+    items = run()
+    return items / (time.perf_counter() - start)
+
+
+def bare_loops(blobs: list[bytes], reduction: int) -> dict[str, Callable[[], int]]:
+    """Decode loops over in-memory JPEG bytes: simplejpeg (if installed) and OpenCV, at 1/reduction."""
+    from tsfreq.training.frames import jpeg_size
+
+    sizes = [jpeg_size(b) for b in blobs]
+    loops: dict[str, Callable[[], int]] = {}
+    try:
+        import simplejpeg
+
+        mins = [(math.ceil(w / reduction), math.ceil(h / reduction)) if reduction > 1 else (0, 0) for w, h in sizes]
+
+        def simple() -> int:
+            for blob, (mw, mh) in zip(blobs, mins, strict=True):
+                simplejpeg.decode_jpeg(blob, colorspace="RGB", min_width=mw, min_height=mh)
+            return len(blobs)
+
+        loops["simplejpeg"] = simple
+    except ImportError:
+        pass
+    flag = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4,
+            8: cv2.IMREAD_REDUCED_COLOR_8}[reduction]
+
+    def opencv() -> int:
+        for blob in blobs:
+            bgr = cv2.imdecode(np.frombuffer(blob, np.uint8), flag)
+            assert bgr is not None
+            cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+        return len(blobs)
+
+    loops["opencv"] = opencv
+    return loops
+
+
+def dataset_epoch(partition: Path, root: Path, spec: Any, workers: int, image_dtype: str, decoder: str, batch: int,
+                  reuse: int) -> Callable[[], int]:
+    """One epoch of the Dataset under a DataLoader with persistent workers, returning the frames decoded.
+
+    The first epoch (worker start-up) runs here, untimed.
+    """
+    from torch.utils.data import DataLoader
+
+    from tsfreq.training.datasets import ManifestDataset, collate
+
+    ds = ManifestDataset(partition, root, spec=spec, image_dtype=image_dtype, decoder=decoder, reuse_buffers=reuse)
+    loader = DataLoader(ds, batch_size=batch, sampler=ds.sampler(seed=0), num_workers=workers, collate_fn=collate,
+                        persistent_workers=workers > 0, prefetch_factor=2 if workers else None)
+
+    def epoch() -> int:
+        frames = 0
+        for batch in loader:
+            frames += int(batch["frames_decoded"].sum())
+        return frames
+
+    epoch()
+    return epoch
+
+
+CONFIGS = (
+    # (column, DataLoader workers, image dtype, batch buffers each worker recycles)
+    ("1w", 1, "uint8", 0),
+    ("2w", 2, "uint8", 0),
+    ("1w_reuse", 1, "uint8", 4),
+    ("2w_reuse", 2, "uint8", 4),
+    ("1w_float32_reuse", 1, "float32", 4),
+)
+SIZES = (
+    # (name, spec, DCT reduction of the bare loop, batch size)
+    ("full", "full", 1, 2),
+    ("1/4", "e2edriver", 4, 8),
+)
+
+
+def throughput(name: str, partition: Path, root: Path, blobs: list[bytes], repeats: int) -> list[dict[str, Any]]:
+    """Rows of the throughput table for one source, at full and at the contract's reduced size.
+
+    The machine may be shared, so each round times the bare loops and every Dataset
+    configuration back to back, and a configuration's ratio is the median over rounds of
+    its rate over the same round's bare rate.
+    """
+    from tsfreq.training.frames import ImageSpec
+    from tsfreq.training.samples import IMAGE_SPECS
+
+    rows = []
+    for size, spec_name, reduction, batch in SIZES:
+        spec = ImageSpec(scale=1.0) if spec_name == "full" else IMAGE_SPECS[spec_name]
+        loops = bare_loops(blobs, reduction)
+        trial: dict[str, list[float]] = {dec: [] for dec in loops}
+        for _ in range(3):  # pick the fastest decoder by the median of alternating trials
+            for dec, loop in loops.items():
+                trial[dec].append(rate(loop))
+        fastest = max(trial, key=lambda k: statistics.median(trial[k]))
+        epochs = {column: dataset_epoch(partition, root, spec, workers, dtype, fastest, batch, reuse)
+                  for column, workers, dtype, reuse in CONFIGS}
+        bare: dict[str, list[float]] = {dec: [] for dec in loops}
+        rates: dict[str, list[float]] = {column: [] for column in epochs}
+        for _ in range(repeats):
+            for dec, loop in loops.items():
+                bare[dec].append(rate(loop))
+            for column, epoch in epochs.items():
+                rates[column].append(rate(epoch))
+        row: dict[str, Any] = {
+            "source": name, "size": size, "frames": len(blobs), "batch_size": batch, "decoder": fastest,
+            "bare_fps": statistics.median(bare[fastest]),
+            "bare_fps_by_decoder": {dec: statistics.median(v) for dec, v in bare.items()},
+        }
+        for column, values in rates.items():
+            row[f"dataset_{column}_fps"] = statistics.median(values)
+            row[f"ratio_{column}"] = statistics.median(v / b for v, b in zip(values, bare[fastest], strict=True))
+        rows.append(row)
+        del epochs  # ends the persistent workers of this size
+    return rows
+
+
+# --------------------------------------------------------------------------- sources
+
+
+def waymo_source(tmp: Path, anchors: int) -> tuple[Path, Path, list[bytes]] | None:
+    if not WAYMO_RECORD.is_file():
+        return None
+    from tsfreq.training.frames import jpeg_size
+
+    data = WAYMO_RECORD.read_bytes()
+    ranges = waymo_jpeg_ranges(WAYMO_RECORD)
+    cameras: list[dict[str, Any]] = []
+    for n, (offset, length) in enumerate(ranges):
+        w, h = jpeg_size(data[offset : offset + length])
+        cameras.append({"name": f"CAM{n + 1}", "role": ("front", "front_left", "front_right", "side_left",
+                                                        "side_right")[n % 5],
+                        "uri": WAYMO_RECORD.name, "t_us": 0, "width": w, "height": h, "byte_offset": offset,
+                        "byte_length": length})
+    part = write_partition(tmp / "waymo" / "dataset=waymo/model=e2edriver/split=train/hz=10", "e2edriver", cameras,
+                           anchors, "waymo")
+    blobs = [data[offset : offset + length] for _ in range(anchors) for offset, length in ranges]
+    return part, WAYMO_RECORD.parent, blobs
+
+
+def pave_manifests(tmp: Path) -> Path:
+    from tsfreq.manifests.builder import BuildOptions, build_manifests
+
+    out = tmp / "pave"
+    build_manifests(BuildOptions(dataset="pave", hz=[2.0, 10.0], out=out,
+                                 models=["e2edriver", "tiny-ssr", "autovla"]))
+    return out
+
+
+def pave_source(out: Path) -> tuple[Path, Path, list[bytes]]:
+    from tsfreq.sample_data import bundled_root
+    from tsfreq.training.anchors import AnchorTable, open_partition
+
+    root = bundled_root("pave")
+    part = out / "dataset=pave/model=e2edriver/split=train/hz=10"
+    table = AnchorTable(open_partition(part).read())
+    blobs = [(root / c.uri).read_bytes() for i in range(len(table)) for f in table.anchor(i).context_frames
+             for c in f.cameras]
+    return part, root, blobs
+
+
+SMALL_CACHE = 16 << 20
+
+
+def _hit_rate(ds: Any, order: Any) -> float:
+    hits = decoded = 0
+    for i in order:
+        sample = ds[int(i)]
+        hits += sample["cache_hits"]
+        decoded += sample["frames_decoded"]
+    return hits / (hits + decoded) if hits + decoded else 0.0
+
+
+def cache_rates(out: Path) -> list[dict[str, Any]]:
+    """Hit rate over one epoch per contract and frequency, for three orders and two cache sizes.
+
+    ``bound`` is the most any cache can hit: the share of frame references that repeat an
+    earlier one in the epoch. Streaming order is the IterableManifestDataset's (row groups
+    in order through a 16-anchor shuffle buffer).
+    """
+    from tsfreq.training.anchors import AnchorTable, open_partition
+    from tsfreq.training.cache import DEFAULT_CACHE_BYTES
+    from tsfreq.training.datasets import IterableManifestDataset, ManifestDataset
+
+    rows = []
+    for model in ("e2edriver", "tiny-ssr", "autovla"):
+        for hz in ("2", "10"):
+            part = out / f"dataset=pave/model={model}/split=train/hz={hz}"
+            table = AnchorTable(open_partition(part).read())
+            refs = [(c.uri, c.byte_offset) for i in range(len(table)) for f in
+                    (*table.anchor(i).context_frames, table.anchor(i).recon_frame) if f is not None
+                    for c in f.cameras]
+            stream = IterableManifestDataset(part, shuffle_buffer=16)
+            orders = {
+                "sequential": range(len(table)),
+                "streaming": [t.first_index + i for t, i in stream.stream()],
+                "shuffled": ManifestDataset(part, image_dtype="uint8", cache_bytes=0).sampler(seed=0).indices(),
+            }
+            row: dict[str, Any] = {"model": model, "hz": hz, "anchors": len(table),
+                                   "bound": 1 - len(set(refs)) / len(refs)}
+            for name, order in orders.items():
+                ds = ManifestDataset(part, image_dtype="uint8", cache_bytes=SMALL_CACHE)
+                row[f"{name}_small_cache"] = _hit_rate(ds, order)
+            ds = ManifestDataset(part, image_dtype="uint8", cache_bytes=DEFAULT_CACHE_BYTES)
+            row["shuffled_default_cache"] = _hit_rate(ds, orders["shuffled"])
+            rows.append(row)
+    return rows
+
+
+# --------------------------------------------------------------------------- report
+
+
+def _table(rows: list[dict[str, Any]]) -> str:
+    cols = [c[0] for c in CONFIGS]
+    head = f"{'source':<7}{'size':<6}{'frames':>7}{'batch':>6}  {'decoder':<11}{'bare':>8}" + "".join(
+        f"{c:>18}" for c in cols)
+    lines = [head, "-" * len(head)]
+    for r in rows:
+        cells = "".join(f"{r[f'dataset_{c}_fps']:>10.1f} ({r[f'ratio_{c}']:.2f})" for c in cols)
+        lines.append(f"{r['source']:<7}{r['size']:<6}{r['frames']:>7}{r['batch_size']:>6}  {r['decoder']:<11}"
+                     f"{r['bare_fps']:>8.1f}{cells}")
+    return "\n".join(lines)
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="fewer repeats and anchors")
+    args = parser.parse_args()
+    repeats = 3 if args.quick else 7
+    with tempfile.TemporaryDirectory(prefix="tsfreq-bench-") as tmp_name:
+        tmp = Path(tmp_name)
+        rows: list[dict[str, Any]] = []
+        waymo = waymo_source(tmp, 8 if args.quick else 16)
+        if waymo is None:
+            print(f"skipping the Waymo part: {WAYMO_RECORD} not found", file=sys.stderr)
+        else:
+            rows += throughput("waymo", *waymo, repeats=repeats)
+        pave_out = pave_manifests(tmp)
+        rows += throughput("pave", *pave_source(pave_out), repeats=repeats)
+        cache = cache_rates(pave_out)
+
+    print("e2edriver Dataset under a DataLoader, frames/s (median ratio to the bare decode loop of the same bytes, "
+          "one core, timed in the same rounds)")
+    print("columns: workers, output dtype (uint8 unless noted), reuse = 4 recycled batch buffers per worker")
+    print(_table(rows))
+    print()
+    print(f"frame cache hit rate over one epoch (PAVE; bound = repeated frame references; "
+          f"{SMALL_CACHE >> 20} MiB cache in three orders, then the default cache shuffled)")
+    print(f"{'model':<11}{'hz':>4}{'anchors':>9}{'bound':>8}{'sequential':>12}{'streaming':>11}{'shuffled':>10}"
+          f"{'shuffled@default':>18}")
+    for c in cache:
+        print(f"{c['model']:<11}{c['hz']:>4}{c['anchors']:>9}{c['bound']:>8.3f}{c['sequential_small_cache']:>12.3f}"
+              f"{c['streaming_small_cache']:>11.3f}{c['shuffled_small_cache']:>10.3f}"
+              f"{c['shuffled_default_cache']:>18.3f}")
+    targets = [r for r in rows if r["source"] == "waymo"] or rows
+    result = {
+        "benchmark": "datasets",
+        "cpu_count": os.cpu_count(),
+        "repeats": repeats,
+        "throughput": rows,
+        "cache_hit_rate": cache,
+        "min_ratio_1w": min(r["ratio_1w"] for r in targets),
+        "min_ratio_1w_reuse": min(r["ratio_1w_reuse"] for r in targets),
+        "target_ratio": 0.9,
+        "meets_target_1w": all(r["ratio_1w"] >= 0.9 for r in targets),
+        "meets_target_1w_reuse": all(r["ratio_1w_reuse"] >= 0.9 for r in targets),
+    }
+    RESULTS.parent.mkdir(parents=True, exist_ok=True)
+    line = json.dumps(result, sort_keys=True)
+    RESULTS.write_text(line + "\n")
+    print(line)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

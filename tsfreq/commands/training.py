@@ -1,0 +1,55 @@
+"""``tsfreq export ...``: hand manifests to other tools' input formats (registered by tsfreq.cli)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+
+
+def register(app: typer.Typer) -> None:
+    """Add the ``export`` command group to ``app``."""
+    export_app = typer.Typer(no_args_is_help=True, help="Export manifests to other tools' input formats.")
+
+    @export_app.command("autovla")
+    def autovla(
+        out: Annotated[Path, typer.Argument(help="Manifest folder (or one autovla partition folder)")],
+        to: Annotated[Path, typer.Option("--to", help="Folder to write the per-sample JSON files into")],
+        template: Annotated[Path | None, typer.Option("--template", help="TOML prompt template")] = None,
+        root: Annotated[Path | None, typer.Option("--root", help="Dataset root (default: the bundled sample)")] = None,
+        as_json: Annotated[bool, typer.Option("--json", help="Print machine-readable JSON")] = False,
+    ) -> None:
+        """One JSON per sample in the AutoVLA input contract, plus a chat-message form."""
+        from tsfreq.cli import emit_json, out_console, run_guarded
+
+        def work() -> list[dict[str, Any]]:
+            from tsfreq.errors import InputError
+            from tsfreq.manifests.builder import list_partitions
+            from tsfreq.training.export import export_autovla
+
+            if (out / "manifest.parquet").is_file():
+                targets = [(out, to)]
+            else:
+                if not out.is_dir():
+                    raise InputError(f"{out}: not a manifest folder")
+                rels = [r for r in list_partitions(out) if "/model=autovla/" in f"/{r}/"]
+                if not rels:
+                    raise InputError(f"{out}: no autovla partitions (build them with --model autovla)")
+                targets = [(out / r, to / r) for r in rels]
+            done = []
+            for partition, target in targets:
+                report = export_autovla(partition, root, target, template)
+                done.append({"partition": str(partition), "to": str(target), "samples": report.samples,
+                             "images_extracted": report.images_extracted})
+            return done
+
+        done = run_guarded(work)
+        if as_json:
+            emit_json(done)
+            return
+        for item in done:
+            out_console.print(f"{item['samples']} samples from {item['partition']} -> {item['to']}", highlight=False,
+                              soft_wrap=True)
+
+    app.add_typer(export_app, name="export")

@@ -1,0 +1,434 @@
+"""Sample builders: one manifest anchor -> the dict of tensors a model family consumes.
+
+Every builder returns, besides its own keys listed below, ``sample_id`` (str), ``index``
+(int, the partition row), ``cache_hits`` and ``frames_decoded`` (ints, this sample's
+frames served from the frame cache or decoded). Images are RGB, ``[..., 3, H, W]``:
+float32 normalised with the contract's mean/std (``image_dtype="float32"``), or uint8
+(``"uint8"``) to be normalised on the GPU with :func:`tsfreq.training.frames.normalize_images`;
+uint8 images are channels-last in memory (a permuted view of ``[..., H, W, 3]``) so that
+no CPU time goes to transposing them. Cameras of one sample share a canvas (the largest
+camera's size, padded bottom/right with zeros); ``<key>_hw`` [..., 2] int64 gives each
+image's valid (height, width). V is the number of contract cameras, in contract order.
+
+=================  ===========================  =========================================
+contract           key                          shape, dtype
+=================  ===========================  =========================================
+e2edriver          images                       [V, 3, H, W]   cameras at t
+                   history                      [16, 6] f32    x, y, vx, vy, ax, ay; oldest first
+                   history_mask, future_mask    [16], [20] bool  finite steps
+                   command                      [4] f32        one-hot: unknown, straight, left, right
+                   future                       [20, 2] f32    x, y at 0.25 s steps over (0, 5 s]
+                   camera_mask                  [V] bool
+bev-e2edriver      (e2edriver's keys) +
+                   intrinsics                   [V, 3, 3] f32  K of the output images (resize/crop applied)
+                   extrinsics                   [V, 4, 4] f32  camera-to-ego
+tiny-ssr           images                       [2, V, 3, H, W]  t-0.5 s, t
+                   recon_images                 [V, 3, H, W]   the reconstruction frame (t + 0.5 s)
+                   ego_state                    [5] f32        speed, vx, vy, ax, ay at t
+                   command                      [4] f32
+                   future, future_mask          [6, 2] f32, [6] bool
+                   intrinsics, extrinsics       [V, 3, 3], [V, 4, 4] f32
+autovla            images                       [3, 4, 3, H, W]  views front, front_left, front_right
+                                                                 x frames t-1.5, t-1.0, t-0.5, t
+                   speed, acceleration          [] f32         m/s; longitudinal ax, m/s^2
+                   instruction                  str            from the command (INSTRUCTIONS)
+                   command                      [4] f32
+                   future, future_mask          [10, 3] f32, [10] bool  x, y, heading at 0.5 s steps
+=================  ===========================  =========================================
+
+Step counts come from the partition's contract, so an overridden contract (say
+``future_steps = 12``) changes the shapes accordingly. Trajectories are in the anchor's
+ego frame (x forward, y left, metres; heading in radians).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, NamedTuple
+
+import numpy as np
+import torch
+from torch.utils.data import get_worker_info
+
+from tsfreq.errors import InputError
+from tsfreq.manifests.contracts import Contract
+from tsfreq.schema import COMMANDS
+from tsfreq.training.anchors import INSTRUCTIONS, TRAJECTORY_COLUMNS, Anchor, CameraRef
+from tsfreq.training.frames import CLIP_MEAN, CLIP_STD, CameraGeometry, FrameLoader, FrameReadError, ImageSpec
+
+log = logging.getLogger("tsfreq.training")
+
+IMAGE_SPECS: dict[str, ImageSpec] = {
+    # E2EDriver: downsized by 4 (bicubic), [0, 1] then ImageNet mean/std.
+    "e2edriver": ImageSpec(scale=0.25, interpolation="bicubic"),
+    "bev-e2edriver": ImageSpec(scale=0.25, interpolation="bicubic"),
+    # Tiny-SSR: upstream resizes 1600x900 to 640x360 (x0.4) and pads to a multiple of 32.
+    "tiny-ssr": ImageSpec(scale=0.4, size_divisor=32, interpolation="bilinear"),
+    # AutoVLA (Qwen2.5-VL): about 28*28*128 pixels per frame, sides multiples of 28.
+    "autovla": ImageSpec(max_pixels=28 * 28 * 128, multiple=28, interpolation="bicubic", mean=CLIP_MEAN,
+                         std=CLIP_STD),
+}
+"""Default image handling per contract (shared/docs/models.md); a dataset's ``spec`` overrides it."""
+
+IMAGE_DTYPES = ("float32", "uint8")
+HISTORY_FIELDS = ("x", "y", "vx", "vy", "ax", "ay")
+EGO_STATE_FIELDS = ("speed", "vx", "vy", "ax", "ay")
+
+
+@dataclass(frozen=True)
+class ImageGroup:
+    """Images that form one output tensor: ``key`` of shape ``[*shape, 3, H, W]``, cameras row-major."""
+
+    key: str
+    shape: tuple[int, ...]
+    cameras: tuple[CameraRef, ...]
+
+
+_ONE_HOT = np.eye(len(COMMANDS), dtype=np.float32)
+
+
+def _one_hot(anchor: Anchor) -> torch.Tensor:
+    return torch.from_numpy(_ONE_HOT[anchor.command_index].copy())
+
+
+def _steps(values: np.ndarray, expected: int, what: str, anchor: Anchor) -> None:
+    if values.shape[0] != expected:
+        raise InputError(f"sample {anchor.sample_id}: {what} has {values.shape[0]} steps, the contract expects "
+                         f"{expected} (manifest built with another contract?)")
+
+
+def _columns(values: np.ndarray, names: tuple[str, ...]) -> tuple[torch.Tensor, torch.Tensor]:
+    picked = values[:, [TRAJECTORY_COLUMNS[n] for n in names]].astype(np.float32)
+    finite = np.isfinite(picked)
+    if not finite.all():
+        picked[~finite] = 0.0
+    return torch.from_numpy(picked), torch.from_numpy(finite.all(axis=1))
+
+
+class SampleBuilder:
+    """The non-image part of a contract's sample, and which cameras fill which image tensor.
+
+    Subclasses define :meth:`image_groups` and :meth:`tensors`; the dataset decodes the
+    groups' cameras into shared buffers and merges both parts.
+    """
+
+    name = ""
+
+    def __init__(self, contract: Contract) -> None:
+        self.contract = contract
+
+    def image_groups(self, anchor: Anchor) -> list[ImageGroup]:
+        raise NotImplementedError
+
+    def tensors(self, anchor: Anchor, geometries: dict[str, list[CameraGeometry]]) -> dict[str, Any]:
+        raise NotImplementedError
+
+    def _frames(self, anchor: Anchor) -> list[tuple[CameraRef, ...]]:
+        """Context-frame cameras in offset order, checked against the contract."""
+        frames = sorted(anchor.context_frames, key=lambda f: f.offset_s)
+        offsets = [round(f.offset_s, 6) for f in frames]
+        expected = [round(o, 6) for o in self.contract.context_offsets_s]
+        if offsets != expected:
+            raise InputError(f"sample {anchor.sample_id}: context frames at {offsets} s, the contract expects "
+                             f"{expected} s")
+        roles = [c.role for c in frames[-1].cameras]
+        for f in frames:
+            if [c.role for c in f.cameras] != roles:
+                raise InputError(f"sample {anchor.sample_id}: context frame at {f.offset_s} s has cameras "
+                                 f"{[c.role for c in f.cameras]}, the frame at t has {roles}")
+        if not roles:
+            raise InputError(f"sample {anchor.sample_id}: the frame at t has no cameras")
+        return [f.cameras for f in frames]
+
+    def _future(self, anchor: Anchor, names: tuple[str, ...]) -> dict[str, torch.Tensor]:
+        _steps(anchor.future, self.contract.future_steps, "future", anchor)
+        future, mask = _columns(anchor.future, names)
+        return {"future": future, "future_mask": mask}
+
+    def _calibration(self, anchor: Anchor, cameras: tuple[CameraRef, ...],
+                     geometries: list[CameraGeometry]) -> dict[str, torch.Tensor]:
+        ks, es = [], []
+        for camera, geometry in zip(cameras, geometries, strict=True):
+            cal = anchor.calibration(camera)
+            size = (cal.width, cal.height) if cal.width > 0 and cal.height > 0 else None
+            ks.append(geometry.adjust_intrinsics(cal.intrinsic, size))
+            es.append(cal.extrinsic)
+        return {"intrinsics": torch.from_numpy(np.stack(ks).astype(np.float32)),
+                "extrinsics": torch.from_numpy(np.stack(es).astype(np.float32))}
+
+
+class E2EDriverBuilder(SampleBuilder):
+    """All cameras at t, 16-step ego history, command one-hot, 20 future positions."""
+
+    name = "e2edriver"
+
+    def image_groups(self, anchor: Anchor) -> list[ImageGroup]:
+        cameras = self._frames(anchor)[-1]
+        return [ImageGroup("images", (len(cameras),), cameras)]
+
+    def tensors(self, anchor: Anchor, geometries: dict[str, list[CameraGeometry]]) -> dict[str, Any]:
+        _steps(anchor.history, self.contract.history_steps, "history", anchor)
+        history, history_mask = _columns(anchor.history, HISTORY_FIELDS)
+        return {
+            "history": history,
+            "history_mask": history_mask,
+            "command": _one_hot(anchor),
+            **self._future(anchor, ("x", "y")),
+            "camera_mask": torch.ones(len(geometries["images"]), dtype=torch.bool),
+        }
+
+
+class BevE2EDriverBuilder(E2EDriverBuilder):
+    """E2EDriver's sample plus per-camera intrinsics (of the output images) and camera-to-ego extrinsics."""
+
+    name = "bev-e2edriver"
+
+    def tensors(self, anchor: Anchor, geometries: dict[str, list[CameraGeometry]]) -> dict[str, Any]:
+        out = super().tensors(anchor, geometries)
+        out.update(self._calibration(anchor, self._frames(anchor)[-1], geometries["images"]))
+        return out
+
+
+class TinySSRBuilder(SampleBuilder):
+    """All cameras at t-0.5 s and t, the reconstruction frame, ego state, command, 6 future positions."""
+
+    name = "tiny-ssr"
+
+    def image_groups(self, anchor: Anchor) -> list[ImageGroup]:
+        frames = self._frames(anchor)
+        if anchor.recon_frame is None:
+            raise InputError(f"sample {anchor.sample_id}: the contract needs a reconstruction frame, the row has none")
+        recon = anchor.recon_frame.cameras
+        if [c.role for c in recon] != [c.role for c in frames[-1]]:
+            raise InputError(f"sample {anchor.sample_id}: reconstruction frame cameras differ from those at t")
+        return [ImageGroup("images", (len(frames), len(frames[-1])), tuple(c for f in frames for c in f)),
+                ImageGroup("recon_images", (len(recon),), recon)]
+
+    def tensors(self, anchor: Anchor, geometries: dict[str, list[CameraGeometry]]) -> dict[str, Any]:
+        state = [getattr(anchor, f) for f in EGO_STATE_FIELDS]
+        current = self._frames(anchor)[-1]
+        return {
+            "ego_state": torch.tensor(np.nan_to_num(np.array(state, dtype=np.float64)), dtype=torch.float32),
+            "command": _one_hot(anchor),
+            **self._future(anchor, ("x", "y")),
+            **self._calibration(anchor, current, geometries["images"][-len(current):]),
+        }
+
+
+class AutoVLABuilder(SampleBuilder):
+    """Three front views x four frames at 2 Hz ending at t, speed, acceleration, instruction, 10 future poses."""
+
+    name = "autovla"
+
+    def __init__(self, contract: Contract, instructions: dict[str, str] | None = None) -> None:
+        super().__init__(contract)
+        self.instructions = {**INSTRUCTIONS, **(instructions or {})}
+
+    def image_groups(self, anchor: Anchor) -> list[ImageGroup]:
+        frames = self._frames(anchor)
+        views = len(frames[-1])
+        cameras = tuple(frames[f][v] for v in range(views) for f in range(len(frames)))
+        return [ImageGroup("images", (views, len(frames)), cameras)]
+
+    def tensors(self, anchor: Anchor, geometries: dict[str, list[CameraGeometry]]) -> dict[str, Any]:
+        return {
+            "speed": torch.tensor(float(np.nan_to_num(anchor.speed)), dtype=torch.float32),
+            "acceleration": torch.tensor(float(np.nan_to_num(anchor.ax)), dtype=torch.float32),
+            "instruction": self.instructions.get(anchor.command, self.instructions["unknown"]),
+            "command": _one_hot(anchor),
+            **self._future(anchor, ("x", "y", "heading")),
+        }
+
+
+BUILDERS: dict[str, Callable[[Contract], SampleBuilder]] = {
+    "e2edriver": E2EDriverBuilder,
+    "bev-e2edriver": BevE2EDriverBuilder,
+    "tiny-ssr": TinySSRBuilder,
+    "autovla": AutoVLABuilder,
+}
+
+
+def make_builder(contract: Contract, builder: str | None = None) -> SampleBuilder:
+    """The builder for ``contract`` (by its name, or by ``builder`` for a user-defined contract)."""
+    name = builder or contract.name
+    if name not in BUILDERS:
+        raise InputError(f"no sample builder for contract {contract.name!r}; pass builder= one of "
+                         f"{', '.join(BUILDERS)} (the family it extends)")
+    return BUILDERS[name](contract)
+
+
+# --------------------------------------------------------------------------- assembly
+
+
+class _Layout(NamedTuple):
+    """An anchor's image groups, each camera's geometry and each group's canvas (width, height)."""
+
+    groups: list[ImageGroup]
+    geometries: dict[str, list[CameraGeometry]]
+    canvases: dict[str, tuple[int, int]]
+
+    @property
+    def signature(self) -> tuple[Any, ...]:
+        """Equal for anchors whose images fit one batch buffer."""
+        return tuple((g.key, g.shape, self.canvases[g.key]) for g in self.groups)
+
+
+def _empty(shape: tuple[int, ...], dtype: torch.dtype, shared: bool) -> torch.Tensor:
+    """An uninitialised tensor, in shared memory when ``shared`` (a DataLoader worker's batch goes to
+    the main process without another copy)."""
+    if not shared:
+        return torch.empty(shape, dtype=dtype)
+    numel = int(np.prod(shape))
+    storage = torch.UntypedStorage._new_shared(max(1, numel) * torch.empty(0, dtype=dtype).element_size())
+    strides = [1] * len(shape)
+    for d in range(len(shape) - 2, -1, -1):
+        strides[d] = strides[d + 1] * shape[d + 1]
+    return torch.empty(0, dtype=dtype).set_(storage, 0, shape, strides)
+
+
+class SampleAssembler:
+    """Decode the images of a batch of anchors into one buffer per image key, and build the samples.
+
+    When every anchor of the batch has the same image layout, each key gets one
+    ``[B, ...]`` buffer (shared memory inside a DataLoader worker) and the samples are
+    views into it, which :func:`tsfreq.training.datasets.collate` hands on without
+    copying. ``on_error="drop"`` turns a sample whose image cannot be read into None
+    (counted in :attr:`dropped`, logged with its uri and sample id).
+
+    ``reuse_buffers=K``: the process cycles through K batch buffers per layout instead of
+    allocating new (shared) memory per batch. Why: at full resolution, the kernel zeroing
+    fresh pages for every batch costs a third as much as the decode itself. The catch: a
+    batch's images are overwritten once K - 1 further batches have been built in the same
+    process. A DataLoader keeps at most ``prefetch_factor`` batches per worker in flight,
+    so K >= prefetch_factor + 2 keeps the current and the previous batch intact (K >= 2
+    without workers); clone the images, or use ``pin_memory=True`` (which copies them),
+    to hold batches longer. 0 (the default) allocates per batch and is always safe.
+    """
+
+    def __init__(self, builder: SampleBuilder, spec: ImageSpec, loader: FrameLoader, image_dtype: str = "float32",
+                 on_error: str = "raise", reuse_buffers: int = 0) -> None:
+        if image_dtype not in IMAGE_DTYPES:
+            raise ValueError(f"image_dtype must be one of {IMAGE_DTYPES}, got {image_dtype!r}")
+        if on_error not in ("raise", "drop"):
+            raise ValueError(f"on_error must be 'raise' or 'drop', got {on_error!r}")
+        self.builder = builder
+        self.spec = spec
+        self.loader = loader
+        self.image_dtype = image_dtype
+        self.on_error = on_error
+        if reuse_buffers < 0:
+            raise ValueError(f"reuse_buffers must be >= 0, got {reuse_buffers}")
+        self.reuse_buffers = reuse_buffers
+        self._pools: dict[tuple[tuple[int, ...], torch.dtype, bool], list[torch.Tensor]] = {}
+        self._pools_pid = os.getpid()
+        self.dropped = 0
+        self.drop_log: list[str] = []
+        # the same float32 constants and operations as normalize_images, so both paths agree exactly
+        self._mean = np.array(spec.mean, dtype=np.float32).reshape(3, 1, 1)
+        self._inv_std = (1.0 / np.array(spec.std, dtype=np.float64)).astype(np.float32).reshape(3, 1, 1)
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        state["_pools"] = {}  # a spawned worker allocates its own
+        return state
+
+    def _layout(self, anchor: Anchor) -> _Layout:
+        groups = self.builder.image_groups(anchor)
+        geometries: dict[str, list[CameraGeometry]] = {}
+        canvases: dict[str, tuple[int, int]] = {}
+        for group in groups:
+            geos = []
+            for camera in group.cameras:
+                if camera.width <= 0 or camera.height <= 0:
+                    raise InputError(f"sample {anchor.sample_id}: camera {camera.name} has no image size in the "
+                                     "manifest")
+                geos.append(self.spec.geometry(camera.width, camera.height))
+            geometries[group.key] = geos
+            canvases[group.key] = self.spec.canvas([g.size for g in geos])
+        return _Layout(groups, geometries, canvases)
+
+    def build(self, anchors: list[Anchor]) -> list[dict[str, Any] | None]:
+        """One sample per anchor (None where dropped), images decoded into per-key batch buffers."""
+        shared = get_worker_info() is not None
+        layouts = [self._layout(a) for a in anchors]
+        if layouts and all(lay.signature == layouts[0].signature for lay in layouts):
+            first = layouts[0]
+            buffers = {g.key: self._buffer(len(anchors), g.shape, first.canvases[g.key], shared) for g in first.groups}
+            per_sample = [{k: buf[b] for k, buf in buffers.items()} for b in range(len(anchors))]
+        else:  # cameras of different sizes across the batch: one buffer per sample (collate will stack or fail)
+            per_sample = [{g.key: self._buffer(1, g.shape, lay.canvases[g.key], shared)[0] for g in lay.groups}
+                          for lay in layouts]
+        return [self._sample(a, lay, bufs) for a, lay, bufs in zip(anchors, layouts, per_sample, strict=True)]
+
+    def _buffer(self, batch: int, shape: tuple[int, ...], canvas: tuple[int, int], shared: bool) -> torch.Tensor:
+        w, h = canvas
+        if self.image_dtype == "uint8":
+            full, dtype = (batch, *shape, h, w, 3), torch.uint8
+        else:
+            full, dtype = (batch, *shape, 3, h, w), torch.float32
+        if self.reuse_buffers == 0:
+            return _empty(full, dtype, shared)
+        if self._pools_pid != os.getpid():  # a forked worker must not write into its parent's buffers
+            self._pools, self._pools_pid = {}, os.getpid()
+        pool = self._pools.setdefault((full, dtype, shared), [])
+        if len(pool) < self.reuse_buffers:
+            pool.append(_empty(full, dtype, shared))
+            return pool[-1]
+        pool.append(pool.pop(0))  # the oldest buffer, now K batches old
+        return pool[-1]
+
+    def _sample(self, anchor: Anchor, layout: _Layout, buffers: dict[str, torch.Tensor]) -> dict[str, Any] | None:
+        groups, geometries = layout.groups, layout.geometries
+        hits_before = self.loader.cache.hits if self.loader.cache is not None else 0
+        decoded_before = self.loader.decoded
+        sample: dict[str, Any] = {"sample_id": anchor.sample_id, "index": anchor.index}
+        try:
+            for group in groups:
+                buf = buffers[group.key]
+                flat = buf.view(-1, *buf.shape[len(group.shape):])
+                hw = np.zeros((len(group.cameras), 2), dtype=np.int64)
+                for n, (camera, geometry) in enumerate(zip(group.cameras, geometries[group.key], strict=True)):
+                    self._fill(flat[n], camera, geometry, anchor.sample_id)
+                    hw[n] = (geometry.size[1], geometry.size[0])
+                if self.image_dtype == "uint8":
+                    sample[group.key] = buf.movedim(-1, -3)
+                else:
+                    sample[group.key] = buf
+                sample[f"{group.key}_hw"] = torch.from_numpy(hw.reshape(*group.shape, 2))
+        except FrameReadError as exc:
+            if self.on_error == "raise":
+                raise
+            self.dropped += 1
+            if len(self.drop_log) < 1000:
+                self.drop_log.append(str(exc))
+            log.warning("dropped sample %s: %s", anchor.sample_id, exc)
+            return None
+        sample.update(self.builder.tensors(anchor, geometries))
+        hits = (self.loader.cache.hits if self.loader.cache is not None else 0) - hits_before
+        sample["cache_hits"] = hits
+        sample["frames_decoded"] = self.loader.decoded - decoded_before
+        return sample
+
+    def _fill(self, slot: torch.Tensor, camera: CameraRef, geometry: CameraGeometry, sample_id: str) -> None:
+        """Decode one camera into ``slot`` ([H, W, 3] uint8 or [3, H, W] float32), zeroing the padding."""
+        tw, th = geometry.size
+        if self.image_dtype == "uint8":
+            region = slot[:th, :tw]
+            self.loader.load(camera, geometry, out=region.numpy(), sample_id=sample_id)
+            if th < slot.shape[0]:
+                slot[th:].zero_()
+            if tw < slot.shape[1]:
+                slot[:th, tw:].zero_()
+            return
+        image = self.loader.load(camera, geometry, sample_id=sample_id)
+        pixels = slot[:, :th, :tw].numpy()  # numpy: no intra-op threads to contend with other workers
+        np.copyto(pixels, image.transpose(2, 0, 1))
+        pixels -= self._mean
+        pixels *= self._inv_std
+        if th < slot.shape[1]:
+            slot[:, th:].zero_()
+        if tw < slot.shape[2]:
+            slot[:, :th, tw:].zero_()
