@@ -366,7 +366,8 @@ def test_calibrations_parse_from_packed_and_unpacked_intrinsics(indexed: IndexRe
             f_u, f_v, c_u, c_v, *distortion = waymo_fixture.camera_intrinsic(number, width, height)
             assert calibration["intrinsic"] == [f_u, 0.0, c_u, 0.0, f_v, c_v, 0.0, 0.0, 1.0]
             assert calibration["distortion"] == distortion
-            assert calibration["extrinsic"] == waymo_fixture.camera_extrinsic(number).reshape(-1).tolist()
+            optical = waymo_fixture.camera_extrinsic(number) @ waymo.OPTICAL_TO_WAYMO_CAMERA
+            assert calibration["extrinsic"] == optical.reshape(-1).tolist()
             assert (calibration["width"], calibration["height"]) == (width, height)
     assert packings == {True, False}
 

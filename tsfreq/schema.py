@@ -52,7 +52,10 @@ CALIBRATION = pa.struct(
         pa.field("height", pa.int32()),
         pa.field("intrinsic", pa.list_(pa.float64())),  # 3x3 camera matrix K, row-major (9 values)
         pa.field("distortion", pa.list_(pa.float64())),  # native distortion coefficients, may be empty
-        pa.field("extrinsic", pa.list_(pa.float64())),  # 4x4 camera-to-ego transform, row-major (16)
+        # 4x4 camera-to-ego transform, row-major (16); the camera frame is the optical one
+        # (x right, y down, z along the optical axis) for every dataset, so that
+        # K @ (inverse(extrinsic) @ p_ego)[:3] projects an ego-frame point into the image
+        pa.field("extrinsic", pa.list_(pa.float64())),
     ]
 )
 

@@ -27,7 +27,7 @@ import cv2
 import numpy as np
 import orjson
 
-GENERATOR_VERSION = 1
+GENERATOR_VERSION = 2
 FPS = 30.0
 GNSS_HZ = 20.0
 PAST_S, FUTURE_S = 6.0, 5.0
@@ -130,8 +130,10 @@ def _image(frame: int, camera: int, lateral: float, rng: np.random.Generator) ->
 
 
 def _calibration(camera: int, style: int) -> dict[str, object]:
-    fx = 1400.0 if CAMERAS[camera] == "front_tele" else 700.0
-    k = [[fx, 0.0, 1296.0], [0.0, fx, 972.0], [0.0, 0.0, 1.0]]
+    # K for the published image size (the release's images are smaller than the 2592x1944 sensor)
+    scale = IMAGE_W / 2592.0
+    fx = (2800.0 if CAMERAS[camera] == "front_tele" else 1400.0) * scale
+    k = [[round(fx, 6), 0.0, IMAGE_W / 2.0], [0.0, round(fx, 6), IMAGE_H / 2.0], [0.0, 0.0, 1.0]]
     yaw = {0: 0.0, 1: 0.0, 2: 0.9, 3: -0.9}[camera]
     c, s = float(np.cos(yaw)), float(np.sin(yaw))
     # camera (z forward, x right, y down) to vehicle (x forward, y left, z up)

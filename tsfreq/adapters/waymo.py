@@ -167,6 +167,11 @@ def _expect(field_: WireField, wire_type: int, what: str) -> None:
         )
 
 
+OPTICAL_TO_WAYMO_CAMERA = np.array(
+    [[0.0, 0.0, 1.0, 0.0], [-1.0, 0.0, 0.0, 0.0], [0.0, -1.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]]
+)
+
+
 def decode_calibration(buf: bytes | memoryview) -> Calibration:
     """A CameraCalibration message: K from f_u, f_v, c_u, c_v; distortion k1..k3; extrinsic 4x4."""
     groups = group_fields(buf)
@@ -187,7 +192,10 @@ def decode_calibration(buf: bytes | memoryview) -> Calibration:
             raise WireFormatError(
                 transform.offset, f"camera {number}: extrinsic has {matrix.size} values, not 16"
             )
-        extrinsic = tuple(float(v) for v in matrix)
+        # Waymo's camera frame is x forward, y left, z up; the timeline's convention is the
+        # optical frame (x right, y down, z along the optical axis), so that K projects
+        # points taken through the inverse extrinsic directly.
+        extrinsic = tuple(float(v) for v in (matrix.reshape(4, 4) @ OPTICAL_TO_WAYMO_CAMERA).ravel())
     width = groups[CAL_WIDTH][-1].value if CAL_WIDTH in groups else None
     height = groups[CAL_HEIGHT][-1].value if CAL_HEIGHT in groups else None
     return Calibration(
