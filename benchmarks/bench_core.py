@@ -109,27 +109,26 @@ def synthetic_timeline(scenes: int, seconds: float = 20.0, rate: float = 10.0) -
 
 
 def run_pipeline(timeline_path: Path, out: Path) -> dict[str, float]:
-    """Timed: read timeline, then per chunk of scenes Sample_f for each f, Valid_m, assemble, write."""
+    """Timed: stream the timeline by whole-scene chunks; per chunk Sample_f for each f, Valid_m, assemble, write."""
     import polars as pl
 
     from tsfreq.adapters import ADAPTERS
     from tsfreq.io import PartitionWriter
     from tsfreq.manifests.assemble import assemble
-    from tsfreq.manifests.builder import scene_chunks
+    from tsfreq.manifests.builder import iter_scene_chunks_parquet
     from tsfreq.manifests.contracts import resolve_contracts
     from tsfreq.manifests.sampling import build_frame_index, sample_anchors
     from tsfreq.manifests.validity import evaluate_frames
     from tsfreq.schema import DROPPED, MANIFEST
 
     start = time.perf_counter()
-    timeline = pq.read_table(timeline_path)
     contract = resolve_contracts(["e2edriver"])[0]
     writers = {
         hz: (PartitionWriter(out / f"hz={hz:g}" / "manifest.parquet", MANIFEST),
              PartitionWriter(out / f"hz={hz:g}" / "dropped.parquet", DROPPED))
         for hz in HZ
     }
-    for chunk in scene_chunks(timeline, 50_000):
+    for chunk in iter_scene_chunks_parquet(timeline_path, 50_000):
         frames = pl.from_arrow(chunk.select(["scene_id", "frame", "t_us"]))
         assert isinstance(frames, pl.DataFrame)
         index = build_frame_index(frames)
@@ -187,7 +186,9 @@ def main() -> None:
         tmp = Path(scratch)
         t0 = time.perf_counter()
         timeline = synthetic_timeline(args.scenes)
-        pq.write_table(timeline, tmp / "timeline.parquet", compression="zstd")
+        from tsfreq.io import write_parquet
+
+        write_parquet(tmp / "timeline.parquet", timeline)  # as `tsfreq index` writes it
         frames = timeline.num_rows
         del timeline
         gen_s = time.perf_counter() - t0

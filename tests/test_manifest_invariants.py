@@ -165,3 +165,20 @@ def test_processing_scenes_in_chunks_changes_no_content_hash(pave_build, tmp_pat
     for part in small.partitions:
         if part.path in whole:
             assert part.content_hash == whole[part.path], part.path
+
+
+def test_streaming_a_timeline_file_by_scene_chunks_keeps_scenes_whole(tmp_path: Path) -> None:
+    import pyarrow as pa
+
+    from tsfreq.manifests.builder import iter_scene_chunks_parquet
+
+    scene = [f"s{i:02d}" for i in range(7) for _ in range(37 + i)]
+    table = pa.table({"scene_id": scene, "t_us": list(range(len(scene)))})
+    pq.write_table(table, tmp_path / "t.parquet", row_group_size=25)
+    chunks = list(iter_scene_chunks_parquet(tmp_path / "t.parquet", 60))
+    assert pa.concat_tables(chunks).equals(table)
+    seen: set[str] = set()
+    for chunk in chunks:
+        names = set(chunk["scene_id"].to_pylist())
+        assert not names & seen
+        seen |= names

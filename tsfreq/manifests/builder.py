@@ -9,6 +9,7 @@ replace earlier ones in ``out`` only when the whole build has succeeded.
 from __future__ import annotations
 
 import re
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -16,6 +17,7 @@ from typing import Any
 import numpy as np
 import polars as pl
 import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from tsfreq import __version__
@@ -229,6 +231,31 @@ def scene_chunks(timeline: pa.Table, max_frames: int) -> list[pa.Table]:
         length += size
     chunks.append(timeline.slice(start, length))
     return chunks
+
+
+def iter_scene_chunks_parquet(path: Path, max_frames: int) -> Iterator[pa.Table]:
+    """Whole-scene chunks of a timeline.parquet read row group by row group.
+
+    The timeline is sorted by scene, so a scene straddling a row-group boundary is carried
+    over to the next chunk; memory stays at about one chunk plus one row group.
+    """
+    parquet = pq.ParquetFile(path)
+    pending: list[pa.Table] = []
+    pending_rows = 0
+    for group in range(parquet.num_row_groups):
+        pending.append(parquet.read_row_group(group))
+        pending_rows += pending[-1].num_rows
+        if pending_rows < max_frames:
+            continue
+        table = pa.concat_tables(pending)
+        last_scene = table["scene_id"][-1]
+        tail_start = int(pc.index(table["scene_id"], last_scene).as_py())
+        if tail_start == 0:  # one scene fills the whole buffer: keep reading
+            continue
+        yield from scene_chunks(table.slice(0, tail_start), max_frames)
+        pending, pending_rows = [table.slice(tail_start)], table.num_rows - tail_start
+    if pending_rows:
+        yield from scene_chunks(pa.concat_tables(pending), max_frames)
 
 
 def _build_chunk(
