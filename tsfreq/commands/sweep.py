@@ -1,0 +1,107 @@
+"""``tsfreq sweep``, ``tsfreq report`` and ``tsfreq toy`` (registered by tsfreq.cli)."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+
+def _floats(text: str) -> tuple[float, ...]:
+    from tsfreq.manifests.builder import parse_hz
+
+    return tuple(parse_hz(text))
+
+
+def _ints(text: str, option: str) -> tuple[int, ...]:
+    from tsfreq.errors import OptionError
+
+    try:
+        values = tuple(int(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise OptionError(f"{option} {text!r}: expected comma-separated integers") from None
+    if not values:
+        raise OptionError(f"{option}: no value given")
+    return values
+
+
+def register(app: typer.Typer) -> None:
+    """Add ``sweep``, ``report`` and ``toy`` to ``app``."""
+
+    @app.command()
+    def sweep(
+        config: Annotated[Path, typer.Argument(help="Sweep config TOML (see tsfreq.training.harness)")],
+        quiet: Annotated[bool, typer.Option("--quiet", help="No progress bars")] = False,
+    ) -> None:
+        """Train every (dataset, model, hz, seed) of CONFIG and append one row per run to its results file."""
+        from tsfreq.cli import console, out_console, run_guarded
+
+        def work():
+            from tsfreq.training.harness import run_sweep
+
+            return run_sweep(config, console=console, show_progress=not quiet)
+
+        summary = run_guarded(work)
+        out_console.print(f"{len(summary.ran)} run(s) done, {len(summary.skipped)} already finished; "
+                          f"{summary.rows} row(s) in {summary.results}", highlight=False, soft_wrap=True)
+
+    @app.command()
+    def report(
+        results: Annotated[Path, typer.Argument(help="results.parquet written by tsfreq sweep or tsfreq toy")],
+        to: Annotated[Path, typer.Option("--to", help="Folder for report.md, CSVs and PNG curves")],
+        metric: Annotated[str | None, typer.Option("--metric", help="Primary metric, e.g. ade_5s (default ade_3s)")] = None,
+    ) -> None:
+        """Tables (Markdown, CSV) and frequency-response curves, the best frequency marked."""
+        from tsfreq.cli import out_console, run_guarded
+        from tsfreq.training.report import write_report
+
+        files = run_guarded(lambda: write_report(results, to, metric))
+        out_console.print(f"wrote {files.markdown}, {files.summary_csv.name}, {files.best_csv.name} and "
+                          f"{len(files.plots)} curve(s) to {to}", highlight=False, soft_wrap=True)
+
+    @app.command()
+    def toy(
+        out: Annotated[Path, typer.Option("--out", help="Output folder (results.parquet, report/)")] = Path("toy-study"),
+        scenarios: Annotated[list[Path] | None, typer.Option("--scenarios", help="Waymo Motion TFRecord shard(s); default: synthetic")] = None,
+        quick: Annotated[bool, typer.Option("--quick", help="A study in under 2 minutes on 2 cores")] = False,
+        widths: Annotated[str | None, typer.Option("--widths", help="Model widths W, e.g. 16,48,64")] = None,
+        hz: Annotated[str | None, typer.Option("--hz", help="Training frequencies (default 2,4,6,7,8,9,10)")] = None,
+        seeds: Annotated[str | None, typer.Option("--seeds", help="Seeds, e.g. 0,1,2")] = None,
+        noise: Annotated[float | None, typer.Option("--noise", help="Render-noise level (1: background 0.5, jitter 1 m / 0.05 rad)")] = None,
+        epochs: Annotated[float | None, typer.Option("--epochs", help="Epochs per run")] = None,
+        device: Annotated[str, typer.Option("--device", help="cpu, cuda or auto")] = "cpu",
+        quiet: Annotated[bool, typer.Option("--quiet", help="No progress bars")] = False,
+    ) -> None:
+        """The toy capacity study: noisy BEV, widths x frequencies x seeds, through the sweep harness."""
+        from tsfreq.cli import console, out_console, run_guarded
+
+        def work():
+            from tsfreq.training.toy.study import ToyOptions, quick_options, run_toy
+
+            options = quick_options(out) if quick else ToyOptions(out=out)
+            changes: dict[str, object] = {"device": device}
+            if scenarios:
+                changes["scenarios"] = tuple(scenarios)
+            if widths:
+                changes["widths"] = _ints(widths, "--widths")
+            if hz:
+                changes["hz"] = _floats(hz)
+            if seeds:
+                changes["seeds"] = _ints(seeds, "--seeds")
+            if noise is not None:
+                changes["noise"] = noise
+            if epochs is not None:
+                changes["protocol"] = replace(options.protocol, epochs=epochs)
+            options = replace(options, **changes)  # type: ignore[arg-type]
+            summary, data = run_toy(options, console=console, show_progress=not quiet)
+            return summary, data
+
+        summary, data = run_guarded(work)
+        best = (out / "report" / "best.csv").read_text().strip().splitlines()
+        out_console.print(f"{data.dataset}: {data.sequences['train']} train / {data.sequences['val']} val "
+                          f"sequences, {len(data.val)} val anchors at 10 Hz; {len(summary.ran)} run(s) done, "
+                          f"{len(summary.skipped)} skipped", highlight=False, soft_wrap=True)
+        out_console.print("best frequency per width (best.csv):\n" + "\n".join(best), highlight=False)
+        out_console.print(f"report: {out / 'report' / 'report.md'}", highlight=False, soft_wrap=True)

@@ -1,0 +1,321 @@
+"""``tsfreq toy``: the capacity study on rendered BEV inputs, swept over frequency and width through the harness.
+
+Data flow, the same as for the real datasets but small enough for a CPU:
+
+1. Scenarios (real Waymo Motion shards, or synthetic ones written in the native format
+   and read back) -> one *sequence* per vehicle track (each vehicle is an ego in turn),
+   split into train and val by a hash of (scenario id, track id).
+2. Sample_f: :func:`tsfreq.manifests.sampling.sample_anchors` keeps anchors every 1/f s
+   along each sequence's ~10 Hz timeline; Valid_m keeps those whose history, context
+   frame and future lie inside the scenario with the track valid throughout. Windows are
+   fixed in time (native steps of ~0.1 s), so a kept anchor is the same sample at every f.
+3. Each anchor is rendered once: two BEV frames (t - 0.5 s and t) in the anchor's ego
+   frame with render-space noise drawn from a generator seeded by (data seed, sequence,
+   step, frame): the same anchor gets the same noisy images at every frequency.
+4. Train sets at every f in ``hz``, one val set at ``val_hz`` (10 Hz), run through
+   :func:`tsfreq.training.harness.execute` for each width W and seed: the same results
+   file, resumption and report as ``tsfreq sweep``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import polars as pl
+import torch
+
+from tsfreq.errors import InputError, OptionError
+from tsfreq.io import canonical_json, file_sha256
+from tsfreq.manifests.sampling import build_frame_index, canonical_hz, sample_anchors
+from tsfreq.training.harness import ModelEntry, RunData, RunPlan, SweepSummary, TrainProtocol, execute
+from tsfreq.training.sharding import epoch_order
+from tsfreq.training.toy.raster import CHANNELS, MapSegments, RasterSpec, RenderNoise, rasterise
+from tsfreq.training.toy.scenario import Scenario, read_scenarios
+from tsfreq.training.toy.synthetic import VEHICLE, generate_shard
+
+TOY_HZ = (2.0, 4.0, 6.0, 7.0, 8.0, 9.0, 10.0)
+TOY_MODEL = "toy-bev"
+
+
+@dataclass(frozen=True)
+class ToyOptions:
+    """What defines a toy study. Everything but ``out``, ``device`` and the sweep lists goes into the data hashes."""
+
+    out: Path
+    scenarios: tuple[Path, ...] = ()  # Waymo Motion TFRecord shards; empty: generate synthetic ones
+    synthetic_count: int = 6
+    synthetic_agents: int = 8
+    hz: tuple[float, ...] = TOY_HZ
+    val_hz: float = 10.0
+    widths: tuple[int, ...] = (16, 48, 64)
+    seeds: tuple[int, ...] = (0,)
+    noise: float = 1.0  # RenderNoise.at_level
+    raster: RasterSpec = field(default_factory=lambda: RasterSpec(size=48, m_per_px=1.25, ego_row=36))
+    history_steps: int = 11  # ego positions at t - 1.0 s .. t
+    context_steps: int = 5  # the earlier BEV frame is this many native steps (0.5 s) before t
+    future_steps: int = 30  # 3 s at the native ~10 Hz
+    val_fraction: float = 0.25
+    data_seed: int = 0  # the render noise
+    protocol: TrainProtocol = field(default_factory=lambda: TrainProtocol(lr=1e-3, batch_size=32, epochs=1.0))
+    device: str = "cpu"
+
+    def data_record(self) -> dict[str, Any]:
+        """The options that decide the samples (not the model, protocol or sweep lists)."""
+        return {
+            "synthetic": None if self.scenarios else {"count": self.synthetic_count, "agents": self.synthetic_agents},
+            "noise": asdict(RenderNoise.at_level(self.noise)), "raster": asdict(self.raster),
+            "history_steps": self.history_steps, "context_steps": self.context_steps,
+            "future_steps": self.future_steps, "val_fraction": self.val_fraction, "data_seed": self.data_seed,
+        }
+
+
+def quick_options(out: Path, **changes: Any) -> ToyOptions:
+    """The ``--quick`` study: two small scenarios, a 32 x 32 raster, widths 16 and 48, one epoch."""
+    base = ToyOptions(out=out, synthetic_count=2, synthetic_agents=5, widths=(16, 48),
+                      raster=RasterSpec(size=32, m_per_px=2.0, ego_row=24))
+    return replace(base, **changes)
+
+
+# --------------------------------------------------------------------------- sequences and anchors
+
+
+@dataclass
+class Sequence:
+    """One vehicle of one scenario taken as the ego."""
+
+    scenario: Scenario
+    segments: MapSegments
+    track: int  # index into scenario.tracks
+    split: str
+
+    @property
+    def scene_id(self) -> str:
+        return f"{self.scenario.scenario_id}/{self.scenario.tracks[self.track].id}"
+
+
+def _split_of(scene_id: str, val_fraction: float) -> str:
+    digest = hashlib.sha256(scene_id.encode()).digest()
+    return "val" if int.from_bytes(digest[:8], "big") / 2**64 < val_fraction else "train"
+
+
+def load_scenarios(options: ToyOptions) -> tuple[list[Scenario], str, str]:
+    """The study's scenarios, a fingerprint of their files and the dataset name results use."""
+    paths = list(options.scenarios)
+    name = "waymo-motion"
+    if not paths:
+        path = Path(options.out) / "scenarios" / f"synthetic-{options.synthetic_count}x{options.synthetic_agents}.tfrecord"
+        if not path.is_file():
+            generate_shard(path, options.synthetic_count, 0, options.synthetic_agents)
+        paths, name = [path], "waymo-motion-synthetic"
+    scenarios = [s for p in paths for s in read_scenarios(p)]
+    if not scenarios:
+        raise InputError(f"no scenarios in {', '.join(map(str, paths))}")
+    fingerprint = hashlib.sha256(canonical_json([file_sha256(p) for p in paths])).hexdigest()
+    return scenarios, fingerprint, name
+
+
+def sequences(scenarios: list[Scenario], options: ToyOptions) -> list[Sequence]:
+    """Every vehicle track valid over at least one anchor's window, with its split."""
+    span = max(options.history_steps - 1, options.context_steps) + options.future_steps + 1
+    out: list[Sequence] = []
+    for scenario in scenarios:
+        segments = MapSegments(scenario)
+        for i, track in enumerate(scenario.tracks):
+            if track.object_type != VEHICLE or len(track.valid) < span:
+                continue
+            if not np.convolve(track.valid.astype(np.int64), np.ones(span, dtype=np.int64), "valid").max() >= span:
+                continue
+            scene_id = f"{scenario.scenario_id}/{track.id}"
+            out.append(Sequence(scenario, segments, i, _split_of(scene_id, options.val_fraction)))
+    splits = {s.split for s in out}
+    if len(out) >= 2 and splits != {"train", "val"}:  # too few sequences for the hash split: hold one out
+        out[-1].split = "val" if "val" not in splits else "train"
+        if "train" not in splits:
+            out[0].split = "train"
+    return out
+
+
+def _timeline(seqs: list[Sequence]) -> pl.DataFrame:
+    rows: dict[str, list[Any]] = {"scene_id": [], "frame": [], "t_us": []}
+    for seq in seqs:
+        t = np.round(seq.scenario.timestamps * 1e6).astype(np.int64)
+        rows["scene_id"] += [seq.scene_id] * len(t)
+        rows["frame"] += list(range(len(t)))
+        rows["t_us"] += t.tolist()
+    return pl.DataFrame(rows, schema={"scene_id": pl.String, "frame": pl.Int64, "t_us": pl.Int64})
+
+
+def _valid_step(seq: Sequence, step: int, options: ToyOptions) -> bool:
+    """Valid_m of the toy: history, context frame and future inside the scenario, the track valid throughout."""
+    first = step - max(options.history_steps - 1, options.context_steps)
+    last = step + options.future_steps
+    valid = seq.scenario.tracks[seq.track].valid
+    return first >= 0 and last < len(valid) and bool(valid[first:last + 1].all())
+
+
+def sample_split(seqs: list[Sequence], hz: float, options: ToyOptions) -> list[tuple[int, int]]:
+    """Sample_f then Valid_m over ``seqs``: the kept anchors as (sequence index, step), in timeline order."""
+    if not seqs:
+        return []
+    index = build_frame_index(_timeline(seqs))
+    anchors, _ = sample_anchors(index, hz)
+    position = {s.scene_id: i for i, s in enumerate(seqs)}
+    kept = [(position[scene], int(frame)) for scene, frame in anchors.select("scene_id", "frame").iter_rows()]
+    return sorted(k for k in kept if _valid_step(seqs[k[0]], k[1], options))
+
+
+# --------------------------------------------------------------------------- samples
+
+
+def _ego_frame(xy: np.ndarray, pose: tuple[float, float, float]) -> np.ndarray:
+    c, s = math.cos(pose[2]), math.sin(pose[2])
+    d = xy - np.array(pose[:2])
+    return np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]], 1)
+
+
+class SampleStore:
+    """Rendered anchors: ``bev`` [N, 2C, S, S] float16 and the trajectories, rendered once per anchor."""
+
+    def __init__(self, seqs: list[Sequence], anchors: Iterable[tuple[int, int]], options: ToyOptions) -> None:
+        self.keys = sorted(set(anchors))
+        self.position = {k: i for i, k in enumerate(self.keys)}
+        n, size, c = len(self.keys), options.raster.size, len(CHANNELS)
+        self.bev = torch.empty((n, 2 * c, size, size), dtype=torch.float16)
+        self.history = torch.empty((n, options.history_steps, 4))
+        self.future = torch.empty((n, options.future_steps, 2))
+        noise = RenderNoise.at_level(options.noise)
+        for i, (s, step) in enumerate(self.keys):
+            seq = seqs[s]
+            states = seq.scenario.tracks[seq.track].states
+            pose = (float(states[step, 0]), float(states[step, 1]), float(states[step, 6]))
+            for k, at in enumerate((step - options.context_steps, step)):
+                rng = np.random.default_rng([options.data_seed, s, at, k])
+                image = rasterise(seq.scenario, seq.segments, at, pose, options.raster, noise, rng)
+                self.bev[i, k * c:(k + 1) * c] = torch.from_numpy(image)
+            past = states[step - options.history_steps + 1:step + 1]
+            rot = np.array([[math.cos(pose[2]), math.sin(pose[2])], [-math.sin(pose[2]), math.cos(pose[2])]])
+            hist = np.concatenate([_ego_frame(past[:, 0:2], pose), past[:, 7:9] @ rot.T], 1)
+            self.history[i] = torch.from_numpy(hist.astype(np.float32))
+            ahead = states[step + 1:step + options.future_steps + 1, 0:2]
+            self.future[i] = torch.from_numpy(_ego_frame(ahead, pose).astype(np.float32))
+
+    def batch(self, rows: np.ndarray) -> dict[str, Any]:
+        idx = torch.from_numpy(rows)
+        future = self.future[idx]
+        return {"bev": self.bev[idx].float(), "history": self.history[idx], "future": future,
+                "future_mask": torch.ones(future.shape[:2], dtype=torch.bool)}
+
+
+class ToyRunData:
+    """A train set at one frequency and the shared val set, served from a :class:`SampleStore`."""
+
+    future_step_s = 0.1
+
+    def __init__(self, store: SampleStore, train: list[tuple[int, int]], val: list[tuple[int, int]],
+                 train_hash: str, val_hash: str, future_steps: int) -> None:
+        self.store = store
+        self.train_idx = np.array([store.position[k] for k in train], dtype=np.int64)
+        self.val_idx = np.array([store.position[k] for k in val], dtype=np.int64)
+        self.train_rows, self.val_rows = len(train), len(val)
+        self.train_hash, self.val_hash = train_hash, val_hash
+        self.future_steps = future_steps
+
+    def _batches(self, rows: np.ndarray, batch_size: int) -> Iterator[dict[str, Any]]:
+        for start in range(0, len(rows), batch_size):
+            yield self.store.batch(rows[start:start + batch_size])
+
+    def train_batches(self, epoch: int, batch_size: int, seed: int, num_workers: int) -> Iterable[dict[str, Any]]:
+        return self._batches(self.train_idx[epoch_order(len(self.train_idx), seed, epoch)], batch_size)
+
+    def val_batches(self, batch_size: int, num_workers: int) -> Iterable[dict[str, Any]]:
+        return self._batches(self.val_idx, batch_size)
+
+
+@dataclass
+class ToyData:
+    """Everything a toy sweep trains on: per-frequency train anchors, the val anchors, their hashes."""
+
+    dataset: str
+    store: SampleStore
+    train: dict[float, list[tuple[int, int]]]
+    val: list[tuple[int, int]]
+    hashes: dict[str, str]  # "val" and canonical hz -> content hash
+    sequences: dict[str, int]
+
+    def run_data(self, hz: float, future_steps: int) -> ToyRunData:
+        return ToyRunData(self.store, self.train[hz], self.val, self.hashes[canonical_hz(hz)], self.hashes["val"],
+                          future_steps)
+
+
+def _anchor_hash(seqs: list[Sequence], anchors: list[tuple[int, int]], fingerprint: str,
+                 record: dict[str, Any]) -> str:
+    keys = [f"{seqs[s].scene_id}@{step}" for s, step in anchors]
+    return hashlib.sha256(canonical_json({"inputs": fingerprint, "options": record, "anchors": keys})).hexdigest()
+
+
+def prepare(options: ToyOptions) -> ToyData:
+    """Read the scenarios, sample every train frequency and the val set, render every anchor once."""
+    if not options.hz or not options.widths or not options.seeds:
+        raise OptionError("toy: hz, widths and seeds must be non-empty")
+    scenarios, fingerprint, dataset = load_scenarios(options)
+    seqs = sequences(scenarios, options)
+    train_seqs = [i for i, s in enumerate(seqs) if s.split == "train"]
+    val_seqs = [i for i, s in enumerate(seqs) if s.split == "val"]
+    if not train_seqs or not val_seqs:
+        raise InputError(f"toy: {len(seqs)} usable vehicle sequences, too few for a train/val split")
+
+    def split_anchors(indices: list[int], hz: float) -> list[tuple[int, int]]:
+        sub = [seqs[i] for i in indices]
+        return [(indices[s], step) for s, step in sample_split(sub, hz, options)]
+
+    train = {float(h): split_anchors(train_seqs, float(h)) for h in options.hz}
+    val = split_anchors(val_seqs, options.val_hz)
+    if not val or not all(train.values()):
+        raise InputError("toy: a train frequency or the val set kept no anchor (scenarios too short?)")
+    record = options.data_record()
+    hashes = {canonical_hz(h): _anchor_hash(seqs, a, fingerprint, record) for h, a in train.items()}
+    hashes["val"] = _anchor_hash(seqs, val, fingerprint, record)
+    store = SampleStore(seqs, [a for anchors in train.values() for a in anchors] + val, options)
+    return ToyData(dataset, store, train, val, hashes, {"train": len(train_seqs), "val": len(val_seqs)})
+
+
+def _loader(data: ToyData, hz: float, future_steps: int) -> Callable[[], RunData]:
+    return lambda: data.run_data(hz, future_steps)
+
+
+def plans(options: ToyOptions, data: ToyData) -> list[RunPlan]:
+    """One run per (width, hz, seed), in that order."""
+    out = []
+    params = {"in_channels": 2 * len(CHANNELS), "history_steps": options.history_steps,
+              "future_steps": options.future_steps}
+    for width in options.widths:
+        preset = f"w{width}"
+        from tsfreq.training.toy import PRESETS
+
+        entry = ModelEntry(TOY_MODEL, preset if preset in PRESETS else None,
+                           {**params, **({} if preset in PRESETS else {"width": width})}, f"{TOY_MODEL}@w{width}")
+        for hz in options.hz:
+            for seed in options.seeds:
+                out.append(RunPlan(data.dataset, entry, float(hz), seed, "epochs",
+                                   None if options.protocol.steps else options.protocol.epochs,
+                                   options.protocol.steps, _loader(data, float(hz), options.future_steps)))
+    return out
+
+
+def run_toy(options: ToyOptions, console: Any = None, show_progress: bool = True,
+            report: bool = True) -> tuple[SweepSummary, ToyData]:
+    """Prepare the data, sweep widths x frequencies x seeds into OUT/results.parquet, write OUT/report/."""
+    data = prepare(options)
+    summary = execute(plans(options, data), options.protocol, Path(options.out) / "results.parquet",
+                      options.device, console, show_progress)
+    if report:
+        from tsfreq.training.report import write_report
+
+        write_report(summary.results, Path(options.out) / "report")
+    return summary, data
