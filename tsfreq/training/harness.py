@@ -24,6 +24,7 @@ Config (TOML; relative paths are relative to the config file)::
 
     results = "results.parquet"        # default: beside the config
     device = "cpu"                     # cpu, cuda, cuda:1 or auto
+    threads = 1                        # optional: torch intra-op threads (CPU runs on busy cores)
     hz = [2, 4, 10]                    # training frequencies
     seeds = [0, 1, 2]
 
@@ -238,6 +239,7 @@ class SweepConfig:
     results: Path
     device: str = "cpu"
     iteration_matched: IterationMatched | None = None
+    threads: int | None = None  # torch intra-op threads; None: torch's default
 
 
 def _path(value: Any, base: Path, key: str) -> Path:
@@ -259,7 +261,7 @@ def _table_list(data: dict[str, Any], key: str, source: Path) -> list[dict[str, 
 def parse_config(data: dict[str, Any], base: Path, source: Path | str = "config") -> SweepConfig:
     """A :class:`SweepConfig` from parsed TOML (see the module docstring); paths relative to ``base``."""
     source = Path(source)
-    known = {"results", "device", "hz", "seeds", "dataset", "model", "protocol", "iteration_matched"}
+    known = {"results", "device", "hz", "seeds", "dataset", "model", "protocol", "iteration_matched", "threads"}
     unknown = sorted(set(data) - known)
     if unknown:
         raise OptionError(f"{source}: unknown keys {', '.join(unknown)} (known: {', '.join(sorted(known))})")
@@ -304,8 +306,17 @@ def parse_config(data: dict[str, Any], base: Path, source: Path | str = "config"
         datasets=tuple(datasets), models=tuple(models), hz=tuple(sorted({float(h) for h in hz})),
         seeds=tuple(dict.fromkeys(int(s) for s in seeds)), protocol=protocol,
         results=_path(data.get("results", "results.parquet"), base, "results"),
-        device=str(data.get("device", "cpu")), iteration_matched=matched,
+        device=str(data.get("device", "cpu")), iteration_matched=matched, threads=_threads(data, source),
     )
+
+
+def _threads(data: dict[str, Any], source: Path) -> int | None:
+    value = data.get("threads")
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise OptionError(f"{source}: threads must be a positive integer, got {value!r}")
+    return value
 
 
 def load_config(path: Path) -> SweepConfig:
@@ -820,6 +831,8 @@ def run_sweep(config: SweepConfig | Path, console: Any = None, show_progress: bo
     """``tsfreq sweep``: plan every run of the config, skip finished ones, train and evaluate the rest."""
     if not isinstance(config, SweepConfig):
         config = load_config(Path(config))
+    if config.threads is not None:
+        torch.set_num_threads(config.threads)  # spinning thread pools are slow on shared cores
     plans = plan_sweep(config)
     return execute(plans, config.protocol, config.results, config.device, console, show_progress)
 
