@@ -8,8 +8,8 @@ import pytest
 
 pytest.importorskip("torch")
 
-from tsfreq.training import registry  # noqa: E402
-from tsfreq.training.harness import load_config  # noqa: E402
+from tsfreq.training import registry
+from tsfreq.training.harness import load_config
 
 CONFIGS = sorted((Path(__file__).resolve().parents[1] / "configs").glob("*.toml"))
 
