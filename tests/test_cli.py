@@ -125,3 +125,20 @@ def test_verify_accepts_a_release_bundle(tmp_path: Path) -> None:
     assert made.exit_code == 0, made.output
     result = invoke("verify", str(bundle))
     assert result.exit_code == 0, result.output
+
+
+def test_adapter_options_parse_numbers_booleans_and_strings() -> None:
+    from tsfreq.cli import parse_adapter_options
+    from tsfreq.errors import OptionError
+
+    assert parse_adapter_options(["version=mini", "command_horizon_s=3", "x=0.5", "flag=true"]) == {
+        "version": "mini", "command_horizon_s": 3, "x": 0.5, "flag": True,
+    }
+    with pytest.raises(OptionError, match="KEY=VALUE"):
+        parse_adapter_options(["novalue"])
+
+
+def test_option_reaches_the_adapter(tmp_path: Path) -> None:
+    result = invoke("index", "--dataset", "pave", "--out", str(tmp_path), "--option", "gap_s=0.05", "--json")
+    assert result.exit_code == 0, result.output
+    assert json.loads(result.stdout)["scenes"] > 5

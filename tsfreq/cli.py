@@ -41,6 +41,29 @@ def run_guarded(fn: Any) -> Any:
         raise typer.Exit(exc.exit_code) from None
 
 
+def parse_adapter_options(items: list[str] | None) -> dict[str, Any]:
+    """``KEY=VALUE`` pairs into adapter options; numbers and true/false are converted."""
+    from tsfreq.errors import OptionError
+
+    options: dict[str, Any] = {}
+    for item in items or []:
+        key, sep, raw = item.partition("=")
+        if not sep or not key.strip():
+            raise OptionError(f"--option {item!r}: use KEY=VALUE")
+        value: Any = raw
+        if raw.lower() in ("true", "false"):
+            value = raw.lower() == "true"
+        else:
+            for cast in (int, float):
+                try:
+                    value = cast(raw)
+                    break
+                except ValueError:
+                    continue
+        options[key.strip()] = value
+    return options
+
+
 def _index_options(split_file: Path | None, val_fraction: float, workers: int, on_corrupt: str,
                    extra: dict[str, Any]) -> Any:
     from tsfreq.adapters import IndexOptions
@@ -61,6 +84,10 @@ ValFractionOpt = Annotated[float, typer.Option("--val-fraction", help="Default s
 WorkersOpt = Annotated[int, typer.Option("--workers", help="Parallel workers for indexing")]
 OnCorruptOpt = Annotated[str, typer.Option("--on-corrupt", help="error (default) or skip and count")]
 GapOpt = Annotated[float | None, typer.Option("--gap-s", help="PAVE: new drive after a gap longer than this (s)")]
+OptionOpt = Annotated[
+    list[str] | None,
+    typer.Option("--option", "-o", help="Adapter option KEY=VALUE (e.g. nuScenes version=mini, command_horizon_s=3)"),
+]
 CrcOpt = Annotated[str | None, typer.Option("--crc", help="Waymo: header (default; never reads JPEGs) or full")]
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print machine-readable JSON")]
 
@@ -76,6 +103,7 @@ def index(
     on_corrupt: OnCorruptOpt = "error",
     gap_s: GapOpt = None,
     crc: CrcOpt = None,
+    option: OptionOpt = None,
     as_json: JsonOpt = False,
 ) -> None:
     """Read a native dataset into OUT/timeline/dataset=<d>/ (timeline, poses, index.json)."""
@@ -86,7 +114,7 @@ def index(
         from tsfreq.sample_data import bundled_root
         from tsfreq.timeline import timeline_dir, write_index
 
-        options = _index_options(split_file, val_fraction, workers, on_corrupt, {"gap_s": gap_s, "crc": crc})
+        options = _index_options(split_file, val_fraction, workers, on_corrupt, {"gap_s": gap_s, "crc": crc, **parse_adapter_options(option)})
         dataset_root = root if root is not None else bundled_root(dataset)
         result = index_dataset(dataset, dataset_root, options)
         with staging_dir(out) as stage:
@@ -124,6 +152,7 @@ def build_manifest(
     on_corrupt: OnCorruptOpt = "error",
     gap_s: GapOpt = None,
     crc: CrcOpt = None,
+    option: OptionOpt = None,
     as_json: JsonOpt = False,
 ) -> None:
     """Build one verified manifest per (model, split, frequency) under OUT."""
@@ -139,7 +168,7 @@ def build_manifest(
         options = BuildOptions(
             dataset=dataset, hz=[float(f) for f in freqs], out=out, root=root, models=models, phase_s=phase,
             phases=phases, val_hz=val_hz, tolerance_factor=tolerance, contracts_file=contracts,
-            index=_index_options(split_file, val_fraction, workers, on_corrupt, {"gap_s": gap_s, "crc": crc}),
+            index=_index_options(split_file, val_fraction, workers, on_corrupt, {"gap_s": gap_s, "crc": crc, **parse_adapter_options(option)}),
         )
         with Progress(console=console, transient=True, disable=as_json) as bar:
             task = bar.add_task(f"building {dataset}", total=None)
