@@ -65,7 +65,8 @@ def parse_adapter_options(items: list[str] | None) -> dict[str, Any]:
 
 
 def _index_options(split_file: Path | None, val_fraction: float, workers: int, on_corrupt: str,
-                   extra: dict[str, Any]) -> Any:
+                   gap_s: float | None, crc: str | None, option: list[str] | None) -> Any:
+    """IndexOptions from the shared indexing flags; adapter-specific ones go to ``extra``."""
     from tsfreq.adapters import IndexOptions
     from tsfreq.errors import OptionError
 
@@ -73,6 +74,7 @@ def _index_options(split_file: Path | None, val_fraction: float, workers: int, o
         raise OptionError(f"--on-corrupt: {on_corrupt!r} must be 'error' or 'skip'")
     if workers < 1:
         raise OptionError(f"--workers: {workers} must be at least 1")
+    extra = {"gap_s": gap_s, "crc": crc, **parse_adapter_options(option)}
     return IndexOptions(split_file=split_file, val_fraction=val_fraction, workers=workers, on_corrupt=on_corrupt,
                         extra={k: v for k, v in extra.items() if v is not None})
 
@@ -114,7 +116,7 @@ def index(
         from tsfreq.sample_data import bundled_root
         from tsfreq.timeline import timeline_dir, write_index
 
-        options = _index_options(split_file, val_fraction, workers, on_corrupt, {"gap_s": gap_s, "crc": crc, **parse_adapter_options(option)})
+        options = _index_options(split_file, val_fraction, workers, on_corrupt, gap_s, crc, option)
         dataset_root = root if root is not None else bundled_root(dataset)
         result = index_dataset(dataset, dataset_root, options)
         with staging_dir(out) as stage:
@@ -168,7 +170,7 @@ def build_manifest(
         options = BuildOptions(
             dataset=dataset, hz=[float(f) for f in freqs], out=out, root=root, models=models, phase_s=phase,
             phases=phases, val_hz=val_hz, tolerance_factor=tolerance, contracts_file=contracts,
-            index=_index_options(split_file, val_fraction, workers, on_corrupt, {"gap_s": gap_s, "crc": crc, **parse_adapter_options(option)}),
+            index=_index_options(split_file, val_fraction, workers, on_corrupt, gap_s, crc, option),
         )
         with Progress(console=console, transient=True, disable=as_json) as bar:
             task = bar.add_task(f"building {dataset}", total=None)

@@ -24,7 +24,7 @@ def assemble(
     anchors = anchors.sort("scene_idx", "t_us", "replica")
     rows = anchors["row"].to_numpy().astype(np.int64)
     reasons = validity.reason[rows] if len(rows) else np.zeros(0, dtype=object)
-    ok = np.array([r is None for r in reasons], dtype=bool)
+    ok = validity.valid[rows] if len(rows) else np.zeros(0, dtype=bool)
     kept_rows = pa.array(rows[ok], pa.int64())
     kept = anchors.filter(pl.Series(ok))
     base = timeline.select(list(_BASE_COLUMNS)).take(kept_rows)

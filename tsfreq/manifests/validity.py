@@ -37,6 +37,7 @@ class FrameValidity:
     """Per frame of the split: the first failed check (or null) and the sample content."""
 
     reason: np.ndarray  # object array of reason codes, None where valid
+    valid: np.ndarray  # bool: no check failed
     detail: np.ndarray  # object array of human-readable details
     content: pa.Table  # one row per frame (valid or not): the contract-specific columns
 
@@ -62,9 +63,8 @@ def select_roles(lists: pa.ChunkedArray | pa.Array, roles: tuple[str, ...]) -> p
     n = len(array)
     flat = array.flatten()
     parents = pc.list_parent_indices(array).to_numpy()
-    rank_of = {r: i for i, r in enumerate(roles)}
-    role_values = pc.struct_field(flat, "role").to_numpy(zero_copy_only=False)
-    rank = np.array([rank_of.get(r, -1) for r in role_values], np.int64) if len(role_values) else np.zeros(0, int)
+    positions = pc.index_in(pc.struct_field(flat, "role"), value_set=pa.array(roles, pa.string()))
+    rank = pc.fill_null(positions, -1).to_numpy(zero_copy_only=False).astype(np.int64)
     keep = rank >= 0
     idx = np.flatnonzero(keep)
     order = idx[np.lexsort((rank[idx], parents[idx]))]
@@ -289,11 +289,14 @@ def evaluate_frames(
         checks.append((reason, failed, det))
 
     def missing_roles(mask: np.ndarray) -> np.ndarray:
-        names = np.full(len(mask), "", dtype=object)
-        for role in roles:
-            lacks = (mask & _ROLE_BIT[role]) == 0
-            names[lacks] = names[lacks] + (role + " ")
-        return np.array([f"missing roles: {s.strip()}" if s else "" for s in names], dtype=object)
+        """'missing roles: a b' per row; text is built once per distinct mask, not per row."""
+        details = np.full(len(mask), "", dtype=object)
+        for value in np.unique(mask & required):
+            if value == required:
+                continue
+            lacking = " ".join(r for r in roles if not value & _ROLE_BIT[r])
+            details[(mask & required) == value] = f"missing roles: {lacking}"
+        return details
 
     add("missing_camera", (cam_mask & required) != required, missing_roles(cam_mask))
     if contract.requires_calibration:
@@ -357,9 +360,11 @@ def evaluate_frames(
 
     reason = np.full(n, None, dtype=object)
     detail = np.full(n, None, dtype=object)
+    valid = np.ones(n, dtype=bool)
     for code, failed, det in reversed(checks):  # the first check in order wins
         reason[failed] = code
         detail[failed] = det[failed]
+        valid &= ~failed
 
     cams = select_roles(timeline["cameras"], roles)
     # calibrations travel only with contracts that use them: they are the widest column
@@ -380,4 +385,4 @@ def evaluate_frames(
             "future": _points_column(np.nan_to_num(points[:, nh:], nan=0.0)),
         }
     )
-    return FrameValidity(reason, detail, content)
+    return FrameValidity(reason, valid, detail, content)
