@@ -85,12 +85,10 @@ def _segment_interp(
     Returns (values at q [len(q), values.shape[1]], covered mask). Segments are the
     ranges starts[i]:starts[i+1] of ``key_t``, each sorted ascending.
     """
-    out = np.full((len(q), values.shape[1]), np.nan)
     lo_bound, hi_bound = starts[seg], starts[seg + 1]
     nonempty = hi_bound > lo_bound
-    covered = np.zeros(len(q), bool)
     if not len(key_t):
-        return out, covered
+        return np.full((len(q), values.shape[1]), np.nan), np.zeros(len(q), bool)
     t_first = key_t[np.clip(lo_bound, 0, len(key_t) - 1)]
     t_last = key_t[np.clip(hi_bound - 1, 0, len(key_t) - 1)]
     covered = nonempty & (q >= t_first - COVERAGE_EPS_S) & (q <= t_last + COVERAGE_EPS_S)
@@ -108,10 +106,16 @@ def _segment_interp(
         w = np.where(t_hi > t_lo, (qc - t_lo) / (t_hi - t_lo), 0.0)
     w = np.clip(w, 0.0, 1.0)[:, None]
     single = (hi_bound - lo_bound) == 1
-    interp = values[lo] * (1 - w) + values[hi] * w
+    # in place: the arrays are large and every temporary costs page faults
+    interp = values[lo]
+    interp *= 1 - w
+    upper = values[hi]
+    upper *= w
+    interp += upper
+    del upper
     interp[single] = values[np.clip(lo_bound[single], 0, len(key_t) - 1)]
-    out[covered] = interp[covered]
-    return out, covered
+    interp[~covered] = np.nan
+    return interp, covered
 
 
 def _interp_heading(values: np.ndarray, heading_col: int) -> np.ndarray:
