@@ -491,7 +491,7 @@ def test_frame_cache_is_lru_by_bytes_and_empty_in_each_new_process() -> None:
     assert len(clone) == 0 and clone.max_bytes == 300 and clone.hits == 0
 
 
-def test_batches_are_the_decode_buffer_itself_and_recycled_buffers_keep_batches_intact(pave_out: Path, pave_root: Path) -> None:
+def test_batches_are_the_decode_buffer_itself_and_recycled_only_once_released(pave_out: Path, pave_root: Path) -> None:
     p = part(pave_out, "e2edriver", hz="2")
     ds = ManifestDataset(p, pave_root, image_dtype="uint8")
     samples = [s for s in ds.__getitems__([0, 1, 2]) if s is not None]
@@ -504,6 +504,9 @@ def test_batches_are_the_decode_buffer_itself_and_recycled_buffers_keep_batches_
     for b in DataLoader(recycled, batch_size=2, num_workers=1, collate_fn=collate, prefetch_factor=2):
         kept.append(b["images"].clone())
     assert len(kept) == len(fresh) and all(torch.equal(x, y) for x, y in zip(kept, fresh, strict=True))
-    two = ManifestDataset(p, pave_root, image_dtype="uint8", reuse_buffers=2)  # the documented catch, in one process
-    ptrs = [collate(two.__getitems__([i, i + 1]))["images"].untyped_storage().data_ptr() for i in (0, 2, 4)]
-    assert ptrs[0] == ptrs[2] != ptrs[1]
+    two = ManifestDataset(p, pave_root, image_dtype="uint8", reuse_buffers=2)
+    dropped = [collate(two.__getitems__([i, i + 1]))["images"].untyped_storage().data_ptr() for i in (0, 2, 4)]
+    assert dropped[0] == dropped[1] == dropped[2]  # each batch released before the next: one buffer serves all
+    held = [collate(two.__getitems__([i, i + 1]))["images"] for i in (0, 2, 4)]
+    assert len({h.untyped_storage().data_ptr() for h in held}) == 3  # held batches: never shared
+    assert all(torch.equal(h, k) for h, k in zip(held, kept, strict=False))

@@ -29,6 +29,7 @@ from torch.utils.data import Dataset, IterableDataset, get_worker_info
 from torch.utils.data._utils.collate import default_collate
 
 from tsfreq.training.anchors import Anchor, AnchorTable, open_partition, resolve_root
+from tsfreq.training.buffers import DEFAULT_MAX_SLOTS
 from tsfreq.training.cache import DEFAULT_CACHE_BYTES, FrameCache
 from tsfreq.training.frames import FrameLoader, ImageSpec, JpegDecoder
 from tsfreq.training.samples import IMAGE_SPECS, SampleAssembler, make_builder
@@ -80,6 +81,7 @@ class _PartitionSamples:
             "drop_log": list(self.assembler.drop_log[-20:]),
             "cache": cache.stats() if cache is not None else None,
             "decoder": self.loader.decoder.backend,
+            "buffers": self.assembler.pool.stats(),
         }
 
 
@@ -92,13 +94,14 @@ class ManifestDataset(Dataset[dict[str, Any] | None], _PartitionSamples):
     entry; ``image_dtype`` is "float32" (normalised on the CPU) or "uint8" (normalise on
     the GPU); ``cache_bytes`` is "auto", 0 or a size; ``decoder`` is "auto",
     "simplejpeg" or "opencv"; ``builder`` names the family of a user-defined contract;
-    ``reuse_buffers`` lets each worker recycle its batch buffers (see
-    :class:`~tsfreq.training.samples.SampleAssembler` for when that is safe).
+    ``reuse_buffers`` is how many batch buffers each process recycles (0: none; a buffer
+    is written again only once no batch in it is alive anywhere, see
+    :mod:`tsfreq.training.buffers`).
     """
 
     def __init__(self, partition: Path | str, root: Path | str | None = None, *, spec: ImageSpec | None = None,
                  image_dtype: str = "float32", on_error: str = "raise", cache_bytes: int | str = "auto",
-                 decoder: str = "auto", builder: str | None = None, reuse_buffers: int = 0) -> None:
+                 decoder: str = "auto", builder: str | None = None, reuse_buffers: int = DEFAULT_MAX_SLOTS) -> None:
         _PartitionSamples.__init__(self, partition, root, spec, image_dtype, on_error, cache_bytes, decoder, builder,
                                    reuse_buffers)
         self.table = AnchorTable(self.partition.read())
@@ -140,7 +143,7 @@ class IterableManifestDataset(IterableDataset[dict[str, Any] | None], _Partition
                  shuffle_buffer: int = 256, seed: int = 0, rank: int | None = None,
                  world_size: int | None = None, spec: ImageSpec | None = None, image_dtype: str = "float32",
                  on_error: str = "raise", cache_bytes: int | str = "auto", decoder: str = "auto",
-                 builder: str | None = None, reuse_buffers: int = 0) -> None:
+                 builder: str | None = None, reuse_buffers: int = DEFAULT_MAX_SLOTS) -> None:
         _PartitionSamples.__init__(self, partition, root, spec, image_dtype, on_error, cache_bytes, decoder, builder,
                                    reuse_buffers)
         if batch_size < 1:
@@ -247,6 +250,9 @@ def collate(samples: Sequence[dict[str, Any] | None]) -> dict[str, Any]:
                 continue
         rest[key] = values
     for key, values in rest.items():
-        batch[key] = default_collate(values)
+        if isinstance(values[0], torch.Tensor):  # private memory: small ones travel by value
+            batch[key] = torch.stack(values)
+        else:
+            batch[key] = default_collate(values)
     batch["dropped"] = dropped
     return {key: batch[key] for key in [*kept[0].keys(), "dropped"]}

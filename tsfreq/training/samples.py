@@ -44,7 +44,6 @@ ego frame (x forward, y left, metres; heading in radians).
 from __future__ import annotations
 
 import logging
-import os
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, NamedTuple
@@ -57,6 +56,7 @@ from tsfreq.errors import InputError
 from tsfreq.manifests.contracts import Contract
 from tsfreq.schema import COMMANDS
 from tsfreq.training.anchors import INSTRUCTIONS, TRAJECTORY_COLUMNS, Anchor, CameraRef
+from tsfreq.training.buffers import DEFAULT_MAX_SLOTS, BufferPool, install_reducer
 from tsfreq.training.frames import CLIP_MEAN, CLIP_STD, CameraGeometry, FrameLoader, FrameReadError, ImageSpec
 
 log = logging.getLogger("tsfreq.training")
@@ -276,19 +276,6 @@ class _Layout(NamedTuple):
         return tuple((g.key, g.shape, self.canvases[g.key]) for g in self.groups)
 
 
-def _empty(shape: tuple[int, ...], dtype: torch.dtype, shared: bool) -> torch.Tensor:
-    """An uninitialised tensor, in shared memory when ``shared`` (a DataLoader worker's batch goes to
-    the main process without another copy)."""
-    if not shared:
-        return torch.empty(shape, dtype=dtype)
-    numel = int(np.prod(shape))
-    storage = torch.UntypedStorage._new_shared(max(1, numel) * torch.empty(0, dtype=dtype).element_size())
-    strides = [1] * len(shape)
-    for d in range(len(shape) - 2, -1, -1):
-        strides[d] = strides[d + 1] * shape[d + 1]
-    return torch.empty(0, dtype=dtype).set_(storage, 0, shape, strides)
-
-
 class SampleAssembler:
     """Decode the images of a batch of anchors into one buffer per image key, and build the samples.
 
@@ -298,18 +285,15 @@ class SampleAssembler:
     copying. ``on_error="drop"`` turns a sample whose image cannot be read into None
     (counted in :attr:`dropped`, logged with its uri and sample id).
 
-    ``reuse_buffers=K``: the process cycles through K batch buffers per layout instead of
-    allocating new (shared) memory per batch. Why: at full resolution, the kernel zeroing
-    fresh pages for every batch costs a third as much as the decode itself. The catch: a
-    batch's images are overwritten once K - 1 further batches have been built in the same
-    process. A DataLoader keeps at most ``prefetch_factor`` batches per worker in flight,
-    so K >= prefetch_factor + 2 keeps the current and the previous batch intact (K >= 2
-    without workers); clone the images, or use ``pin_memory=True`` (which copies them),
-    to hold batches longer. 0 (the default) allocates per batch and is always safe.
+    ``reuse_buffers=K``: each process recycles up to K batch buffers through a
+    :class:`~tsfreq.training.buffers.BufferPool`, which writes a buffer again only once no
+    tensor of it is alive in this process or in the DataLoader's main process (so batches
+    may be kept as long as you like). Why: at full resolution, fresh shared memory for every
+    batch costs about as much as decoding the images into it. 0 allocates every batch anew.
     """
 
     def __init__(self, builder: SampleBuilder, spec: ImageSpec, loader: FrameLoader, image_dtype: str = "float32",
-                 on_error: str = "raise", reuse_buffers: int = 0) -> None:
+                 on_error: str = "raise", reuse_buffers: int = DEFAULT_MAX_SLOTS) -> None:
         if image_dtype not in IMAGE_DTYPES:
             raise ValueError(f"image_dtype must be one of {IMAGE_DTYPES}, got {image_dtype!r}")
         if on_error not in ("raise", "drop"):
@@ -321,19 +305,12 @@ class SampleAssembler:
         self.on_error = on_error
         if reuse_buffers < 0:
             raise ValueError(f"reuse_buffers must be >= 0, got {reuse_buffers}")
-        self.reuse_buffers = reuse_buffers
-        self._pools: dict[tuple[tuple[int, ...], torch.dtype, bool], list[torch.Tensor]] = {}
-        self._pools_pid = os.getpid()
+        self.pool = BufferPool(max_slots=reuse_buffers)
         self.dropped = 0
         self.drop_log: list[str] = []
         # the same float32 constants and operations as normalize_images, so both paths agree exactly
         self._mean = np.array(spec.mean, dtype=np.float32).reshape(3, 1, 1)
         self._inv_std = (1.0 / np.array(spec.std, dtype=np.float64)).astype(np.float32).reshape(3, 1, 1)
-
-    def __getstate__(self) -> dict[str, Any]:
-        state = self.__dict__.copy()
-        state["_pools"] = {}  # a spawned worker allocates its own
-        return state
 
     def _layout(self, anchor: Anchor) -> _Layout:
         groups = self.builder.image_groups(anchor)
@@ -353,6 +330,8 @@ class SampleAssembler:
     def build(self, anchors: list[Anchor]) -> list[dict[str, Any] | None]:
         """One sample per anchor (None where dropped), images decoded into per-key batch buffers."""
         shared = get_worker_info() is not None
+        if shared:
+            install_reducer()  # lent buffers are tracked, small tensors travel by value
         layouts = [self._layout(a) for a in anchors]
         if layouts and all(lay.signature == layouts[0].signature for lay in layouts):
             first = layouts[0]
@@ -369,16 +348,7 @@ class SampleAssembler:
             full, dtype = (batch, *shape, h, w, 3), torch.uint8
         else:
             full, dtype = (batch, *shape, 3, h, w), torch.float32
-        if self.reuse_buffers == 0:
-            return _empty(full, dtype, shared)
-        if self._pools_pid != os.getpid():  # a forked worker must not write into its parent's buffers
-            self._pools, self._pools_pid = {}, os.getpid()
-        pool = self._pools.setdefault((full, dtype, shared), [])
-        if len(pool) < self.reuse_buffers:
-            pool.append(_empty(full, dtype, shared))
-            return pool[-1]
-        pool.append(pool.pop(0))  # the oldest buffer, now K batches old
-        return pool[-1]
+        return self.pool.acquire(full, dtype, shared)
 
     def _sample(self, anchor: Anchor, layout: _Layout, buffers: dict[str, torch.Tensor]) -> dict[str, Any] | None:
         groups, geometries = layout.groups, layout.geometries
@@ -418,17 +388,17 @@ class SampleAssembler:
         if self.image_dtype == "uint8":
             region = slot[:th, :tw]
             self.loader.load(camera, geometry, out=region.numpy(), sample_id=sample_id)
-            if th < slot.shape[0]:
-                slot[th:].zero_()
-            if tw < slot.shape[1]:
-                slot[:th, tw:].zero_()
+            if th < slot.shape[0] or tw < slot.shape[1]:  # numpy: torch's zero_ wakes its thread pool
+                pixels = slot.numpy()
+                pixels[th:] = 0
+                pixels[:th, tw:] = 0
             return
         image = self.loader.load(camera, geometry, sample_id=sample_id)
         pixels = slot[:, :th, :tw].numpy()  # numpy: no intra-op threads to contend with other workers
         np.copyto(pixels, image.transpose(2, 0, 1))
         pixels -= self._mean
         pixels *= self._inv_std
-        if th < slot.shape[1]:
-            slot[:, th:].zero_()
-        if tw < slot.shape[2]:
-            slot[:, :th, tw:].zero_()
+        if th < slot.shape[1] or tw < slot.shape[2]:
+            full = slot.numpy()
+            full[:, th:] = 0
+            full[:, :th, tw:] = 0
