@@ -510,3 +510,61 @@ def test_batches_are_the_decode_buffer_itself_and_recycled_only_once_released(pa
     held = [collate(two.__getitems__([i, i + 1]))["images"] for i in (0, 2, 4)]
     assert len({h.untyped_storage().data_ptr() for h in held}) == 3  # held batches: never shared
     assert all(torch.equal(h, k) for h, k in zip(held, kept, strict=False))
+
+
+# --------------------------------------------------------------------------- whole batches
+
+
+def _assert_same_batch(fast: dict[str, Any], slow: dict[str, Any]) -> None:
+    assert list(fast) == list(slow)
+    for key, value in fast.items():
+        other = slow[key]
+        if isinstance(value, torch.Tensor):
+            assert value.dtype == other.dtype and value.shape == other.shape, key
+            assert torch.equal(value, other), key
+        else:
+            assert value == other, key
+
+
+@pytest.mark.parametrize("model", ["e2edriver", "bev-e2edriver", "tiny-ssr", "autovla"])
+def test_a_whole_batch_collates_exactly_like_its_samples(pave_out: Path, pave_root: Path, model: str) -> None:
+    ds = ManifestDataset(part(pave_out, model), pave_root, image_dtype="uint8", cache_bytes=0)
+    batch = ds.__getitems__([3, 0, 2])
+    samples = list(batch)
+    assert len(samples) == 3 and all(s is not None for s in samples)
+    _assert_same_batch(collate(batch), collate(samples))
+    single = ds[2]
+    assert single is not None and isinstance(single["index"], int) and single["sample_id"] == samples[2]["sample_id"]
+    assert torch.equal(single["images"], samples[2]["images"]) and batch[-1]["index"] == samples[2]["index"]
+    with pytest.raises(IndexError):
+        batch[3]
+
+
+def test_a_whole_batch_with_drops_collates_like_its_samples(tmp_path: Path) -> None:
+    write_synthetic(tmp_path / "p", tmp_path / "root", 4, byte_ranges=False)
+    (tmp_path / "root" / "images" / "001_FRONT.jpg").unlink()
+    ds = ManifestDataset(tmp_path / "p", tmp_path / "root", on_error="drop")
+    batch = ds.__getitems__([0, 1, 2, 3])
+    assert batch[1] is None and batch.kept.tolist() == [True, False, True, True]
+    fast = collate(batch)
+    assert fast["dropped"] == 1 and fast["images"].shape[0] == 3
+    _assert_same_batch(fast, collate(list(batch)))
+    ds_all = ManifestDataset(tmp_path / "p", tmp_path / "root", on_error="drop")
+    assert collate(ds_all.__getitems__([1])) == {"sample_id": [], "dropped": 1}
+
+
+def test_a_batch_of_mixed_image_sizes_is_a_clear_error(tmp_path: Path) -> None:
+    write_synthetic(tmp_path / "p", tmp_path / "root", 3, byte_ranges=False)
+    table = pq.read_table(tmp_path / "p" / "manifest.parquet").to_pylist()
+    for camera in table[1]["context_frames"][0]["cameras"]:  # anchor 1's cameras are smaller
+        camera.update(width=64, height=48)
+        (tmp_path / "root" / camera["uri"]).write_bytes(jpeg(64, 48, seed=99))
+    pq.write_table(pa.Table.from_pylist(table, schema=MANIFEST), tmp_path / "p" / "manifest.parquet")
+    ds = ManifestDataset(tmp_path / "p", tmp_path / "root", spec=ImageSpec(scale=1.0), image_dtype="uint8")
+    batch = ds.__getitems__([0, 1])
+    first, second = batch[0], batch[1]
+    assert first is not None and second is not None
+    assert first["images"].shape[-2:] == (64, 96) and second["images"].shape[-2:] == (48, 64)
+    with pytest.raises(InputError, match=r"cannot batch 'images'.*shapes"):
+        collate(batch)
+    assert collate(ds.__getitems__([1]))["images"].shape == (1, 2, 3, 48, 64)

@@ -32,7 +32,7 @@ from tsfreq.training.anchors import Anchor, AnchorTable, open_partition, resolve
 from tsfreq.training.buffers import DEFAULT_MAX_SLOTS
 from tsfreq.training.cache import DEFAULT_CACHE_BYTES, FrameCache
 from tsfreq.training.frames import FrameLoader, ImageSpec, JpegDecoder
-from tsfreq.training.samples import IMAGE_SPECS, SampleAssembler, make_builder
+from tsfreq.training.samples import IMAGE_SPECS, SampleAssembler, SampleBatch, make_builder
 from tsfreq.training.sharding import (
     ShardedSampler,
     rank_and_world,
@@ -117,7 +117,7 @@ class ManifestDataset(Dataset[dict[str, Any] | None], _PartitionSamples):
     def __getitem__(self, index: int) -> dict[str, Any] | None:
         return self.assembler.build([self.anchor(int(index))])[0]
 
-    def __getitems__(self, indices: Sequence[int]) -> list[dict[str, Any] | None]:
+    def __getitems__(self, indices: Sequence[int]) -> SampleBatch:
         """A whole batch at once (the DataLoader calls this), decoded into shared per-key buffers."""
         return self.assembler.build([self.anchor(int(i)) for i in indices])
 
@@ -235,6 +235,8 @@ def collate(samples: Sequence[dict[str, Any] | None]) -> dict[str, Any]:
     everything else goes through torch's default collation. A batch whose samples were all
     dropped is ``{"sample_id": [], "dropped": n}``.
     """
+    if isinstance(samples, SampleBatch):  # a whole batch from __getitems__: no per-sample tensors at all
+        return samples.collated()
     kept = [s for s in samples if s is not None]
     dropped = len(samples) - len(kept)
     if not kept:
@@ -243,7 +245,7 @@ def collate(samples: Sequence[dict[str, Any] | None]) -> dict[str, Any]:
     rest: dict[str, list[Any]] = {}
     for key in kept[0]:
         values = [s[key] for s in kept]
-        if isinstance(values[0], torch.Tensor) and values[0].dim() >= 3:
+        if isinstance(values[0], torch.Tensor):
             view = _batch_view(values)
             if view is not None:
                 batch[key] = view

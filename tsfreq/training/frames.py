@@ -315,8 +315,7 @@ class FrameSource:
     def read(self, camera: CameraRef) -> bytes:
         """The JPEG bytes of ``camera``; OSError/ValueError with the reason otherwise."""
         if camera.byte_offset is None:
-            with open(self.path(camera.uri), "rb") as handle:
-                data = handle.read()
+            data = _read_file(self.path(camera.uri))
         else:
             if camera.byte_length is None or camera.byte_length <= 0 or camera.byte_offset < 0:
                 raise ValueError(f"invalid byte range (offset {camera.byte_offset}, length {camera.byte_length})")
@@ -436,6 +435,23 @@ class FrameLoader:
             np.copyto(out, resized)
             return out
         return resized
+
+
+def _read_file(path: str) -> bytes:
+    """A whole file with plain system calls (no buffered file object: a fraction of the cost for small files)."""
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        size = os.fstat(fd).st_size
+        data = os.read(fd, size)
+        if len(data) < size:  # a short read (signal, network file system): finish it
+            parts, got = [data], len(data)
+            while got < size and (chunk := os.read(fd, size - got)):
+                parts.append(chunk)
+                got += len(chunk)
+            data = b"".join(parts)
+        return data
+    finally:
+        os.close(fd)
 
 
 def _reason(exc: BaseException) -> str:

@@ -44,9 +44,9 @@ ego frame (x forward, y left, metres; heading in radians).
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, overload
 
 import numpy as np
 import torch
@@ -90,8 +90,8 @@ class ImageGroup:
 _ONE_HOT = np.eye(len(COMMANDS), dtype=np.float32)
 
 
-def _one_hot(anchor: Anchor) -> torch.Tensor:
-    return torch.from_numpy(_ONE_HOT[anchor.command_index].copy())
+def _one_hot(anchor: Anchor) -> np.ndarray:
+    return _ONE_HOT[anchor.command_index]
 
 
 def _steps(values: np.ndarray, expected: int, what: str, anchor: Anchor) -> None:
@@ -100,19 +100,20 @@ def _steps(values: np.ndarray, expected: int, what: str, anchor: Anchor) -> None
                          f"{expected} (manifest built with another contract?)")
 
 
-def _columns(values: np.ndarray, names: tuple[str, ...]) -> tuple[torch.Tensor, torch.Tensor]:
+def _columns(values: np.ndarray, names: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
     picked = values[:, [TRAJECTORY_COLUMNS[n] for n in names]].astype(np.float32)
     finite = np.isfinite(picked)
     if not finite.all():
         picked[~finite] = 0.0
-    return torch.from_numpy(picked), torch.from_numpy(finite.all(axis=1))
+    return picked, np.asarray(finite.all(axis=1))
 
 
 class SampleBuilder:
     """The non-image part of a contract's sample, and which cameras fill which image tensor.
 
-    Subclasses define :meth:`image_groups` and :meth:`tensors`; the dataset decodes the
-    groups' cameras into shared buffers and merges both parts.
+    Subclasses define :meth:`image_groups` and :meth:`tensors` (NumPy arrays or strings,
+    stacked across the batch by the assembler); the dataset decodes the groups' cameras
+    into shared buffers and merges both parts.
     """
 
     name = ""
@@ -123,7 +124,7 @@ class SampleBuilder:
     def image_groups(self, anchor: Anchor) -> list[ImageGroup]:
         raise NotImplementedError
 
-    def tensors(self, anchor: Anchor, geometries: dict[str, list[CameraGeometry]]) -> dict[str, Any]:
+    def tensors(self, anchor: Anchor, geometries: dict[str, list[CameraGeometry]]) -> dict[str, np.ndarray | str]:
         raise NotImplementedError
 
     def _frames(self, anchor: Anchor) -> list[tuple[CameraRef, ...]]:
@@ -143,21 +144,20 @@ class SampleBuilder:
             raise InputError(f"sample {anchor.sample_id}: the frame at t has no cameras")
         return [f.cameras for f in frames]
 
-    def _future(self, anchor: Anchor, names: tuple[str, ...]) -> dict[str, torch.Tensor]:
+    def _future(self, anchor: Anchor, names: tuple[str, ...]) -> dict[str, np.ndarray]:
         _steps(anchor.future, self.contract.future_steps, "future", anchor)
         future, mask = _columns(anchor.future, names)
         return {"future": future, "future_mask": mask}
 
     def _calibration(self, anchor: Anchor, cameras: tuple[CameraRef, ...],
-                     geometries: list[CameraGeometry]) -> dict[str, torch.Tensor]:
+                     geometries: list[CameraGeometry]) -> dict[str, np.ndarray]:
         ks, es = [], []
         for camera, geometry in zip(cameras, geometries, strict=True):
             cal = anchor.calibration(camera)
             size = (cal.width, cal.height) if cal.width > 0 and cal.height > 0 else None
             ks.append(geometry.adjust_intrinsics(cal.intrinsic, size))
             es.append(cal.extrinsic)
-        return {"intrinsics": torch.from_numpy(np.stack(ks).astype(np.float32)),
-                "extrinsics": torch.from_numpy(np.stack(es).astype(np.float32))}
+        return {"intrinsics": np.stack(ks).astype(np.float32), "extrinsics": np.stack(es).astype(np.float32)}
 
 
 class E2EDriverBuilder(SampleBuilder):
@@ -169,7 +169,7 @@ class E2EDriverBuilder(SampleBuilder):
         cameras = self._frames(anchor)[-1]
         return [ImageGroup("images", (len(cameras),), cameras)]
 
-    def tensors(self, anchor: Anchor, geometries: dict[str, list[CameraGeometry]]) -> dict[str, Any]:
+    def tensors(self, anchor: Anchor, geometries: dict[str, list[CameraGeometry]]) -> dict[str, np.ndarray | str]:
         _steps(anchor.history, self.contract.history_steps, "history", anchor)
         history, history_mask = _columns(anchor.history, HISTORY_FIELDS)
         return {
@@ -177,7 +177,7 @@ class E2EDriverBuilder(SampleBuilder):
             "history_mask": history_mask,
             "command": _one_hot(anchor),
             **self._future(anchor, ("x", "y")),
-            "camera_mask": torch.ones(len(geometries["images"]), dtype=torch.bool),
+            "camera_mask": np.ones(len(geometries["images"]), dtype=bool),
         }
 
 
@@ -186,7 +186,7 @@ class BevE2EDriverBuilder(E2EDriverBuilder):
 
     name = "bev-e2edriver"
 
-    def tensors(self, anchor: Anchor, geometries: dict[str, list[CameraGeometry]]) -> dict[str, Any]:
+    def tensors(self, anchor: Anchor, geometries: dict[str, list[CameraGeometry]]) -> dict[str, np.ndarray | str]:
         out = super().tensors(anchor, geometries)
         out.update(self._calibration(anchor, self._frames(anchor)[-1], geometries["images"]))
         return out
@@ -207,11 +207,11 @@ class TinySSRBuilder(SampleBuilder):
         return [ImageGroup("images", (len(frames), len(frames[-1])), tuple(c for f in frames for c in f)),
                 ImageGroup("recon_images", (len(recon),), recon)]
 
-    def tensors(self, anchor: Anchor, geometries: dict[str, list[CameraGeometry]]) -> dict[str, Any]:
+    def tensors(self, anchor: Anchor, geometries: dict[str, list[CameraGeometry]]) -> dict[str, np.ndarray | str]:
         state = [getattr(anchor, f) for f in EGO_STATE_FIELDS]
         current = self._frames(anchor)[-1]
         return {
-            "ego_state": torch.tensor(np.nan_to_num(np.array(state, dtype=np.float64)), dtype=torch.float32),
+            "ego_state": np.nan_to_num(np.array(state, dtype=np.float64)).astype(np.float32),
             "command": _one_hot(anchor),
             **self._future(anchor, ("x", "y")),
             **self._calibration(anchor, current, geometries["images"][-len(current):]),
@@ -233,10 +233,10 @@ class AutoVLABuilder(SampleBuilder):
         cameras = tuple(frames[f][v] for v in range(views) for f in range(len(frames)))
         return [ImageGroup("images", (views, len(frames)), cameras)]
 
-    def tensors(self, anchor: Anchor, geometries: dict[str, list[CameraGeometry]]) -> dict[str, Any]:
+    def tensors(self, anchor: Anchor, geometries: dict[str, list[CameraGeometry]]) -> dict[str, np.ndarray | str]:
         return {
-            "speed": torch.tensor(float(np.nan_to_num(anchor.speed)), dtype=torch.float32),
-            "acceleration": torch.tensor(float(np.nan_to_num(anchor.ax)), dtype=torch.float32),
+            "speed": np.array(np.nan_to_num(anchor.speed), dtype=np.float32),
+            "acceleration": np.array(np.nan_to_num(anchor.ax), dtype=np.float32),
             "instruction": self.instructions.get(anchor.command, self.instructions["unknown"]),
             "command": _one_hot(anchor),
             **self._future(anchor, ("x", "y", "heading")),
@@ -327,20 +327,66 @@ class SampleAssembler:
             canvases[group.key] = self.spec.canvas([g.size for g in geos])
         return _Layout(groups, geometries, canvases)
 
-    def build(self, anchors: list[Anchor]) -> list[dict[str, Any] | None]:
-        """One sample per anchor (None where dropped), images decoded into per-key batch buffers."""
+    def build(self, anchors: list[Anchor]) -> SampleBatch:
+        """The samples of ``anchors`` as one :class:`SampleBatch` (dropped samples are None in it).
+
+        Images are decoded into per-key batch buffers; everything else is stacked across
+        the batch once, so that no per-sample tensor is made unless a sample is asked for.
+        """
         shared = get_worker_info() is not None
         if shared:
             install_reducer()  # lent buffers are tracked, small tensors travel by value
         layouts = [self._layout(a) for a in anchors]
-        if layouts and all(lay.signature == layouts[0].signature for lay in layouts):
-            first = layouts[0]
-            buffers = {g.key: self._buffer(len(anchors), g.shape, first.canvases[g.key], shared) for g in first.groups}
-            per_sample = [{k: buf[b] for k, buf in buffers.items()} for b in range(len(anchors))]
-        else:  # cameras of different sizes across the batch: one buffer per sample (collate will stack or fail)
-            per_sample = [{g.key: self._buffer(1, g.shape, lay.canvases[g.key], shared)[0] for g in lay.groups}
-                          for lay in layouts]
-        return [self._sample(a, lay, bufs) for a, lay, bufs in zip(anchors, layouts, per_sample, strict=True)]
+        count = len(anchors)
+        uniform = bool(layouts) and all(lay.signature == layouts[0].signature for lay in layouts)
+        images: dict[str, Any] = {}
+        flats: list[dict[str, np.ndarray]] = [{} for _ in anchors]
+        if uniform:
+            for g in layouts[0].groups:
+                buf = self._buffer(count, g.shape, layouts[0].canvases[g.key], shared)
+                flat = buf.numpy().reshape(count, -1, *buf.shape[1 + len(g.shape):])  # numpy: cheaper slicing
+                for b in range(count):
+                    flats[b][g.key] = flat[b]
+                images[g.key] = buf.movedim(-1, -3) if self.image_dtype == "uint8" else buf
+        else:  # cameras of different sizes across the batch: one buffer per sample (collate stacks or fails)
+            per_sample: dict[str, list[torch.Tensor]] = {g.key: [] for g in layouts[0].groups} if layouts else {}
+            for b, lay in enumerate(layouts):
+                for g in lay.groups:
+                    buf = self._buffer(1, g.shape, lay.canvases[g.key], shared)
+                    flats[b][g.key] = buf.numpy().reshape(-1, *buf.shape[1 + len(g.shape):])
+                    per_sample.setdefault(g.key, []).append((buf.movedim(-1, -3) if self.image_dtype == "uint8"
+                                                             else buf)[0])
+            images = dict(per_sample)
+        kept = np.ones(count, dtype=bool)
+        hits = np.zeros(count, dtype=np.int64)
+        decoded = np.zeros(count, dtype=np.int64)
+        hw: dict[str, list[np.ndarray]] = {key: [] for key in images}
+        rows: list[dict[str, np.ndarray | str] | None] = []
+        cache = self.loader.cache
+        for b, (anchor, lay) in enumerate(zip(anchors, layouts, strict=True)):
+            hits_before = cache.hits if cache is not None else 0
+            decoded_before = self.loader.decoded
+            sample_hw = self._fill_images(anchor, lay, flats[b])
+            hits[b] = (cache.hits if cache is not None else 0) - hits_before
+            decoded[b] = self.loader.decoded - decoded_before
+            if sample_hw is None:
+                kept[b] = False
+                rows.append(None)
+                for key, groups_hw in hw.items():
+                    groups_hw.append(np.zeros_like(groups_hw[0]) if groups_hw else _zero_hw(lay, key))
+                continue
+            for key, value in sample_hw.items():
+                hw[key].append(value)
+            rows.append(self.builder.tensors(anchor, lay.geometries))
+        data: dict[str, Any] = {"sample_id": [a.sample_id for a in anchors],
+                                "index": np.array([a.index for a in anchors], dtype=np.int64)}
+        for key, value in images.items():
+            data[key] = value
+            data[f"{key}_hw"] = torch.from_numpy(np.stack(hw[key])) if hw[key] else None
+        data.update(_stack_rows(rows))
+        data["cache_hits"] = hits
+        data["frames_decoded"] = decoded
+        return SampleBatch(data, kept)
 
     def _buffer(self, batch: int, shape: tuple[int, ...], canvas: tuple[int, int], shared: bool) -> torch.Tensor:
         w, h = canvas
@@ -350,24 +396,17 @@ class SampleAssembler:
             full, dtype = (batch, *shape, 3, h, w), torch.float32
         return self.pool.acquire(full, dtype, shared)
 
-    def _sample(self, anchor: Anchor, layout: _Layout, buffers: dict[str, torch.Tensor]) -> dict[str, Any] | None:
-        groups, geometries = layout.groups, layout.geometries
-        hits_before = self.loader.cache.hits if self.loader.cache is not None else 0
-        decoded_before = self.loader.decoded
-        sample: dict[str, Any] = {"sample_id": anchor.sample_id, "index": anchor.index}
+    def _fill_images(self, anchor: Anchor, layout: _Layout, flats: dict[str, np.ndarray]) -> dict[str, np.ndarray] | None:
+        """Decode the anchor's cameras into its slots; valid (height, width) per image key, None if dropped."""
+        hw_by_key: dict[str, np.ndarray] = {}
         try:
-            for group in groups:
-                buf = buffers[group.key]
-                flat = buf.view(-1, *buf.shape[len(group.shape):])
-                hw = np.zeros((len(group.cameras), 2), dtype=np.int64)
-                for n, (camera, geometry) in enumerate(zip(group.cameras, geometries[group.key], strict=True)):
+            for group in layout.groups:
+                flat = flats[group.key]
+                hw = np.empty((len(group.cameras), 2), dtype=np.int64)
+                for n, (camera, geometry) in enumerate(zip(group.cameras, layout.geometries[group.key], strict=True)):
                     self._fill(flat[n], camera, geometry, anchor.sample_id)
                     hw[n] = (geometry.size[1], geometry.size[0])
-                if self.image_dtype == "uint8":
-                    sample[group.key] = buf.movedim(-1, -3)
-                else:
-                    sample[group.key] = buf
-                sample[f"{group.key}_hw"] = torch.from_numpy(hw.reshape(*group.shape, 2))
+                hw_by_key[group.key] = hw.reshape(*group.shape, 2)
         except FrameReadError as exc:
             if self.on_error == "raise":
                 raise
@@ -376,29 +415,117 @@ class SampleAssembler:
                 self.drop_log.append(str(exc))
             log.warning("dropped sample %s: %s", anchor.sample_id, exc)
             return None
-        sample.update(self.builder.tensors(anchor, geometries))
-        hits = (self.loader.cache.hits if self.loader.cache is not None else 0) - hits_before
-        sample["cache_hits"] = hits
-        sample["frames_decoded"] = self.loader.decoded - decoded_before
-        return sample
+        return hw_by_key
 
-    def _fill(self, slot: torch.Tensor, camera: CameraRef, geometry: CameraGeometry, sample_id: str) -> None:
-        """Decode one camera into ``slot`` ([H, W, 3] uint8 or [3, H, W] float32), zeroing the padding."""
+    def _fill(self, slot: np.ndarray, camera: CameraRef, geometry: CameraGeometry, sample_id: str) -> None:
+        """Decode one camera into ``slot`` ([H, W, 3] uint8 or [3, H, W] float32), zeroing the padding.
+
+        NumPy throughout: no intra-op threads to contend with other workers, cheaper views.
+        """
         tw, th = geometry.size
         if self.image_dtype == "uint8":
-            region = slot[:th, :tw]
-            self.loader.load(camera, geometry, out=region.numpy(), sample_id=sample_id)
-            if th < slot.shape[0] or tw < slot.shape[1]:  # numpy: torch's zero_ wakes its thread pool
-                pixels = slot.numpy()
-                pixels[th:] = 0
-                pixels[:th, tw:] = 0
+            self.loader.load(camera, geometry, out=slot[:th, :tw], sample_id=sample_id)
+            if th < slot.shape[0] or tw < slot.shape[1]:
+                slot[th:] = 0
+                slot[:th, tw:] = 0
             return
         image = self.loader.load(camera, geometry, sample_id=sample_id)
-        pixels = slot[:, :th, :tw].numpy()  # numpy: no intra-op threads to contend with other workers
+        pixels = slot[:, :th, :tw]
         np.copyto(pixels, image.transpose(2, 0, 1))
         pixels -= self._mean
         pixels *= self._inv_std
         if th < slot.shape[1] or tw < slot.shape[2]:
-            full = slot.numpy()
-            full[:, th:] = 0
-            full[:, :th, tw:] = 0
+            slot[:, th:] = 0
+            slot[:, :th, tw:] = 0
+
+
+def _zero_hw(layout: _Layout, key: str) -> np.ndarray:
+    group = next(g for g in layout.groups if g.key == key)
+    return np.zeros((*group.shape, 2), dtype=np.int64)
+
+
+def _stack_rows(rows: list[dict[str, np.ndarray | str] | None]) -> dict[str, Any]:
+    """Builder outputs stacked across the batch: tensors [B, ...] (zeros in dropped rows), strings as lists."""
+    template = next((r for r in rows if r is not None), None)
+    if template is None:
+        return {}
+    out: dict[str, Any] = {}
+    for key, first in template.items():
+        if isinstance(first, str):
+            out[key] = [r[key] if r is not None else "" for r in rows]
+            continue
+        if all(r is not None for r in rows):
+            out[key] = torch.from_numpy(np.stack([r[key] for r in rows if r is not None]))
+        else:
+            blank = np.zeros_like(first)
+            out[key] = torch.from_numpy(np.stack([r[key] if r is not None else blank for r in rows]))
+    return out
+
+
+class SampleBatch(Sequence[dict[str, Any] | None]):
+    """The samples of one batch, stored as batch-level tensors; a sample (a dict of views) is made on access.
+
+    ``data`` maps each key to a ``[B, ...]`` tensor, a NumPy array of per-sample scalars
+    (``index``, ``cache_hits``, ``frames_decoded``; Python ints in a sample) or a list;
+    ``kept[b]`` is False for a dropped sample (None in the sequence).
+    :func:`tsfreq.training.datasets.collate` turns the whole batch into the DataLoader's
+    batch dict without building the samples; any other collate function sees a sequence
+    of sample dicts.
+    """
+
+    def __init__(self, data: dict[str, Any], kept: np.ndarray) -> None:
+        self.data = data
+        self.kept = kept
+
+    def __len__(self) -> int:
+        return len(self.kept)
+
+    @overload
+    def __getitem__(self, index: int) -> dict[str, Any] | None: ...
+
+    @overload
+    def __getitem__(self, index: slice) -> list[dict[str, Any] | None]: ...
+
+    def __getitem__(self, index: int | slice) -> dict[str, Any] | list[dict[str, Any] | None] | None:
+        if isinstance(index, slice):
+            return [self[i] for i in range(*index.indices(len(self)))]
+        if not -len(self) <= index < len(self):
+            raise IndexError(f"sample {index} out of range for a batch of {len(self)}")
+        if not self.kept[index]:
+            return None
+        sample: dict[str, Any] = {}
+        for key, value in self.data.items():
+            if value is None:
+                continue
+            item = value[index]
+            sample[key] = item.item() if isinstance(value, np.ndarray) else item
+        return sample
+
+    def collated(self) -> dict[str, Any]:
+        """The batch dict of the kept samples (tensors [K, ...], lists), plus ``dropped``."""
+        kept_rows = np.flatnonzero(self.kept)
+        dropped = len(self) - len(kept_rows)
+        if len(kept_rows) == 0:
+            return {"sample_id": [], "dropped": dropped}
+        every = dropped == 0
+        index = torch.from_numpy(kept_rows)
+        out: dict[str, Any] = {}
+        for key, value in self.data.items():
+            if value is None:
+                continue
+            if isinstance(value, np.ndarray):
+                out[key] = torch.from_numpy(value if every else value[kept_rows])
+            elif isinstance(value, torch.Tensor):
+                out[key] = value if every else value.index_select(0, index)
+            elif value and isinstance(value[0], torch.Tensor):  # per-sample image buffers of mixed layouts
+                shapes = sorted({tuple(value[i].shape) for i in kept_rows})
+                if len(shapes) > 1:
+                    ids = [self.data["sample_id"][i] for i in kept_rows]
+                    raise InputError(f"cannot batch {key!r}: samples {ids[0]} ... {ids[-1]} have image tensors of "
+                                     f"shapes {shapes}; give the dataset an ImageSpec whose size does not depend on "
+                                     "the camera, or use batch_size=1")
+                out[key] = torch.stack([value[i] for i in kept_rows])
+            else:
+                out[key] = list(value) if every else [value[i] for i in kept_rows]
+        out["dropped"] = dropped
+        return out
