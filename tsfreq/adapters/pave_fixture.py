@@ -113,27 +113,31 @@ def _intent(drive: Drive, t_s: float) -> int:
     return 1
 
 
-def _image(frame: int, camera: int, lateral: float, rng: np.random.Generator) -> bytes:
-    """A small road-like JPEG whose lane markings move with the lateral offset."""
-    img = np.empty((IMAGE_H, IMAGE_W, 3), np.uint8)
-    img[: IMAGE_H // 2] = (200 - 20 * camera, 170, 120)  # sky
-    img[IMAGE_H // 2 :] = (70, 70, 70)  # road
-    centre = IMAGE_W // 2 + int(round(6 * lateral)) + (camera - 1) * 10
+def _image(frame: int, camera: int, lateral: float, rng: np.random.Generator,
+           size: tuple[int, int] = (IMAGE_W, IMAGE_H)) -> bytes:
+    """A road-like JPEG whose lane markings move with the lateral offset (drawn for 64 px wide, scaled)."""
+    width, height = size
+    k = width / IMAGE_W
+    img = np.empty((height, width, 3), np.uint8)
+    img[: height // 2] = (200 - 20 * camera, 170, 120)  # sky
+    img[height // 2 :] = (70, 70, 70)  # road
+    centre = width // 2 + int(round(k * (6 * lateral + (camera - 1) * 10)))
     for lane in (-24, 0, 24):
-        x = centre + lane
+        x = centre + int(round(k * lane))
         dash = (frame // 4) % 2
-        cv2.line(img, (x, IMAGE_H - 1), (IMAGE_W // 2 + lane // 4, IMAGE_H // 2), (240, 240, 240), 1 + dash)
+        cv2.line(img, (x, height - 1), (width // 2 + int(round(k * lane / 4)), height // 2), (240, 240, 240),
+                 max(1, int(round(k * (1 + dash)))))
     noisy: np.ndarray = cv2.add(img, rng.integers(0, 12, img.shape, dtype=np.uint8))
     ok, buf = cv2.imencode(".jpg", noisy, [cv2.IMWRITE_JPEG_QUALITY, 70])
     assert ok
     return bytes(buf.tobytes())
 
 
-def _calibration(camera: int, style: int) -> dict[str, object]:
+def _calibration(camera: int, style: int, size: tuple[int, int] = (IMAGE_W, IMAGE_H)) -> dict[str, object]:
     # K for the published image size (the release's images are smaller than the 2592x1944 sensor)
-    scale = IMAGE_W / 2592.0
+    scale = size[0] / 2592.0
     fx = (2800.0 if CAMERAS[camera] == "front_tele" else 1400.0) * scale
-    k = [[round(fx, 6), 0.0, IMAGE_W / 2.0], [0.0, round(fx, 6), IMAGE_H / 2.0], [0.0, 0.0, 1.0]]
+    k = [[round(fx, 6), 0.0, size[0] / 2.0], [0.0, round(fx, 6), size[1] / 2.0], [0.0, 0.0, 1.0]]
     yaw = {0: 0.0, 1: 0.0, 2: 0.9, 3: -0.9}[camera]
     c, s = float(np.cos(yaw)), float(np.sin(yaw))
     # camera (z forward, x right, y down) to vehicle (x forward, y left, z up)
@@ -154,7 +158,8 @@ def _filename_time(ms: int) -> str:
     return moment.strftime("%Y%m%d_%H%M%S.") + f"{ms % 1000:03d}"
 
 
-def _drive_groups(drive: Drive, drive_index: int, image_dir: Path, rng: np.random.Generator) -> list[dict]:
+def _drive_groups(drive: Drive, drive_index: int, image_dir: Path, rng: np.random.Generator,
+                  size: tuple[int, int] = (IMAGE_W, IMAGE_H)) -> list[dict]:
     n_frames = int(round(drive.duration_s * FPS))
     frame_t = np.round(np.arange(n_frames) * 1000.0 / FPS).astype(np.int64)  # ms from start
     keep = np.ones(n_frames, bool)
@@ -206,12 +211,12 @@ def _drive_groups(drive: Drive, drive_index: int, image_dir: Path, rng: np.rando
                 continue  # some groups have fewer than four frames
             name = f"{fgid}_{_filename_time(stamp)}_{camera}_1080.jpg"
             if not (i % 97 == 11 and camera == "left_wide"):  # a few listed images absent on disk
-                (image_dir / name).write_bytes(_image(int(i), cam, float(frame_track["y"][i]), rng))
+                (image_dir / name).write_bytes(_image(int(i), cam, float(frame_track["y"][i]), rng, size))
             frames.append(
                 {
                     "image_name": name,
                     "camera_type": camera,
-                    "camera_calibration": _calibration(cam, 2 if i % 151 == 7 else int(i + cam) % 2),
+                    "camera_calibration": _calibration(cam, 2 if i % 151 == 7 else int(i + cam) % 2, size),
                     "annotations": [],
                 }
             )
@@ -227,8 +232,14 @@ def _drive_groups(drive: Drive, drive_index: int, image_dir: Path, rng: np.rando
     return groups
 
 
-def generate(out: Path) -> Path:
-    """Write the sample under ``out`` (atomically) and return the dataset root."""
+def generate(out: Path, image_size: tuple[int, int] = (IMAGE_W, IMAGE_H),
+             drives: tuple[Drive, ...] = DRIVES) -> Path:
+    """Write the sample under ``out`` (atomically) and return the dataset root.
+
+    The bundled sample uses the defaults. ``image_size`` (width, height) draws the same
+    scenes at another size, such as the release's 1440x1080, and ``drives`` picks other
+    drives; benchmarks use both to time decoding at real image sizes.
+    """
     out = Path(out)
     root = out / "PAVE_sample"
     out.mkdir(parents=True, exist_ok=True)
@@ -238,8 +249,8 @@ def generate(out: Path) -> Path:
         image_dir.mkdir()
         rng = np.random.default_rng(20240501)
         groups: list[dict] = []
-        for index, drive in enumerate(DRIVES):
-            groups.extend(_drive_groups(drive, index, image_dir, rng))
+        for index, drive in enumerate(drives):
+            groups.extend(_drive_groups(drive, index, image_dir, rng, (int(image_size[0]), int(image_size[1]))))
         # publication order is not time order across drives
         order = sorted(range(len(groups)), key=lambda g: (groups[g]["framegroup_id"][2:7], g))
         data = [groups[g] for g in order]
