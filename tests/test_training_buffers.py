@@ -155,16 +155,23 @@ def test_small_tensors_travel_by_value_and_large_ones_in_shared_memory() -> None
 
 
 def test_forwarding_a_lent_batch_from_the_main_process_pins_its_buffer(e2e_part: Path, pave_root: Path) -> None:
-    ds = ManifestDataset(e2e_part, pave_root, image_dtype="uint8", reuse_buffers=2)
-    loader = DataLoader(ds, batch_size=2, sampler=range(4), num_workers=1, collate_fn=collate)
-    first = next(iter(loader))
+    expected = expected_batches(e2e_part, pave_root, 8)
+    ds = ManifestDataset(e2e_part, pave_root, image_dtype="uint8", reuse_buffers=4)
+    loader = DataLoader(ds, batch_size=2, sampler=range(16), num_workers=1, collate_fn=_collate_with_pool_stats,
+                        prefetch_factor=1)
+    batches = iter(loader)
+    first = next(batches)
     entry = buffers._RECEIVED_BY_ADDRESS[first["images"].untyped_storage().data_ptr()]
-    assert not entry.pinned
     ForkingPickler.dumps(first["images"])  # what a torch.multiprocessing queue to a third process does
-    assert entry.pinned
-    del first
-    buffers.release_dead()
-    assert any(e is entry for e in buffers._RECEIVED.values())  # never released
+    assert entry.pinned  # (its owner is told through the release array; it may have reacted already)
+    assert all(e is not entry for e in buffers._RECEIVED.values())  # never to be released
+    kept = first["images"].clone()
+    stats: dict[str, Any] = {}
+    for batch, want in zip(batches, expected[1:], strict=True):  # each dropped in turn: the others are recycled
+        assert torch.equal(batch["images"], want)
+        stats = batch["pool"]
+    assert torch.equal(first["images"], kept) and torch.equal(kept, expected[0])
+    assert stats["forgotten"] >= 1 and stats["reused"] > 0
 
 
 def test_a_pool_pickles_as_its_settings_and_starts_empty() -> None:

@@ -20,8 +20,11 @@ How a buffer is known to be free:
   died into a small shared array of the worker, and only then may the worker reuse the
   buffer. A buffer that left its process by any other path (its tensors copied, or
   pickled before the wrapper was installed) is never reused: the pool forgets it.
-* The main process forwarding a lent tensor to yet another process pins the buffer for
-  good (the third process's references are invisible to the main process).
+* The main process forwarding a lent tensor to yet another process pins the buffer: the
+  third process's references are invisible to the main process, so it writes the negated
+  generation instead, and the owner drops the buffer from its pool (the memory lives on
+  while anyone holds it). An in-process buffer pickled for another process is dropped
+  from its pool the same way.
 
 When no buffer is free the pool allocates a new one (up to ``max_slots`` buffers and
 ``max_bytes`` in all per process, then unpooled ones), so recycling never blocks and never
@@ -140,7 +143,10 @@ class BufferPool:
             return empty_tensor(shape, dtype, shared)
         release = self._release.numpy() if self._release is not None else None
         for slot in list(self._slots):
-            if slot.pinned or slot.in_use():
+            if slot.pinned or (slot.shared and release is not None and release[slot.index] == -slot.generation):
+                self._forget(slot)  # sent on to where its release cannot be seen: leave it to its holders
+                continue
+            if slot.in_use():
                 continue
             if slot.shared and not slot.lent:  # handed out, not in use here, never seen leaving: unknown fate
                 self._forget(slot)
@@ -267,8 +273,16 @@ def _reduce_tensor(tensor: torch.Tensor) -> tuple[Any, tuple[Any, ...]]:
         slot.lent = True
         return _receive_leased, (rebuild, args, slot.release, slot.index, slot.generation)
     received = _RECEIVED_BY_ADDRESS.get(address)
-    if received is not None:  # the main process forwarding a lent batch: never release it
-        received.pinned = True
+    if received is not None:  # the main process forwarding a lent batch: tell its owner never to reuse it
+        with _received_lock:
+            if not received.pinned:
+                received.pinned = True
+                received.release.numpy()[received.index] = -received.generation
+                _RECEIVED.pop((received.release.untyped_storage().data_ptr(), received.index, received.generation),
+                              None)
+                for other in received.addresses:
+                    if _RECEIVED_BY_ADDRESS.get(other) is received:
+                        del _RECEIVED_BY_ADDRESS[other]
     return rebuild, args
 
 

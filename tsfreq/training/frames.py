@@ -308,9 +308,9 @@ class FrameSource:
 
     def path(self, uri: str) -> str:
         """``uri`` under the root; uris that are absolute or climb out of the root are refused."""
-        if not uri or uri.startswith("/") or ".." in uri.split("/"):
+        if not uri or uri[0] == "/" or (".." in uri and ".." in uri.split("/")):
             raise ValueError(f"uri {uri!r} is not a path inside the dataset root")
-        return os.path.join(self._root, uri)
+        return f"{self._root}/{uri}"
 
     def read(self, camera: CameraRef) -> bytes:
         """The JPEG bytes of ``camera``; OSError/ValueError with the reason otherwise."""

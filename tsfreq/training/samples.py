@@ -1,6 +1,11 @@
 """Sample builders: one manifest anchor -> the dict of tensors a model family consumes.
 
-Every builder returns, besides its own keys listed below, ``sample_id`` (str), ``index``
+A batch of anchors is assembled at once (:class:`SampleAssembler`) into a
+:class:`SampleBatch`: images decoded into one buffer per key, everything else stacked
+once, so a DataLoader batch costs no per-sample tensors; indexing it gives the sample
+dicts described here (views into the batch tensors).
+
+Every sample has, besides its contract's keys listed below, ``sample_id`` (str), ``index``
 (int, the partition row), ``cache_hits`` and ``frames_decoded`` (ints, this sample's
 frames served from the frame cache or decoded). Images are RGB, ``[..., 3, H, W]``:
 float32 normalised with the contract's mean/std (``image_dtype="float32"``), or uint8
@@ -43,6 +48,7 @@ ego frame (x forward, y left, metres; heading in radians).
 
 from __future__ import annotations
 
+import functools
 import logging
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -322,7 +328,7 @@ class SampleAssembler:
                 if camera.width <= 0 or camera.height <= 0:
                     raise InputError(f"sample {anchor.sample_id}: camera {camera.name} has no image size in the "
                                      "manifest")
-                geos.append(self.spec.geometry(camera.width, camera.height))
+                geos.append(_geometry(self.spec, camera.width, camera.height))
             geometries[group.key] = geos
             canvases[group.key] = self.spec.canvas([g.size for g in geos])
         return _Layout(groups, geometries, canvases)
@@ -437,6 +443,12 @@ class SampleAssembler:
         if th < slot.shape[1] or tw < slot.shape[2]:
             slot[:, th:] = 0
             slot[:, :th, tw:] = 0
+
+
+@functools.lru_cache(maxsize=4096)
+def _geometry(spec: ImageSpec, width: int, height: int) -> CameraGeometry:
+    """``spec.geometry`` memoised: a partition has a handful of camera sizes and millions of lookups."""
+    return spec.geometry(width, height)
 
 
 def _zero_hw(layout: _Layout, key: str) -> np.ndarray:
