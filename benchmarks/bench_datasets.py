@@ -1,15 +1,23 @@
 """Frames per second of the e2edriver Dataset against a bare decode loop over the same JPEG bytes.
 
-Two sources: the five real camera JPEGs of ../shared/data/waymo/pvps_data_one_frame.tfrecord
+Three sources: the five real camera JPEGs of ../shared/data/waymo/pvps_data_one_frame.tfrecord
 (read in place through byte ranges into the record, as the Waymo adapter's manifests
-address them; skipped cleanly where the file is absent) and the bundled PAVE sample.
-Two sizes: full resolution (spec scale 1) and the contract's reduced size (1/4, decoded
-in the DCT domain). The Dataset runs under a DataLoader with 1 and 2 workers, uint8
-output (normalisation on the GPU) and, for reference, float32 output normalised on the
-CPU. The baseline is the faster of simplejpeg and OpenCV decoding the same bytes from
-memory, one core, in the same run. Rates are medians over rounds; each round times the
-bare loops and every configuration back to back, and ratios are medians of the per-round
-ratios, so that load from other users of a shared machine hits both sides alike.
+address them; skipped cleanly where the file is absent); the bundled PAVE sample (64x48
+images, one file each); and the PAVE fixture generator's scenes drawn at the release's
+1440x1080 (one 2 s drive, generated here). Two sizes: full resolution (spec scale 1) and
+the contract's reduced size (1/4, decoded in the DCT domain). The Dataset runs under a
+DataLoader with 1 and 2 workers and uint8 output (normalisation on the GPU), with its
+default recycled batch buffers; for reference also with fresh buffers per batch
+(``reuse_buffers=0``) and with float32 output normalised on the CPU. The baseline is the
+faster of simplejpeg and OpenCV decoding the same bytes from memory, one core, in the same
+run. Rates are medians over rounds; in each round every configuration runs right after a
+run of the bare loop, and its ratio is the median of those paired ratios (the table also
+shows their interquartile range), so that load or clock changes on a shared machine hit
+both sides alike.
+
+The target (>= 0.9 of the bare loop with one worker) is judged on the real-size sources.
+The 64x48 sample decodes in 10-20 us a frame, less than opening its file takes, so its
+ratio measures per-frame overhead, not decoding; it is reported, not judged.
 
 Also reports the frame-cache hit rate of the multi-frame contracts at 10 Hz versus 2 Hz.
 
@@ -39,6 +47,7 @@ import pyarrow.parquet as pq
 
 from tsfreq.manifests.contracts import load_contracts
 from tsfreq.schema import MANIFEST
+from tsfreq.training.buffers import DEFAULT_MAX_SLOTS
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 WAYMO_RECORD = SHARED / "data" / "waymo" / "pvps_data_one_frame.tfrecord"
@@ -137,11 +146,18 @@ def write_partition(folder: Path, model: str, cameras: list[dict[str, Any]], anc
 # --------------------------------------------------------------------------- timing
 
 
+MIN_SECONDS = 1.0
+
+
 def rate(run: Callable[[], int]) -> float:
-    """(items returned by ``run``) / seconds it took."""
+    """Items per second of ``run`` (which returns how many it did), called until MIN_SECONDS have passed."""
     start = time.perf_counter()
-    items = run()
-    return items / (time.perf_counter() - start)
+    items = 0
+    while True:
+        items += run()
+        elapsed = time.perf_counter() - start
+        if elapsed >= MIN_SECONDS:
+            return items / elapsed
 
 
 def bare_loops(blobs: list[bytes], reduction: int) -> dict[str, Callable[[], int]]:
@@ -177,6 +193,38 @@ def bare_loops(blobs: list[bytes], reduction: int) -> dict[str, Callable[[], int
     return loops
 
 
+def ring_loop(blobs: list[bytes], reduction: int, batch_frames: int, buffers: int = 5) -> Callable[[], int] | None:
+    """simplejpeg decoding the same bytes into a ring of batch-sized destinations, as any batching loader must.
+
+    The bare loop decodes every frame into the same freed-and-reused block, which stays in
+    the CPU cache; a loader writes each frame of a batch to its own memory. The ratio of
+    this loop to the bare one is the ceiling that destination cost puts on any loader.
+    """
+    try:
+        import simplejpeg
+    except ImportError:
+        return None
+    from tsfreq.training.frames import jpeg_size
+
+    sizes = [jpeg_size(b) for b in blobs]
+    shapes = [(math.ceil(h / reduction), math.ceil(w / reduction), 3) for w, h in sizes]
+    largest = (max(s[0] for s in shapes), max(s[1] for s in shapes), 3)
+    ring = np.empty((buffers, batch_frames, *largest), np.uint8)
+    ring.fill(1)  # touch every page now, not inside the timed loop
+    mins = [(s[1], s[0]) if reduction > 1 else (0, 0) for s in shapes]
+
+    def run() -> int:
+        for k, (blob, shape, (mw, mh)) in enumerate(zip(blobs, shapes, mins, strict=True)):
+            out = ring[(k // batch_frames) % buffers, k % batch_frames, : shape[0], : shape[1]]
+            if out.flags.c_contiguous:
+                simplejpeg.decode_jpeg(blob, colorspace="RGB", min_width=mw, min_height=mh, buffer=out)
+            else:
+                simplejpeg.decode_jpeg(blob, colorspace="RGB", min_width=mw, min_height=mh)
+        return len(blobs)
+
+    return run
+
+
 def dataset_epoch(partition: Path, root: Path, spec: Any, workers: int, image_dtype: str, decoder: str, batch: int,
                   reuse: int) -> Callable[[], int]:
     """One epoch of the Dataset under a DataLoader with persistent workers, returning the frames decoded.
@@ -201,13 +249,13 @@ def dataset_epoch(partition: Path, root: Path, spec: Any, workers: int, image_dt
     return epoch
 
 
+DEFAULT = DEFAULT_MAX_SLOTS
 CONFIGS = (
-    # (column, DataLoader workers, image dtype, batch buffers each worker recycles)
-    ("1w", 1, "uint8", 0),
-    ("2w", 2, "uint8", 0),
-    ("1w_reuse", 1, "uint8", 4),
-    ("2w_reuse", 2, "uint8", 4),
-    ("1w_float32_reuse", 1, "float32", 4),
+    # (column, DataLoader workers, image dtype, batch buffers each worker may recycle)
+    ("1w", 1, "uint8", DEFAULT),
+    ("2w", 2, "uint8", DEFAULT),
+    ("1w_fresh", 1, "uint8", 0),
+    ("1w_float32", 1, "float32", DEFAULT),
 )
 SIZES = (
     # (name, spec, DCT reduction of the bare loop, batch size)
@@ -219,9 +267,9 @@ SIZES = (
 def throughput(name: str, partition: Path, root: Path, blobs: list[bytes], repeats: int) -> list[dict[str, Any]]:
     """Rows of the throughput table for one source, at full and at the contract's reduced size.
 
-    The machine may be shared, so each round times the bare loops and every Dataset
-    configuration back to back, and a configuration's ratio is the median over rounds of
-    its rate over the same round's bare rate.
+    The machine may be shared or noisy, so each round times every Dataset configuration
+    right after a run of the bare loop, and a configuration's ratio is the median over
+    rounds of its rate over that bare rate (with the interquartile range of those ratios).
     """
     from tsfreq.training.frames import ImageSpec
     from tsfreq.training.samples import IMAGE_SPECS
@@ -237,24 +285,42 @@ def throughput(name: str, partition: Path, root: Path, blobs: list[bytes], repea
         fastest = max(trial, key=lambda k: statistics.median(trial[k]))
         epochs = {column: dataset_epoch(partition, root, spec, workers, dtype, fastest, batch, reuse)
                   for column, workers, dtype, reuse in CONFIGS}
+        frames_per_anchor = max(1, len(blobs) // max(1, _rows(partition)))
+        ring = ring_loop(blobs, reduction, batch * frames_per_anchor)
+        ring_ratios: list[float] = []
         bare: dict[str, list[float]] = {dec: [] for dec in loops}
         rates: dict[str, list[float]] = {column: [] for column in epochs}
+        ratios: dict[str, list[float]] = {column: [] for column in epochs}
         for _ in range(repeats):
             for dec, loop in loops.items():
-                bare[dec].append(rate(loop))
-            for column, epoch in epochs.items():
+                if dec != fastest:
+                    bare[dec].append(rate(loop))
+            if ring is not None:
+                base = rate(loops[fastest])
+                ring_ratios.append(rate(ring) / base)
+            for column, epoch in epochs.items():  # each configuration right after its own bare run
+                base = rate(loops[fastest])
+                bare[fastest].append(base)
                 rates[column].append(rate(epoch))
+                ratios[column].append(rates[column][-1] / base)
         row: dict[str, Any] = {
             "source": name, "size": size, "frames": len(blobs), "batch_size": batch, "decoder": fastest,
             "bare_fps": statistics.median(bare[fastest]),
             "bare_fps_by_decoder": {dec: statistics.median(v) for dec, v in bare.items()},
         }
+        row["ring_ceiling"] = statistics.median(ring_ratios) if ring_ratios else None
         for column, values in rates.items():
             row[f"dataset_{column}_fps"] = statistics.median(values)
-            row[f"ratio_{column}"] = statistics.median(v / b for v, b in zip(values, bare[fastest], strict=True))
+            row[f"ratio_{column}"] = statistics.median(ratios[column])
+            quartiles = statistics.quantiles(ratios[column], n=4) if len(ratios[column]) > 1 else [ratios[column][0]] * 3
+            row[f"ratio_{column}_iqr"] = [quartiles[0], quartiles[2]]
         rows.append(row)
         del epochs  # ends the persistent workers of this size
     return rows
+
+
+def _rows(partition: Path) -> int:
+    return int(pq.ParquetFile(partition / "manifest.parquet").metadata.num_rows)
 
 
 # --------------------------------------------------------------------------- sources
@@ -280,25 +346,39 @@ def waymo_source(tmp: Path, anchors: int) -> tuple[Path, Path, list[bytes]] | No
     return part, WAYMO_RECORD.parent, blobs
 
 
-def pave_manifests(tmp: Path) -> Path:
+def pave_manifests(tmp: Path, root: Path | None = None, name: str = "pave",
+                   models: tuple[str, ...] = ("e2edriver", "tiny-ssr", "autovla"),
+                   hz: tuple[float, ...] = (2.0, 10.0)) -> Path:
     from tsfreq.manifests.builder import BuildOptions, build_manifests
 
-    out = tmp / "pave"
-    build_manifests(BuildOptions(dataset="pave", hz=[2.0, 10.0], out=out,
-                                 models=["e2edriver", "tiny-ssr", "autovla"]))
+    out = tmp / name
+    build_manifests(BuildOptions(dataset="pave", hz=list(hz), out=out, root=root, models=list(models)))
     return out
 
 
-def pave_source(out: Path) -> tuple[Path, Path, list[bytes]]:
+def pave_source(out: Path, root: Path | None = None) -> tuple[Path, Path, list[bytes]]:
     from tsfreq.sample_data import bundled_root
     from tsfreq.training.anchors import AnchorTable, open_partition
 
-    root = bundled_root("pave")
+    root = root or bundled_root("pave")
     part = out / "dataset=pave/model=e2edriver/split=train/hz=10"
     table = AnchorTable(open_partition(part).read())
     blobs = [(root / c.uri).read_bytes() for i in range(len(table)) for f in table.anchor(i).context_frames
              for c in f.cameras]
     return part, root, blobs
+
+
+RELEASE_SIZE = (1440, 1080)
+
+
+def pave_release_size_source(tmp: Path) -> tuple[Path, Path, list[bytes]]:
+    """The fixture's scenes at the PAVE release's image size: one 2 s drive (about 240 JPEGs)."""
+    from tsfreq.adapters import pave_fixture
+
+    drive = pave_fixture.Drive("bench", 1_714_557_600_000, 2.0, "straight", 12.0, "a")
+    root = pave_fixture.generate(tmp / "pave-1080-data", image_size=RELEASE_SIZE, drives=(drive,))
+    out = pave_manifests(tmp, root, "pave-1080", models=("e2edriver",), hz=(10.0,))
+    return pave_source(out, root)
 
 
 SMALL_CACHE = 16 << 20
@@ -354,13 +434,15 @@ def cache_rates(out: Path) -> list[dict[str, Any]]:
 
 def _table(rows: list[dict[str, Any]]) -> str:
     cols = [c[0] for c in CONFIGS]
-    head = f"{'source':<7}{'size':<6}{'frames':>7}{'batch':>6}  {'decoder':<11}{'bare':>8}" + "".join(
-        f"{c:>18}" for c in cols)
+    head = f"{'source':<10}{'size':<6}{'frames':>7}{'batch':>6}  {'decoder':<11}{'bare':>8}{'ceiling':>8}" + "".join(
+        f"{c:>26}" for c in cols)
     lines = [head, "-" * len(head)]
     for r in rows:
-        cells = "".join(f"{r[f'dataset_{c}_fps']:>10.1f} ({r[f'ratio_{c}']:.2f})" for c in cols)
-        lines.append(f"{r['source']:<7}{r['size']:<6}{r['frames']:>7}{r['batch_size']:>6}  {r['decoder']:<11}"
-                     f"{r['bare_fps']:>8.1f}{cells}")
+        cells = "".join(f"{r[f'dataset_{c}_fps']:>9.1f} {r[f'ratio_{c}']:.2f} [{r[f'ratio_{c}_iqr'][0]:.2f}-"
+                        f"{r[f'ratio_{c}_iqr'][1]:.2f}]" for c in cols)
+        ceiling = f"{r['ring_ceiling']:>8.2f}" if r["ring_ceiling"] is not None else f"{'-':>8}"
+        lines.append(f"{r['source']:<10}{r['size']:<6}{r['frames']:>7}{r['batch_size']:>6}  {r['decoder']:<11}"
+                     f"{r['bare_fps']:>8.1f}{ceiling}{cells}")
     return "\n".join(lines)
 
 
@@ -368,7 +450,9 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="fewer repeats and anchors")
     args = parser.parse_args()
-    repeats = 3 if args.quick else 7
+    global MIN_SECONDS
+    repeats = 3 if args.quick else 9
+    MIN_SECONDS = 0.5 if args.quick else 1.0
     with tempfile.TemporaryDirectory(prefix="tsfreq-bench-") as tmp_name:
         tmp = Path(tmp_name)
         rows: list[dict[str, Any]] = []
@@ -377,13 +461,16 @@ def main() -> int:
             print(f"skipping the Waymo part: {WAYMO_RECORD} not found", file=sys.stderr)
         else:
             rows += throughput("waymo", *waymo, repeats=repeats)
+        rows += throughput("pave1080", *pave_release_size_source(tmp), repeats=repeats)
         pave_out = pave_manifests(tmp)
         rows += throughput("pave", *pave_source(pave_out), repeats=repeats)
         cache = cache_rates(pave_out)
 
-    print("e2edriver Dataset under a DataLoader, frames/s (median ratio to the bare decode loop of the same bytes, "
-          "one core, timed in the same rounds)")
-    print("columns: workers, output dtype (uint8 unless noted), reuse = 4 recycled batch buffers per worker")
+    print("e2edriver Dataset under a DataLoader: frames/s, median ratio to the bare decode loop of the same bytes "
+          "(one core, paired runs) and [interquartile range of the ratio]")
+    print("columns: ceiling = simplejpeg into batch-sized destinations / bare (what writing each frame to its own "
+          "memory costs any loader); DataLoader workers; fresh = a new batch buffer per batch (reuse_buffers=0); "
+          "float32 = normalised on the CPU; otherwise uint8 with the default recycled buffers")
     print(_table(rows))
     print()
     print(f"frame cache hit rate over one epoch (PAVE; bound = repeated frame references; "
@@ -394,18 +481,18 @@ def main() -> int:
         print(f"{c['model']:<11}{c['hz']:>4}{c['anchors']:>9}{c['bound']:>8.3f}{c['sequential_small_cache']:>12.3f}"
               f"{c['streaming_small_cache']:>11.3f}{c['shuffled_small_cache']:>10.3f}"
               f"{c['shuffled_default_cache']:>18.3f}")
-    targets = [r for r in rows if r["source"] == "waymo"] or rows
+    targets = [r for r in rows if r["source"] != "pave"]
     result = {
         "benchmark": "datasets",
         "cpu_count": os.cpu_count(),
         "repeats": repeats,
         "throughput": rows,
         "cache_hit_rate": cache,
+        "judged_sources": sorted({r["source"] for r in targets}),
         "min_ratio_1w": min(r["ratio_1w"] for r in targets),
-        "min_ratio_1w_reuse": min(r["ratio_1w_reuse"] for r in targets),
+        "min_ratio_2w": min(r["ratio_2w"] for r in targets),
         "target_ratio": 0.9,
         "meets_target_1w": all(r["ratio_1w"] >= 0.9 for r in targets),
-        "meets_target_1w_reuse": all(r["ratio_1w_reuse"] >= 0.9 for r in targets),
     }
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
     line = json.dumps(result, sort_keys=True)
