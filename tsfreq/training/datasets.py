@@ -230,10 +230,13 @@ def _dense_strides(t: torch.Tensor) -> list[int]:
 def collate(samples: Sequence[dict[str, Any] | None]) -> dict[str, Any]:
     """Batch samples from the tsfreq datasets (pass as ``collate_fn``).
 
-    Dropped samples (None) are left out and counted in ``batch["dropped"]``; image tensors
-    that are already slices of one batch buffer are returned as that buffer (no copy);
-    everything else goes through torch's default collation. A batch whose samples were all
-    dropped is ``{"sample_id": [], "dropped": n}``.
+    A :class:`~tsfreq.training.samples.SampleBatch` (what ``__getitems__`` returns) becomes
+    the batch dict directly, with no per-sample tensors. For a list of samples (the
+    streaming dataset's), tensors that are already consecutive slices of one batch tensor
+    are returned as that tensor (no copy), other tensors are stacked, everything else goes
+    through torch's default collation. Either way dropped samples (None) are left out and
+    counted in ``batch["dropped"]``; a batch whose samples were all dropped is
+    ``{"sample_id": [], "dropped": n}``.
     """
     if isinstance(samples, SampleBatch):  # a whole batch from __getitems__: no per-sample tensors at all
         return samples.collated()
