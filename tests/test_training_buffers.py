@@ -80,12 +80,14 @@ def test_held_batches_stay_intact_in_process_and_with_workers(e2e_part: Path, pa
         assert all(torch.equal(v, e[1, 0]) for v, e in zip(views, expected, strict=True)), workers
 
 
-def _collate_with_pool_stats(samples: list[Any]) -> dict[str, Any]:
-    batch = collate(samples)
+def _worker_pool_stats() -> dict[str, Any]:
     info = get_worker_info()
     assert info is not None
-    batch["pool"] = info.dataset.assembler.pool.stats()  # type: ignore[attr-defined]
-    return batch
+    return info.dataset.assembler.pool.stats()  # type: ignore[attr-defined, no-any-return]
+
+
+def _collate_with_pool_stats(samples: list[Any]) -> dict[str, Any]:
+    return {**collate(samples), "pool": _worker_pool_stats()}
 
 
 def test_a_worker_recycles_buffers_once_the_main_process_lets_go(e2e_part: Path, pave_root: Path) -> None:
@@ -99,33 +101,27 @@ def test_a_worker_recycles_buffers_once_the_main_process_lets_go(e2e_part: Path,
     assert last["reused"] > 0 and last["allocated"] <= 6 and last["unpooled"] == 0
 
 
-def test_a_worker_never_recycles_a_buffer_that_left_untracked(e2e_part: Path, pave_root: Path) -> None:
-    """A collate_fn of the user's own that passes the image views on: the pool cannot see them go."""
+def test_a_collate_of_the_users_own_that_passes_views_on_is_tracked_too(e2e_part: Path, pave_root: Path) -> None:
+    """Not tsfreq's collate: a plain list of the image views. The wrapped tensor reducer still sees them leave."""
 
-    def leaky(samples: list[Any]) -> dict[str, Any]:
-        out = {"images": [s["images"] for s in samples]}  # plain list of views, not tsfreq's collate
-        info = get_worker_info()
-        assert info is not None
-        out["pool"] = info.dataset.assembler.pool.stats()  # type: ignore[attr-defined]
-        return out
+    def views(samples: list[Any]) -> dict[str, Any]:
+        return {"images": [s["images"] for s in samples], "pool": _worker_pool_stats()}
 
     expected = expected_batches(e2e_part, pave_root, 10)
-    ds = ManifestDataset(e2e_part, pave_root, image_dtype="uint8", reuse_buffers=2)
-    loader = DataLoader(ds, batch_size=2, sampler=range(20), num_workers=1, collate_fn=leaky)
-    held = list(loader)
-    for batch, want in zip(held, expected, strict=True):
+    ds = ManifestDataset(e2e_part, pave_root, image_dtype="uint8", reuse_buffers=4)
+    loader = DataLoader(ds, batch_size=2, sampler=range(20), num_workers=1, collate_fn=views)
+    last: dict[str, Any] = {}
+    for batch, want in zip(loader, expected, strict=True):
         assert torch.equal(torch.stack(batch["images"]), want)
-    # the views went through the wrapped tensor reducer, so they were tracked: all held, none reused
-    assert held[-1]["pool"]["reused"] == 0 and held[-1]["pool"]["forgotten"] == 0
+        last = batch["pool"]
+    assert last["reused"] > 0 and last["forgotten"] == 0
+    held = list(loader)  # and all kept: none reused, all intact
+    assert all(torch.equal(torch.stack(b["images"]), e) for b, e in zip(held, expected, strict=True))
 
 
-def test_a_copying_collate_makes_the_pool_forget_nothing_wrong(e2e_part: Path, pave_root: Path) -> None:
+def test_a_copying_collate_makes_the_pool_forget_its_buffers(e2e_part: Path, pave_root: Path) -> None:
     def copying(samples: list[Any]) -> dict[str, Any]:
-        batch = default_collate([{"images": s["images"]} for s in samples])
-        info = get_worker_info()
-        assert info is not None
-        batch["pool"] = info.dataset.assembler.pool.stats()  # type: ignore[attr-defined]
-        return batch
+        return {**default_collate([{"images": s["images"]} for s in samples]), "pool": _worker_pool_stats()}
 
     expected = expected_batches(e2e_part, pave_root, 8)
     ds = ManifestDataset(e2e_part, pave_root, image_dtype="uint8", reuse_buffers=2)
