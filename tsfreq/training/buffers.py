@@ -172,7 +172,7 @@ class BufferPool:
                 self._release.zero_()
             else:
                 self._release[index] = 0
-            _install_reducer()
+            install_reducer()
         tensor = empty_tensor(shape, dtype, shared)
         slot = _Slot(tensor, tensor.untyped_storage(), key, index, release=self._release if shared else None)
         slot.baseline = _use_count(slot.storage)
@@ -225,12 +225,11 @@ def _in_worker() -> bool:
 
 
 def install_reducer() -> None:
-    """Install the leasing (and small-tensor by-value) tensor reducer in this process (idempotent)."""
-    _install_reducer()
+    """Wrap the ForkingPickler reducers of torch's tensor types with :func:`_reduce_tensor` (once per process).
 
-
-def _install_reducer() -> None:
-    """Wrap the ForkingPickler reducers of torch's tensor types with :func:`_reduce_tensor` (once)."""
+    That reducer leases pooled buffers and, in a DataLoader worker, sends small private
+    tensors by value; every other tensor goes through torch's own reducer unchanged.
+    """
     global _installed
     if _installed:
         return
@@ -239,7 +238,7 @@ def _install_reducer() -> None:
             return
         from multiprocessing.reduction import ForkingPickler
 
-        import torch.multiprocessing
+        import torch.multiprocessing  # its import registers torch's reducers, which are wrapped here
 
         reducers: dict[Any, Any] = ForkingPickler._extra_reducers  # type: ignore[attr-defined]
         for cls, reducer in list(reducers.items()):
@@ -309,7 +308,7 @@ def _receive_leased(rebuild: Any, args: tuple[Any, ...], release: torch.Tensor, 
     from torch.multiprocessing.reductions import StorageWeakRef
 
     tensor: torch.Tensor = rebuild(*args)
-    _install_reducer()
+    install_reducer()
     storage = tensor.untyped_storage()
     with _received_lock:
         key = (release.untyped_storage().data_ptr(), index, generation)
