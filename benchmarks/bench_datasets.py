@@ -32,7 +32,6 @@ import json
 import math
 import os
 import statistics
-import struct
 import sys
 import tempfile
 import time
@@ -58,54 +57,24 @@ BATCH = 2
 # --------------------------------------------------------------------------- Waymo JPEGs
 
 
-def _varint(buf: bytes, pos: int) -> tuple[int, int]:
-    value = shift = 0
-    while True:
-        byte = buf[pos]
-        pos += 1
-        value |= (byte & 0x7F) << shift
-        shift += 7
-        if byte < 0x80:
-            return value, pos
-
-
-def _fields(buf: bytes, start: int, end: int) -> Any:
-    """(field number, wire type, payload start, payload length) of a protobuf message in buf[start:end]."""
-    pos = start
-    while pos < end:
-        key, pos = _varint(buf, pos)
-        number, wire = key >> 3, key & 7
-        if wire == 0:
-            _, pos = _varint(buf, pos)
-            yield number, wire, pos, 0
-        elif wire == 1:
-            yield number, wire, pos, 8
-            pos += 8
-        elif wire == 5:
-            yield number, wire, pos, 4
-            pos += 4
-        elif wire == 2:
-            length, pos = _varint(buf, pos)
-            yield number, wire, pos, length
-            pos += length
-        else:
-            raise ValueError(f"unsupported wire type {wire} at byte {pos}")
-
-
 def waymo_jpeg_ranges(record: Path) -> list[tuple[int, int]]:
-    """(offset, length) of every camera JPEG in a Waymo Frame TFRecord: Frame.images = 4, CameraImage.image = 2."""
+    """(offset, length) of every camera JPEG in a Waymo Frame TFRecord: Frame.images = 4, CameraImage.image = 2.
+
+    Read with the project's own TFRecord framing and protobuf wire reader.
+    """
+    from tsfreq.adapters.tfrecord import WIRE_LEN, ShardFile, TFRecordReader, iter_fields
+
     data = record.read_bytes()
     ranges = []
-    pos = 0
-    while pos + 12 <= len(data):
-        (length,) = struct.unpack_from("<Q", data, pos)
-        start = pos + 12
-        for number, wire, off, n in _fields(data, start, start + length):
-            if number == 4 and wire == 2:
-                for inner, inner_wire, ioff, ilen in _fields(data, off, off + n):
-                    if inner == 2 and inner_wire == 2 and data[ioff : ioff + 2] == b"\xff\xd8":
-                        ranges.append((ioff, ilen))
-        pos = start + length + 4
+    with ShardFile(record) as shard:
+        for rec in TFRecordReader(shard, record.name, crc="full"):
+            for field in iter_fields(data, rec.data_offset, rec.data_end):
+                if field.number != 4 or field.wire_type != WIRE_LEN:
+                    continue
+                for inner in iter_fields(data, field.offset, field.offset + field.length):
+                    if inner.number == 2 and inner.wire_type == WIRE_LEN \
+                            and data[inner.offset : inner.offset + 2] == b"\xff\xd8":
+                        ranges.append((inner.offset, inner.length))
     return ranges
 
 
