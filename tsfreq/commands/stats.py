@@ -10,6 +10,7 @@ module while it is itself being imported.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -104,19 +105,28 @@ def _stats_tables(table: pa.Table) -> list[Table]:
     return tables
 
 
-def stats_command(out: OutArg, as_json: JsonOpt = False, csv: CsvOpt = None) -> None:
-    """Per partition: anchors, gaps, snap error, window overlap, frame reuse, ego motion, drops."""
+def _session_table(out: Path, compute: Callable[[Any], pa.Table], csv: Path | None) -> pa.Table:
+    """``compute`` over a DuckDB session on the manifests at ``out`` (errors reported by the CLI), also to CSV."""
     from tsfreq import cli
-    from tsfreq.manifests.stats import compute_stats, stats_session, write_csv
+    from tsfreq.manifests.stats import stats_session, write_csv
 
     def work() -> pa.Table:
         with stats_session(out) as con:
-            table = compute_stats(con)
+            table = compute(con)
             if csv is not None:
                 write_csv(con, table, csv)
             return table
 
-    table = cli.run_guarded(work)
+    table: pa.Table = cli.run_guarded(work)
+    return table
+
+
+def stats_command(out: OutArg, as_json: JsonOpt = False, csv: CsvOpt = None) -> None:
+    """Per partition: anchors, gaps, snap error, window overlap, frame reuse, ego motion, drops."""
+    from tsfreq import cli
+    from tsfreq.manifests.stats import compute_stats
+
+    table = _session_table(out, compute_stats, csv)
     if as_json:
         cli.emit_json(json_rows(table))
         return
@@ -146,16 +156,9 @@ def query_command(
 ) -> None:
     """Run your own SQL against the manifest views and print the result."""
     from tsfreq import cli
-    from tsfreq.manifests.stats import run_query, stats_session, write_csv
+    from tsfreq.manifests.stats import run_query
 
-    def work() -> pa.Table:
-        with stats_session(out) as con:
-            table = run_query(con, sql)
-            if csv is not None:
-                write_csv(con, table, csv)
-            return table
-
-    table = cli.run_guarded(work)
+    table = _session_table(out, lambda con: run_query(con, sql), csv)
     if as_json:
         cli.emit_json(json_rows(table))
         return
