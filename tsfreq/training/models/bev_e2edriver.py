@@ -24,7 +24,7 @@ from tsfreq.training.models.layers import (
     BevEncoderLayer,
     EgoEncoder,
     TrajectoryHead,
-    bev_reference_points,
+    add_bev_grid,
     command_dim_check,
     float_images,
     project_to_cameras,
@@ -59,6 +59,8 @@ class BevE2EDriverConfig:
 class BevE2EDriver(nn.Module):
     """BEV-E2EDriver over the ``bev-e2edriver`` contract's batches (see the module docstring)."""
 
+    bev_queries: nn.Parameter  # [cells, dim], set by add_bev_grid
+    bev_pos: nn.Parameter  # [cells, dim]
     reference_points: torch.Tensor  # [cells * pillars, 3] ego-frame points, a non-persistent buffer
 
     def __init__(self, config: BevE2EDriverConfig) -> None:
@@ -70,12 +72,7 @@ class BevE2EDriver(nn.Module):
             raise OptionError(f"bev-e2edriver: bev_size {cfg.bev_size} must be at least 4")
         self.cnn = SqueezeCNN(cfg.cnn_width)
         self.project = nn.Conv2d(self.cnn.out_channels, cfg.dim, 1)
-        cells = cfg.bev_size * cfg.bev_size
-        self.bev_queries = nn.Parameter(torch.randn(cells, cfg.dim) * 0.02)
-        self.bev_pos = nn.Parameter(torch.randn(cells, cfg.dim) * 0.02)
-        self.register_buffer("reference_points", bev_reference_points(
-            cfg.bev_size, cfg.bev_size, cfg.bev_range, cfg.bev_range, cfg.pillar_heights).reshape(-1, 3),
-            persistent=False)
+        add_bev_grid(self, cfg.bev_size, cfg.dim, cfg.bev_range, cfg.pillar_heights)
         self.layers = nn.ModuleList(BevEncoderLayer(cfg.dim, cfg.heads, len(cfg.pillar_heights), cfg.mlp_ratio,
                                                     True, cfg.dropout) for _ in range(cfg.layers))
         self.bev_norm = nn.LayerNorm(cfg.dim)

@@ -126,6 +126,19 @@ def command_dim_check(command: torch.Tensor, expected: int) -> None:
 # --------------------------------------------------------------------------- cameras
 
 
+def add_bev_grid(module: nn.Module, size: int, dim: int, bev_range: float, heights: tuple[float, ...]) -> None:
+    """Give ``module`` a square BEV grid: learned queries and positions per cell, and its reference points.
+
+    Registers ``bev_queries`` and ``bev_pos`` [size * size, dim] and the non-persistent
+    buffer ``reference_points`` [size * size * P, 3] (see :func:`bev_reference_points`).
+    """
+    cells = size * size
+    module.bev_queries = nn.Parameter(torch.randn(cells, dim) * 0.02)
+    module.bev_pos = nn.Parameter(torch.randn(cells, dim) * 0.02)
+    module.register_buffer("reference_points", bev_reference_points(size, size, bev_range, bev_range,
+                                                                    heights).reshape(-1, 3), persistent=False)
+
+
 def bev_reference_points(rows: int, cols: int, x_range: float, y_range: float,
                          heights: tuple[float, ...]) -> torch.Tensor:
     """Ego-frame points [rows * cols, P, 3] at BEV cell centres and pillar heights.

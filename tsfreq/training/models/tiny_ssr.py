@@ -33,7 +33,7 @@ from torch import nn
 from tsfreq.errors import OptionError
 from tsfreq.training.models.layers import (
     BevEncoderLayer,
-    bev_reference_points,
+    add_bev_grid,
     command_dim_check,
     float_images,
     mlp,
@@ -113,6 +113,8 @@ class WorldModel(nn.Module):
 class TinySSR(nn.Module):
     """Tiny-SSR over the ``tiny-ssr`` contract's batches (see the module docstring)."""
 
+    bev_queries: nn.Parameter  # [cells, dim], set by add_bev_grid
+    bev_pos: nn.Parameter  # [cells, dim]
     reference_points: torch.Tensor  # [cells * pillars, 3] ego-frame points, a non-persistent buffer
 
     def __init__(self, config: TinySSRConfig) -> None:
@@ -124,12 +126,7 @@ class TinySSR(nn.Module):
             raise OptionError(f"tiny-ssr: dim {cfg.dim} must be divisible by heads {cfg.heads}")
         self.backbone = ResNet18(cfg.width, stages=cfg.fpn_level - 1)
         self.fpn = OneLevelFPN(self.backbone.channels[-1], cfg.dim)
-        cells = cfg.bev_size * cfg.bev_size
-        self.bev_queries = nn.Parameter(torch.randn(cells, cfg.dim) * 0.02)
-        self.bev_pos = nn.Parameter(torch.randn(cells, cfg.dim) * 0.02)
-        self.register_buffer("reference_points", bev_reference_points(
-            cfg.bev_size, cfg.bev_size, cfg.bev_range, cfg.bev_range, cfg.pillar_heights).reshape(-1, 3),
-            persistent=False)
+        add_bev_grid(self, cfg.bev_size, cfg.dim, cfg.bev_range, cfg.pillar_heights)
         self.temporal = nn.Linear(2 * cfg.dim, cfg.dim)
         self.encoder = BevEncoderLayer(cfg.dim, cfg.heads, len(cfg.pillar_heights), cfg.encoder_mlp_ratio,
                                        self_attention=False, dropout=cfg.dropout)
