@@ -276,6 +276,12 @@ class _Layout(NamedTuple):
     geometries: dict[str, list[CameraGeometry]]
     canvases: dict[str, tuple[int, int]]
 
+    def valid_hw(self, key: str) -> np.ndarray:
+        """[*group shape, 2] int64: each image's valid (height, width) inside its canvas."""
+        group = next(g for g in self.groups if g.key == key)
+        sizes = [(geo.size[1], geo.size[0]) for geo in self.geometries[key]]
+        return np.array(sizes, dtype=np.int64).reshape(*group.shape, 2)
+
     @property
     def signature(self) -> tuple[Any, ...]:
         """Equal for anchors whose images fit one batch buffer."""
@@ -353,46 +359,38 @@ class SampleAssembler:
                 flat = buf.numpy().reshape(count, -1, *buf.shape[1 + len(g.shape):])  # numpy: cheaper slicing
                 for b in range(count):
                     flats[b][g.key] = flat[b]
-                images[g.key] = buf.movedim(-1, -3) if self.image_dtype == "uint8" else buf
+                images[g.key] = self._output_view(buf)
         else:  # cameras of different sizes across the batch: one buffer per sample (collate stacks or fails)
-            per_sample: dict[str, list[torch.Tensor]] = {g.key: [] for g in layouts[0].groups} if layouts else {}
             for b, lay in enumerate(layouts):
                 for g in lay.groups:
                     buf = self._buffer(1, g.shape, lay.canvases[g.key], shared)
                     flats[b][g.key] = buf.numpy().reshape(-1, *buf.shape[1 + len(g.shape):])
-                    per_sample.setdefault(g.key, []).append((buf.movedim(-1, -3) if self.image_dtype == "uint8"
-                                                             else buf)[0])
-            images = dict(per_sample)
+                    images.setdefault(g.key, []).append(self._output_view(buf)[0])
         kept = np.ones(count, dtype=bool)
         hits = np.zeros(count, dtype=np.int64)
         decoded = np.zeros(count, dtype=np.int64)
-        hw: dict[str, list[np.ndarray]] = {key: [] for key in images}
         rows: list[dict[str, np.ndarray | str] | None] = []
         cache = self.loader.cache
         for b, (anchor, lay) in enumerate(zip(anchors, layouts, strict=True)):
             hits_before = cache.hits if cache is not None else 0
             decoded_before = self.loader.decoded
-            sample_hw = self._fill_images(anchor, lay, flats[b])
+            kept[b] = self._fill_images(anchor, lay, flats[b])
             hits[b] = (cache.hits if cache is not None else 0) - hits_before
             decoded[b] = self.loader.decoded - decoded_before
-            if sample_hw is None:
-                kept[b] = False
-                rows.append(None)
-                for key, groups_hw in hw.items():
-                    groups_hw.append(np.zeros_like(groups_hw[0]) if groups_hw else _zero_hw(lay, key))
-                continue
-            for key, value in sample_hw.items():
-                hw[key].append(value)
-            rows.append(self.builder.tensors(anchor, lay.geometries))
+            rows.append(self.builder.tensors(anchor, lay.geometries) if kept[b] else None)
         data: dict[str, Any] = {"sample_id": [a.sample_id for a in anchors],
                                 "index": np.array([a.index for a in anchors], dtype=np.int64)}
         for key, value in images.items():
             data[key] = value
-            data[f"{key}_hw"] = torch.from_numpy(np.stack(hw[key])) if hw[key] else None
+            data[f"{key}_hw"] = torch.from_numpy(np.stack([lay.valid_hw(key) for lay in layouts]))
         data.update(_stack_rows(rows))
         data["cache_hits"] = hits
         data["frames_decoded"] = decoded
         return SampleBatch(data, kept)
+
+    def _output_view(self, buf: torch.Tensor) -> torch.Tensor:
+        """The buffer as the samples show it: uint8 ``[..., H, W, 3]`` storage as ``[..., 3, H, W]``."""
+        return buf.movedim(-1, -3) if self.image_dtype == "uint8" else buf
 
     def _buffer(self, batch: int, shape: tuple[int, ...], canvas: tuple[int, int], shared: bool) -> torch.Tensor:
         w, h = canvas
@@ -402,17 +400,13 @@ class SampleAssembler:
             full, dtype = (batch, *shape, 3, h, w), torch.float32
         return self.pool.acquire(full, dtype, shared)
 
-    def _fill_images(self, anchor: Anchor, layout: _Layout, flats: dict[str, np.ndarray]) -> dict[str, np.ndarray] | None:
-        """Decode the anchor's cameras into its slots; valid (height, width) per image key, None if dropped."""
-        hw_by_key: dict[str, np.ndarray] = {}
+    def _fill_images(self, anchor: Anchor, layout: _Layout, flats: dict[str, np.ndarray]) -> bool:
+        """Decode the anchor's cameras into its slots; False if the sample is dropped (``on_error="drop"``)."""
         try:
             for group in layout.groups:
                 flat = flats[group.key]
-                hw = np.empty((len(group.cameras), 2), dtype=np.int64)
                 for n, (camera, geometry) in enumerate(zip(group.cameras, layout.geometries[group.key], strict=True)):
                     self._fill(flat[n], camera, geometry, anchor.sample_id)
-                    hw[n] = (geometry.size[1], geometry.size[0])
-                hw_by_key[group.key] = hw.reshape(*group.shape, 2)
         except FrameReadError as exc:
             if self.on_error == "raise":
                 raise
@@ -420,8 +414,8 @@ class SampleAssembler:
             if len(self.drop_log) < 1000:
                 self.drop_log.append(str(exc))
             log.warning("dropped sample %s: %s", anchor.sample_id, exc)
-            return None
-        return hw_by_key
+            return False
+        return True
 
     def _fill(self, slot: np.ndarray, camera: CameraRef, geometry: CameraGeometry, sample_id: str) -> None:
         """Decode one camera into ``slot`` ([H, W, 3] uint8 or [3, H, W] float32), zeroing the padding.
@@ -449,11 +443,6 @@ class SampleAssembler:
 def _geometry(spec: ImageSpec, width: int, height: int) -> CameraGeometry:
     """``spec.geometry`` memoised: a partition has a handful of camera sizes and millions of lookups."""
     return spec.geometry(width, height)
-
-
-def _zero_hw(layout: _Layout, key: str) -> np.ndarray:
-    group = next(g for g in layout.groups if g.key == key)
-    return np.zeros((*group.shape, 2), dtype=np.int64)
 
 
 def _stack_rows(rows: list[dict[str, np.ndarray | str] | None]) -> dict[str, Any]:
