@@ -10,5 +10,6 @@ fi
 extras="${1:-}"
 spec="."
 if [ -n "$extras" ]; then spec=".[${extras}]"; fi
-# torch is pinned (==2.13.0, the CPU build on this machine's install path) in the train extra.
-.venv/bin/python -m pip install --quiet --disable-pip-version-check -e "$spec"
+# The train extra asks for torch>=2.4; constraints/ci.txt pins the exact CPU build (2.13.0)
+# that is already on this machine's install path, so set-up never downloads another torch.
+.venv/bin/python -m pip install --quiet --disable-pip-version-check -c constraints/ci.txt -e "$spec"
