@@ -1,4 +1,4 @@
-"""``tsfreq stats`` over Waymo-scale manifests against a bare DuckDB ``count(*)``.
+"""``tsfreq stats`` over Waymo-scale manifests, as a whole command, against a scan of the columns it reads.
 
 The manifests: a synthetic Waymo-like timeline of 2,000 scenes x 20 s at 10 Hz x 8
 cameras (embedded 4 Hz past and future, no global pose, as the Waymo adapter writes it;
@@ -7,12 +7,19 @@ so that gaps are irregular and anchors are dropped) goes through Sample_f, Valid
 assemble for e2edriver at 2, 4, 6, 8 and 10 Hz, a chunk of scenes at a time, into a
 manifest folder with sidecars and release.json. It is built once and reused (``--work``).
 
-Timed, each in its own subprocess so that peak RSS is its own, medians over ``--runs``:
-``stats`` (open: the file sha256 checks and the views; then every statistic), the floor
-(``SELECT count(*)`` over the same manifest and dropped files, which DuckDB answers from
-the Parquet footers) and, for scale, a scan of the columns the statistics read.
+Every side is a whole process, run in paired rounds (order rotating each round), medians and
+[min-max] over rounds:
 
-Run: python benchmarks/bench_stats.py [--scenes 2000] [--runs 3] [--work DIR]
+* ``command``: ``tsfreq stats OUT --json`` from interpreter start to exit;
+* ``in_process``: ``open_stats`` (file sha256 checks, views) + ``compute_stats``, timed inside
+  its process after imports (reported with its open / compute split);
+* ``floor``: DuckDB scanning every column of the manifest and dropped files that ``stats.sql``
+  names (each value hashed, nothing computed): the least any statistic over them must read;
+* extras, labelled: ``count(*)`` over the same files (DuckDB answers it from the Parquet
+  footers alone, so it reads almost nothing: not a floor), the sha256 of the same files (what
+  the open step's file checks cost at least), and ``python -c 'import tsfreq.cli'`` (start-up).
+
+Run: python benchmarks/bench_stats.py [--scenes 2000] [--rounds 3] [--work DIR] [--quick]
 """
 
 from __future__ import annotations
@@ -21,10 +28,10 @@ import argparse
 import hashlib
 import json
 import shutil
-import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -32,7 +39,19 @@ import numpy as np
 import pyarrow as pa
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import emit, median
+from _common import (
+    child_env,
+    emit,
+    field_spread,
+    fmt_spread,
+    log_stderr,
+    paired_ratios,
+    paired_rounds,
+    peak_rss_mib,
+    python_argv,
+    run_process,
+    tsfreq_argv,
+)
 
 HZ = (2.0, 4.0, 6.0, 8.0, 10.0)
 ROLES = ("front", "front_left", "front_right", "side_left", "side_right", "rear_left", "rear", "rear_right")
@@ -186,17 +205,6 @@ def build_folder(out: Path, scenes: int, chunk_scenes: int) -> dict[str, Any]:
             "dropped_rows": sum(w[1].rows for w in writers.values())}
 
 
-def peak_rss_mib() -> float:
-    """This process's own peak RSS, MiB: VmHWM, since Linux carries ``ru_maxrss`` over fork + exec
-    (a child of a large parent would report the parent's peak)."""
-    for line in Path("/proc/self/status").read_text().splitlines():
-        if line.startswith("VmHWM:"):
-            return int(line.split()[1]) / 1024
-    import resource
-
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-
-
 def measure_stats(out: Path) -> dict[str, float]:
     """Timed in this process: open_stats (file checks, views) and the full stats view."""
     from tsfreq.manifests.stats import compute_stats, open_stats
@@ -207,7 +215,7 @@ def measure_stats(out: Path) -> dict[str, float]:
     table = compute_stats(con)
     done = time.perf_counter()
     return {"seconds": done - start, "open_seconds": opened - start, "compute_seconds": done - opened,
-            "rows": table.num_rows, "peak_rss_mib": peak_rss_mib()}
+            "rows": table.num_rows}
 
 
 def _files(out: Path, name: str) -> str:
@@ -215,8 +223,37 @@ def _files(out: Path, name: str) -> str:
     return "[" + ", ".join(f"'{out / p['path'] / name}'" for p in release["partitions"]) + "]"
 
 
+def stats_columns() -> dict[str, list[str]]:
+    """Columns of the manifest and dropped schemas that stats.sql names (comments left out).
+
+    A name in the SQL is not proof the column is read, so the scan over them is, if anything,
+    a slightly high floor; it never leaves out a column the statistics need.
+    """
+    import re
+
+    from tsfreq.manifests.stats import stats_sql
+    from tsfreq.schema import DROPPED, MANIFEST
+
+    words = set(re.findall(r"[A-Za-z_][A-Za-z0-9_]*", re.sub(r"--[^\n]*", "", stats_sql())))
+    return {"manifest.parquet": [c for c in MANIFEST.names if c in words],
+            "dropped.parquet": [c for c in DROPPED.names if c in words]}
+
+
+def measure_scan(out: Path) -> dict[str, Any]:
+    """Timed: one pass over every manifest and dropped column stats.sql names (values hashed, no statistic)."""
+    import duckdb
+
+    columns = stats_columns()
+    con = duckdb.connect(":memory:")
+    start = time.perf_counter()
+    for name, names in columns.items():
+        hashed = ", ".join(f'max(hash("{c}"))' for c in names)
+        con.execute(f"SELECT count(*), {hashed} FROM read_parquet({_files(out, name)})").fetchone()
+    return {"seconds": time.perf_counter() - start, "columns": columns}
+
+
 def measure_count(out: Path) -> dict[str, float]:
-    """Timed: a bare DuckDB count(*) over the same manifest and dropped files."""
+    """Timed: a bare DuckDB count(*) over the same manifest and dropped files (footers only)."""
     import duckdb
 
     con = duckdb.connect(":memory:")
@@ -225,35 +262,25 @@ def measure_count(out: Path) -> dict[str, float]:
         f"SELECT (SELECT count(*) FROM read_parquet({_files(out, 'manifest.parquet')}, hive_partitioning = true))"
         f" + (SELECT count(*) FROM read_parquet({_files(out, 'dropped.parquet')}, hive_partitioning = true))"
     ).fetchone()
-    return {"seconds": time.perf_counter() - start, "rows": rows[0] if rows else 0, "peak_rss_mib": peak_rss_mib()}
+    return {"seconds": time.perf_counter() - start, "rows": rows[0] if rows else 0}
 
 
-def measure_scan(out: Path) -> dict[str, float]:
-    """Timed: one pass over every manifest column the statistics read (no statistic computed)."""
-    import duckdb
+def measure_sha256(out: Path) -> dict[str, float]:
+    """Timed: sha256 of every manifest and dropped file (the least the open step's file checks cost)."""
+    from tsfreq.io import file_sha256
 
-    con = duckdb.connect(":memory:")
+    files = sorted(out.rglob("*.parquet"))
     start = time.perf_counter()
-    con.execute(
-        "SELECT count(*), max(scene_id), sum(replica), sum(t_us), sum(frame), sum(snap_error_us), sum(speed), "
-        "sum(x), sum(y), sum(len(context_frames)), sum(len(future)) "
-        f"FROM read_parquet({_files(out, 'manifest.parquet')}, hive_partitioning = true)"
-    ).fetchone()
-    return {"seconds": time.perf_counter() - start, "peak_rss_mib": peak_rss_mib()}
+    for path in files:
+        file_sha256(path)
+    return {"seconds": time.perf_counter() - start, "files": len(files)}
 
 
-MEASURES = {"stats": measure_stats, "count": measure_count, "scan": measure_scan}
-
-
-def _child(kind: str, out: Path) -> dict[str, float]:
-    done = subprocess.run([sys.executable, __file__, "--child", kind, "--work", str(out)],
-                          capture_output=True, text=True, check=True)
-    result: dict[str, float] = json.loads(done.stdout.strip().splitlines()[-1])
-    return result
+MEASURES = {"stats": measure_stats, "count": measure_count, "scan": measure_scan, "sha256": measure_sha256}
 
 
 def prepared_folder(work: Path, scenes: int, chunk_scenes: int) -> tuple[Path, dict[str, Any], bool]:
-    """The manifest folder for these parameters, built unless a complete one is already there."""
+    """The manifest folder for these parameters, built (in a child process) unless a complete one is there."""
     params = {"generator": GENERATOR_VERSION, "scenes": scenes, "hz": list(HZ)}
     key = hashlib.sha256(json.dumps(params, sort_keys=True).encode()).hexdigest()[:12]
     out = work / f"waymo-{scenes}-{key}"
@@ -262,51 +289,79 @@ def prepared_folder(work: Path, scenes: int, chunk_scenes: int) -> tuple[Path, d
         return out, json.loads(marker.read_text()), False
     if out.exists():
         shutil.rmtree(out)
-    built = build_folder(out, scenes, chunk_scenes)
-    marker.write_text(json.dumps(built))
-    return out, built, True
+    run_process([sys.executable, __file__, "--child", "build", "--work", str(out), "--scenes", str(scenes),
+                 "--chunk-scenes", str(chunk_scenes)])
+    return out, json.loads(marker.read_text()), True
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=(__doc__ or "").splitlines()[0])
     parser.add_argument("--scenes", type=int, default=2000)
-    parser.add_argument("--runs", type=int, default=3)
+    parser.add_argument("--rounds", "--runs", type=int, default=3, dest="rounds")
     parser.add_argument("--chunk-scenes", type=int, default=250)
+    parser.add_argument("--quick", action="store_true", help="smoke run: 200 scenes, 2 rounds")
     parser.add_argument("--work", type=Path, default=Path(tempfile.gettempdir()) / "tsfreq-bench-stats")
-    parser.add_argument("--child", choices=sorted(MEASURES))
+    parser.add_argument("--child", choices=[*sorted(MEASURES), "build"], help=argparse.SUPPRESS)
     args = parser.parse_args()
-    if args.child:
-        print(json.dumps(MEASURES[args.child](args.work)))
+    if args.child == "build":
+        built = build_folder(args.work, args.scenes, args.chunk_scenes)
+        (args.work / ".bench-complete.json").write_text(json.dumps(built))
         return
+    if args.child:
+        print(json.dumps({**MEASURES[args.child](args.work), "peak_rss_mib": peak_rss_mib()}))
+        return
+    if args.quick:
+        args.scenes, args.rounds = 200, 2
 
     t0 = time.perf_counter()
     out, built, fresh = prepared_folder(args.work, args.scenes, args.chunk_scenes)
     build_s = time.perf_counter() - t0
     size_mib = sum(p.stat().st_size for p in out.rglob("*.parquet")) / 2**20
-    runs: dict[str, list[dict[str, float]]] = {kind: [] for kind in MEASURES}
-    for _ in range(args.runs):
-        for kind in MEASURES:
-            runs[kind].append(_child(kind, out))
+    env = child_env()
 
-    def med(kind: str, key: str) -> float:
-        return median([r[key] for r in runs[kind]])
+    def child(kind: str) -> Callable[[], dict[str, Any]]:
+        def side() -> dict[str, Any]:
+            run = run_process([sys.executable, __file__, "--child", kind, "--work", str(out)], env=env)
+            return {**run.record(), **run.last_json()}
+        return side
 
-    stats_s, count_s, scan_s = med("stats", "seconds"), med("count", "seconds"), med("scan", "seconds")
+    def command() -> dict[str, Any]:
+        run = run_process(tsfreq_argv("stats", str(out), "--json"), env=env)
+        return {**run.record(), "rows": len(json.loads(run.stdout))}
+
+    def startup() -> dict[str, Any]:
+        return run_process(python_argv("import tsfreq.cli"), env=env).record()
+
+    runs = paired_rounds({"command": command, "in_process": child("stats"), "floor": child("scan"),
+                          "count": child("count"), "sha256": child("sha256"), "startup": startup},
+                         args.rounds, log_stderr)
+
+    def w(kind: str, key: str = "process_seconds") -> dict[str, Any]:
+        return field_spread(runs[kind], key)
+
+    to_floor = paired_ratios(runs["command"], runs["floor"], "process_seconds")
+    to_floor_in = paired_ratios(runs["in_process"], runs["floor"], "seconds")
+    to_count = paired_ratios(runs["in_process"], runs["count"], "seconds")
     print(f"manifests: {args.scenes} scenes, {built['frames']} frames x 8 cameras -> e2edriver at "
           f"{', '.join(f'{h:g}' for h in HZ)} Hz: {built['manifest_rows']} anchors, {built['dropped_rows']} dropped, "
           f"{size_mib:.0f} MiB of Parquet ({'built' if fresh else 'reused'}, {build_s:.0f} s) in {out}")
-    print(f"medians of {args.runs} runs, each in its own process")
-    print(f"{'':40}{'wall s':>10}{'peak RSS MiB':>15}")
+    print(f"median [min-max] of {args.rounds} paired rounds, every side its own process")
+    print(f"{'':52}{'process wall s':>22}{'in-process s':>22}{'peak RSS MiB':>20}")
     rows = [
-        ("stats (total)", stats_s, med("stats", "peak_rss_mib")),
-        ("  open: file sha256 checks + views", med("stats", "open_seconds"), None),
-        ("  every statistic (stats view)", med("stats", "compute_seconds"), None),
-        ("floor: DuckDB count(*) (footers only)", count_s, med("count", "peak_rss_mib")),
-        ("scan of the columns stats reads", scan_s, med("scan", "peak_rss_mib")),
+        ("tsfreq stats --json (whole command)", "command", False),
+        ("stats in process: open + every statistic", "in_process", True),
+        ("floor: scan of the columns stats.sql names", "floor", True),
+        ("extra: count(*) (Parquet footers only, not a floor)", "count", True),
+        ("extra: sha256 of the same files", "sha256", True),
+        ("extra: python -c 'import tsfreq.cli'", "startup", False),
     ]
-    for label, seconds, rss in rows:
-        print(f"{label:40}{seconds:>10.3f}{'' if rss is None else f'{rss:.0f}':>15}")
-    print(f"ratio to count(*): {stats_s / count_s:.0f}; ratio to the column scan: {stats_s / scan_s:.2f}")
+    for label, kind, inner in rows:
+        print(f"{label:52}{fmt_spread(w(kind)):>22}{fmt_spread(w(kind, 'seconds')) if inner else '':>22}"
+              f"{fmt_spread(w(kind, 'peak_rss_mib'), digits=0):>20}")
+    print(f"  in process: open (file sha256 checks + views) {fmt_spread(w('in_process', 'open_seconds'))} s, "
+          f"every statistic {fmt_spread(w('in_process', 'compute_seconds'))} s")
+    print(f"ratio to the column-scan floor: whole processes {fmt_spread(to_floor)}, in process "
+          f"{fmt_spread(to_floor_in)}; to footer-only count(*) (in process): {fmt_spread(to_count, digits=0)}")
     emit(
         "stats",
         {
@@ -316,18 +371,26 @@ def main() -> None:
             "manifest_rows": built["manifest_rows"],
             "dropped_rows": built["dropped_rows"],
             "parquet_mib": round(size_mib, 1),
-            "runs": args.runs,
-            "stats_seconds": round(stats_s, 3),
-            "stats_open_seconds": round(med("stats", "open_seconds"), 3),
-            "stats_compute_seconds": round(med("stats", "compute_seconds"), 3),
-            "stats_peak_rss_mib": round(med("stats", "peak_rss_mib"), 1),
-            "count_seconds": round(count_s, 4),
-            "count_peak_rss_mib": round(med("count", "peak_rss_mib"), 1),
-            "scan_seconds": round(scan_s, 3),
-            "scan_peak_rss_mib": round(med("scan", "peak_rss_mib"), 1),
-            "ratio_to_floor": round(stats_s / count_s, 1),
-            "ratio_to_scan": round(stats_s / scan_s, 2),
+            "rounds": args.rounds,
+            "floor_columns": runs["floor"][0]["columns"],
+            "command_process_s": w("command"),
+            "command_peak_rss_mib": field_spread(runs["command"], "peak_rss_mib", 1),
+            "stats_in_process_s": w("in_process", "seconds"),
+            "stats_open_s": w("in_process", "open_seconds"),
+            "stats_compute_s": w("in_process", "compute_seconds"),
+            "stats_peak_rss_mib": field_spread(runs["in_process"], "peak_rss_mib", 1),
+            "floor_scan_process_s": w("floor"),
+            "floor_scan_in_process_s": w("floor", "seconds"),
+            "floor_scan_peak_rss_mib": field_spread(runs["floor"], "peak_rss_mib", 1),
+            "extra_footer_count_in_process_s": field_spread(runs["count"], "seconds", 4),
+            "extra_sha256_in_process_s": w("sha256", "seconds"),
+            "startup_import_tsfreq_cli_s": w("startup"),
+            "ratio_to_floor": to_floor["median"],
+            "ratio_to_floor_whole_process": to_floor,
+            "ratio_to_floor_in_process": to_floor_in,
+            "extra_ratio_to_footer_count": to_count,
         },
+        quick=args.quick,
     )
 
 
