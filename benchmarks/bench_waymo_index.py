@@ -10,13 +10,18 @@ sizes, ~100-200 KB each, the same bytes reused in every record) and indexes them
 * records per second, end to end (``index_dataset``: shards, timeline, finalise), with
   1 and 2 workers (2 includes spawning the pool) against the baseline of ``crc="full"``,
   which reads and checks every byte as any TFRecord reader that verifies payloads must.
+* records per second as whole commands: ``tsfreq index --dataset waymo --workers N`` from
+  interpreter start to exit (start-up, pool spawn, timeline write, hashing and index.json
+  included), workers 1 and 2 in paired rounds (order rotating each round), medians and
+  [min-max], with the ratio 2 workers / 1 worker per round; the start-up floor
+  ``python -c 'import tsfreq.cli'`` is run in the same rounds;
 * CRC-32C throughput of the ``crc32c`` package against a lane-parallel NumPy
   implementation, the alternative considered for the dependency.
 
 The page cache is warm (the shards were just written), so these are CPU-bound figures.
 Medians over ``--repeats`` runs.
 
-Run: python benchmarks/bench_waymo_index.py [--sequences 3] [--seconds 20] [--shards 8] [--repeats 3]
+Run: python benchmarks/bench_waymo_index.py [--sequences 6] [--seconds 20] [--shards 8] [--repeats 3] [--quick]
 """
 
 from __future__ import annotations
@@ -35,7 +40,19 @@ import numpy as np
 import pyarrow.compute as pc
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import emit, median
+from _common import (
+    child_env,
+    emit,
+    field_spread,
+    fmt_spread,
+    log_stderr,
+    median,
+    paired_ratios,
+    paired_rounds,
+    python_argv,
+    run_process,
+    tsfreq_argv,
+)
 
 from tsfreq.adapters import IndexOptions, IndexResult, waymo, waymo_fixture
 from tsfreq.adapters.tfrecord import masked_crc32c
@@ -149,13 +166,17 @@ def crc_throughput(sample: bytes, repeats: int) -> tuple[float, float]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--sequences", type=int, default=3, help="realistic set: 20 s sequences")
+    parser.add_argument("--sequences", type=int, default=6, help="realistic set: 20 s sequences")
     parser.add_argument("--seconds", type=float, default=20.0)
     parser.add_argument("--shards", type=int, default=8)
-    parser.add_argument("--scale-sequences", type=int, default=12, help="small-JPEG set for worker scaling")
+    parser.add_argument("--scale-sequences", type=int, default=40, help="small-JPEG set for worker scaling")
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--rounds", type=int, default=3, help="paired rounds of the whole commands")
     parser.add_argument("--workdir", type=Path, default=None, help="where to write shards (default: temp)")
+    parser.add_argument("--quick", action="store_true", help="smoke run: 1 sequence per set, 2 repeats and rounds")
     args = parser.parse_args()
+    if args.quick:
+        args.sequences, args.scale_sequences, args.repeats, args.rounds = 1, 4, 2, 2
 
     load = os.getloadavg()[0]
     work = Path(tempfile.mkdtemp(prefix="bench-waymo-", dir=args.workdir))
@@ -173,11 +194,62 @@ def main() -> None:
             work / "scale", sequences=args.scale_sequences, seconds=args.seconds, shards=args.shards
         )
         figures = run(root, scale, args.repeats)
+        figures["whole_commands"] = {
+            "realistic": whole_commands(root, work / "out", args.rounds, figures["records"]),
+            "small_jpegs": whole_commands(scale, work / "out", args.rounds, figures["scale_records"]),
+        }
     finally:
         shutil.rmtree(work, ignore_errors=True)
+    report_whole(figures["whole_commands"])
     figures["generate_realistic_s"] = round(generate_s, 2)
     figures["load_average_at_start"] = round(load, 2)
-    emit("waymo_index", figures)
+    emit("waymo_index", figures, quick=args.quick)
+
+
+def whole_commands(root: Path, scratch: Path, rounds: int, records: int) -> dict[str, Any]:
+    """``tsfreq index --dataset waymo --workers 1`` and ``2`` as whole processes, paired, plus start-up."""
+    env = child_env()
+
+    def index(workers: int) -> Callable[[], dict[str, Any]]:
+        def side() -> dict[str, Any]:
+            out = scratch / f"w{workers}"
+            try:
+                run = run_process(tsfreq_argv("index", "--dataset", "waymo", "--root", str(root), "--out", str(out),
+                                              "--workers", str(workers), "--json"), env=env)
+            finally:
+                shutil.rmtree(out, ignore_errors=True)
+            return {**run.record(), "records_per_s": records / run.seconds}
+        return side
+
+    def startup() -> dict[str, Any]:
+        return run_process(python_argv("import tsfreq.cli"), env=env).record()
+
+    runs = paired_rounds({"workers_1": index(1), "workers_2": index(2), "startup": startup}, rounds, log_stderr)
+    return {
+        "records": records,
+        "rounds": rounds,
+        "workers_1_process_s": field_spread(runs["workers_1"], "process_seconds"),
+        "workers_2_process_s": field_spread(runs["workers_2"], "process_seconds"),
+        "workers_1_records_per_s": field_spread(runs["workers_1"], "records_per_s", 1),
+        "workers_2_records_per_s": field_spread(runs["workers_2"], "records_per_s", 1),
+        "workers_1_peak_rss_mib": field_spread(runs["workers_1"], "peak_rss_mib", 1),
+        "workers_2_peak_rss_mib": field_spread(runs["workers_2"], "peak_rss_mib", 1),
+        "workers_2_over_1_records_per_s": paired_ratios(runs["workers_2"], runs["workers_1"], "records_per_s"),
+        "startup_import_tsfreq_cli_s": field_spread(runs["startup"], "process_seconds"),
+        "all_runs": runs,
+    }
+
+
+def report_whole(sets: dict[str, dict[str, Any]]) -> None:
+    print("whole commands (tsfreq index --dataset waymo, interpreter start to exit), median [min-max] of paired rounds")
+    print(f"{'set':14}{'records':>8}{'1 worker rec/s':>24}{'2 workers rec/s':>24}{'2w / 1w':>20}{'peak RSS MiB 1w / 2w':>30}"
+          f"{'start-up s':>20}")
+    for name, w in sets.items():
+        rss = f"{w['workers_1_peak_rss_mib']['median']:.0f} / {w['workers_2_peak_rss_mib']['median']:.0f}"
+        print(f"{name:14}{w['records']:>8}{fmt_spread(w['workers_1_records_per_s'], digits=0):>24}"
+              f"{fmt_spread(w['workers_2_records_per_s'], digits=0):>24}"
+              f"{fmt_spread(w['workers_2_over_1_records_per_s']):>20}{rss:>30}"
+              f"{fmt_spread(w['startup_import_tsfreq_cli_s']):>20}")
 
 
 def count_reads(root: Path) -> tuple[IndexResult, PreadCounter, int | None]:
@@ -257,6 +329,7 @@ def run(root: Path, scale: Path, repeats: int) -> dict[str, Any]:
         "numpy_crc_mb_per_s": round(numpy_mbps, 1),
         "cpu_count": os.cpu_count(),
         "repeats": repeats,
+        "in_process_note": "records_per_s_* above are in-process index_dataset calls (no start-up, no write)",
     }
 
 
