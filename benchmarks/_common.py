@@ -316,6 +316,7 @@ class CallTimer:
         self._lock = threading.Lock()
 
     def wrap(self, module: str, attr: str, label: str) -> CallTimer:
+        """Time ``module.attr`` (``attr`` may be ``Class.method``) under ``label``."""
         self._targets.append((module, attr, label))
         return self
 
@@ -329,12 +330,16 @@ class CallTimer:
                 except ImportError:
                     self.missing.append(f"{module_name}.{attr}")
                     continue
-                original = getattr(module, attr, None)
+                owner: Any = module
+                *path, name = attr.split(".")  # "Class.method" wraps a method on its class
+                for part in path:
+                    owner = getattr(owner, part, None)
+                original = getattr(owner, name, None) if owner is not None else None
                 if original is None or not callable(original):
                     self.missing.append(f"{module_name}.{attr}")
                     continue
-                setattr(module, attr, self._timed(original, label))
-                restore.append((module, attr, original))
+                setattr(owner, name, self._timed(original, label))
+                restore.append((owner, name, original))
             yield self
         finally:
             for module, attr, original in reversed(restore):
