@@ -8,16 +8,26 @@ images, one file each); and the PAVE fixture generator's scenes drawn at the rel
 the contract's reduced size (1/4, decoded in the DCT domain). The Dataset runs under a
 DataLoader with 1 and 2 workers and uint8 output (normalisation on the GPU), with its
 default recycled batch buffers; for reference also with fresh buffers per batch
-(``reuse_buffers=0``) and with float32 output normalised on the CPU. The baseline is the
-faster of simplejpeg and OpenCV decoding the same bytes from memory, one core, in the same
-run. Rates are medians over rounds; in each round every configuration runs right after a
-run of the bare loop, and its ratio is the median of those paired ratios (the table also
-shows their interquartile range), so that load or clock changes on a shared machine hit
-both sides alike.
+(``reuse_buffers=0``) and with float32 output normalised on the CPU.
+
+Long epochs, persistent workers. Each timed Dataset run is one whole epoch from a fresh
+iterator over workers that persist across epochs, and every partition is lengthened (its rows
+repeated: the e2edriver contract has no frame cache, so every repeat is decoded again) to
+about two seconds of decoding at the bare rate (at most 512 anchors), so that the epoch
+restart (pipeline fill) is a small share of the epoch instead of being paid every 16 anchors,
+and nothing is left in flight to load the next measurement.
+
+The floor: the faster of simplejpeg and OpenCV decoding the same bytes from memory, with as
+many processes as the configuration has DataLoader workers (one process for one worker, two
+persistent processes decoding at once for two: the same cores the loader may use). Rates are
+medians over rounds; in each round every configuration runs right after a run of its own
+bare loop, and its ratio is the median of those paired ratios (the table also shows their
+interquartile range), so that load or clock changes on a shared machine hit both sides alike.
 
 The target (>= 0.9 of the bare loop with one worker) is judged on the real-size sources.
 The 64x48 sample decodes in 10-20 us a frame, less than opening its file takes, so its
-ratio measures per-frame overhead, not decoding; it is reported, not judged.
+ratio measures per-frame overhead, not decoding; it is reported, not judged. There is no
+whole command here: the Dataset is a library object inside the user's training process.
 
 Also reports the frame-cache hit rate of the multi-frame contracts at 10 Hz versus 2 Hz.
 
@@ -28,8 +38,10 @@ one JSON object, also written to benchmarks/results/datasets.json.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import math
+import multiprocessing
 import os
 import statistics
 import sys
@@ -44,13 +56,16 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(1, str(Path(__file__).resolve().parent.parent))  # run from a checkout without installing
+from _common import emit
+
 from tsfreq.manifests.contracts import load_contracts
 from tsfreq.schema import MANIFEST
 from tsfreq.training.buffers import DEFAULT_MAX_SLOTS
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 WAYMO_RECORD = SHARED / "data" / "waymo" / "pvps_data_one_frame.tfrecord"
-RESULTS = Path(__file__).resolve().parent / "results" / "datasets.json"
 BATCH = 2
 
 
@@ -194,28 +209,107 @@ def ring_loop(blobs: list[bytes], reduction: int, batch_frames: int, buffers: in
     return run
 
 
-def dataset_epoch(partition: Path, root: Path, spec: Any, workers: int, image_dtype: str, decoder: str, batch: int,
-                  reuse: int) -> Callable[[], int]:
-    """One epoch of the Dataset under a DataLoader with persistent workers, returning the frames decoded.
+class DatasetEpoch:
+    """Whole epochs of the Dataset under a DataLoader with persistent workers; a call returns the frames decoded.
 
-    The first epoch (worker start-up) runs here, untimed.
+    Each call is one epoch from a fresh iterator, so its pipeline fill (the epoch restart) is
+    inside the timing and nothing is left in flight afterwards to load the next measurement;
+    epochs are made long (see :func:`epoch_anchors`) so that the restart is a small share.
+    The first epoch (worker start-up) runs in the constructor, untimed.
     """
-    from torch.utils.data import DataLoader
 
-    from tsfreq.training.datasets import ManifestDataset, collate
+    def __init__(self, partition: Path, root: Path, spec: Any, workers: int, image_dtype: str, decoder: str,
+                 batch: int, reuse: int) -> None:
+        from torch.utils.data import DataLoader
 
-    ds = ManifestDataset(partition, root, spec=spec, image_dtype=image_dtype, decoder=decoder, reuse_buffers=reuse)
-    loader = DataLoader(ds, batch_size=batch, sampler=ds.sampler(seed=0), num_workers=workers, collate_fn=collate,
-                        persistent_workers=workers > 0, prefetch_factor=2 if workers else None)
+        from tsfreq.training.datasets import ManifestDataset, collate
 
-    def epoch() -> int:
+        ds = ManifestDataset(partition, root, spec=spec, image_dtype=image_dtype, decoder=decoder,
+                             reuse_buffers=reuse)
+        self.loader: Any = DataLoader(ds, batch_size=batch, sampler=ds.sampler(seed=0), num_workers=workers,
+                                      collate_fn=collate, persistent_workers=workers > 0,
+                                      prefetch_factor=2 if workers else None)
+        self.epochs = 0
+        self()  # warm-up epoch: workers start, buffers are allocated
+        self.epochs = 0
+
+    def __call__(self) -> int:
         frames = 0
-        for batch in loader:
+        for batch in self.loader:
             frames += int(batch["frames_decoded"].sum())
+        self.epochs += 1
         return frames
 
-    epoch()
-    return epoch
+    def close(self) -> None:
+        self.loader = None
+
+
+def _bare_worker(connection: Any, blobs: list[bytes], reduction: int, decoder: str) -> None:
+    """A persistent bare-loop process: on each request, decode for the given seconds and report the rate."""
+    loop = bare_loops(blobs, reduction)[decoder]
+    while True:
+        seconds = connection.recv()
+        if seconds is None:
+            return
+        start = time.perf_counter()
+        items = 0
+        while time.perf_counter() - start < seconds:
+            items += loop()
+        connection.send(items / (time.perf_counter() - start))
+
+
+class ParallelBareLoop:
+    """The bare decode loop in ``processes`` persistent processes at once; the rate is their sum.
+
+    The floor for a DataLoader with that many workers: the same decoder on the same bytes
+    with the same number of processes, so that neither side is given more cores.
+    """
+
+    def __init__(self, processes: int, blobs: list[bytes], reduction: int, decoder: str) -> None:
+        context = multiprocessing.get_context("fork")  # the blobs are inherited, not pickled
+        self.connections, self.processes = [], []
+        for _ in range(processes):
+            parent, child = context.Pipe()
+            process = context.Process(target=_bare_worker, args=(child, blobs, reduction, decoder), daemon=True)
+            process.start()
+            self.connections.append(parent)
+            self.processes.append(process)
+
+    def rate(self) -> float:
+        for connection in self.connections:
+            connection.send(MIN_SECONDS)
+        return float(sum(connection.recv() for connection in self.connections))
+
+    def close(self) -> None:
+        for connection, process in zip(self.connections, self.processes, strict=True):
+            connection.send(None)
+            process.join(timeout=10)
+
+
+EPOCH_SECONDS = 2.0
+MAX_EPOCH_ANCHORS = 512
+
+
+def epoch_anchors(rows: int, bare_fps: float, frames_per_anchor: int) -> int:
+    """Anchors for an epoch of about EPOCH_SECONDS at the bare loop's rate (at least the partition's rows).
+
+    Capped at MAX_EPOCH_ANCHORS: the 64x48 sample decodes so fast that the bare rate would ask for
+    tens of thousands of anchors while the Dataset, bound by per-frame overhead there, is far slower.
+    """
+    wanted = math.ceil(EPOCH_SECONDS * bare_fps / max(1, frames_per_anchor))
+    return max(rows, min(wanted, MAX_EPOCH_ANCHORS))
+
+
+def lengthened(partition: Path, anchors: int, out: Path) -> Path:
+    """A copy of ``partition`` whose rows repeat until there are at least ``anchors`` (one long epoch)."""
+    table = pq.read_table(partition / "manifest.parquet")
+    if table.num_rows >= anchors or table.num_rows == 0:
+        return partition
+    copies = math.ceil(anchors / table.num_rows)
+    out.mkdir(parents=True, exist_ok=True)
+    pq.write_table(pa.concat_tables([table] * copies), out / "manifest.parquet")
+    (out / "manifest.json").write_bytes((partition / "manifest.json").read_bytes())
+    return out
 
 
 DEFAULT = DEFAULT_MAX_SLOTS
@@ -237,12 +331,16 @@ def throughput(name: str, partition: Path, root: Path, blobs: list[bytes], repea
     """Rows of the throughput table for one source, at full and at the contract's reduced size.
 
     The machine may be shared or noisy, so each round times every Dataset configuration
-    right after a run of the bare loop, and a configuration's ratio is the median over
-    rounds of its rate over that bare rate (with the interquartile range of those ratios).
+    right after a run of the bare loop with as many processes as it has workers, and a
+    configuration's ratio is the median over rounds of its rate over that bare rate (with
+    the interquartile range of those ratios).
     """
     from tsfreq.training.frames import ImageSpec
     from tsfreq.training.samples import IMAGE_SPECS
 
+    original_rows = _rows(partition)
+    frames_per_anchor = max(1, len(blobs) // max(1, original_rows))
+    layout_root = next((p.parent for p in partition.parents if p.name.startswith("dataset=")), partition.parent)
     rows = []
     for size, spec_name, reduction, batch in SIZES:
         spec = ImageSpec(scale=1.0) if spec_name == "full" else IMAGE_SPECS[spec_name]
@@ -252,9 +350,15 @@ def throughput(name: str, partition: Path, root: Path, blobs: list[bytes], repea
             for dec, loop in loops.items():
                 trial[dec].append(rate(loop))
         fastest = max(trial, key=lambda k: statistics.median(trial[k]))
-        epochs = {column: dataset_epoch(partition, root, spec, workers, dtype, fastest, batch, reuse)
+        anchors = epoch_anchors(original_rows, statistics.median(trial[fastest]), frames_per_anchor)
+        long_partition = lengthened(partition, anchors, layout_root / f"epochs-{anchors}" / partition.relative_to(layout_root))
+        epochs = {column: DatasetEpoch(long_partition, root, spec, workers, dtype, fastest, batch, reuse)
                   for column, workers, dtype, reuse in CONFIGS}
-        frames_per_anchor = max(1, len(blobs) // max(1, _rows(partition)))
+        parallel = {workers: ParallelBareLoop(workers, blobs, reduction, fastest)
+                    for workers in sorted({w for _, w, _, _ in CONFIGS if w > 1})}
+        single = functools.partial(rate, loops[fastest])
+        bare_for = {column: (parallel[workers].rate if workers > 1 else single) for column, workers, _, _ in CONFIGS}
+        parallel_rates: dict[int, list[float]] = {workers: [] for workers in parallel}
         ring = ring_loop(blobs, reduction, batch * frames_per_anchor)
         ring_ratios: list[float] = []
         bare: dict[str, list[float]] = {dec: [] for dec in loops}
@@ -267,15 +371,18 @@ def throughput(name: str, partition: Path, root: Path, blobs: list[bytes], repea
             if ring is not None:
                 base = rate(loops[fastest])
                 ring_ratios.append(rate(ring) / base)
-            for column, epoch in epochs.items():  # each configuration right after its own bare run
-                base = rate(loops[fastest])
-                bare[fastest].append(base)
-                rates[column].append(rate(epoch))
+            for column, workers, _, _ in CONFIGS:  # each configuration right after its own bare run
+                base = bare_for[column]()
+                (parallel_rates[workers] if workers > 1 else bare[fastest]).append(base)
+                rates[column].append(rate(epochs[column]))
                 ratios[column].append(rates[column][-1] / base)
         row: dict[str, Any] = {
             "source": name, "size": size, "frames": len(blobs), "batch_size": batch, "decoder": fastest,
+            "epoch_anchors": _rows(long_partition),
             "bare_fps": statistics.median(bare[fastest]),
             "bare_fps_by_decoder": {dec: statistics.median(v) for dec, v in bare.items()},
+            **{f"bare_{workers}proc_fps": statistics.median(v) for workers, v in parallel_rates.items()},
+            "epochs_timed": {column: epochs[column].epochs for column in epochs},
         }
         row["ring_ceiling"] = statistics.median(ring_ratios) if ring_ratios else None
         for column, values in rates.items():
@@ -284,6 +391,10 @@ def throughput(name: str, partition: Path, root: Path, blobs: list[bytes], repea
             quartiles = statistics.quantiles(ratios[column], n=4) if len(ratios[column]) > 1 else [ratios[column][0]] * 3
             row[f"ratio_{column}_iqr"] = [quartiles[0], quartiles[2]]
         rows.append(row)
+        for stream in epochs.values():
+            stream.close()
+        for loop in parallel.values():
+            loop.close()
         del epochs  # ends the persistent workers of this size
     return rows
 
@@ -403,25 +514,28 @@ def cache_rates(out: Path) -> list[dict[str, Any]]:
 
 def _table(rows: list[dict[str, Any]]) -> str:
     cols = [c[0] for c in CONFIGS]
-    head = f"{'source':<10}{'size':<6}{'frames':>7}{'batch':>6}  {'decoder':<11}{'bare':>8}{'ceiling':>8}" + "".join(
-        f"{c:>26}" for c in cols)
+    head = (f"{'source':<10}{'size':<6}{'frames':>7}{'batch':>6}{'epoch':>6}  {'decoder':<11}{'bare':>8}"
+            f"{'bare 2p':>9}{'ceiling':>8}" + "".join(f"{c:>26}" for c in cols))
     lines = [head, "-" * len(head)]
     for r in rows:
         cells = "".join(f"{r[f'dataset_{c}_fps']:>9.1f} {r[f'ratio_{c}']:.2f} [{r[f'ratio_{c}_iqr'][0]:.2f}-"
                         f"{r[f'ratio_{c}_iqr'][1]:.2f}]" for c in cols)
         ceiling = f"{r['ring_ceiling']:>8.2f}" if r["ring_ceiling"] is not None else f"{'-':>8}"
-        lines.append(f"{r['source']:<10}{r['size']:<6}{r['frames']:>7}{r['batch_size']:>6}  {r['decoder']:<11}"
-                     f"{r['bare_fps']:>8.1f}{ceiling}{cells}")
+        lines.append(f"{r['source']:<10}{r['size']:<6}{r['frames']:>7}{r['batch_size']:>6}{r['epoch_anchors']:>6}  "
+                     f"{r['decoder']:<11}{r['bare_fps']:>8.1f}{r.get('bare_2proc_fps', float('nan')):>9.1f}{ceiling}"
+                     f"{cells}")
     return "\n".join(lines)
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="fewer repeats and anchors")
+    parser.add_argument("--repeats", type=int, default=None, help="paired rounds (default 3, quick 2)")
     args = parser.parse_args()
-    global MIN_SECONDS
-    repeats = 3 if args.quick else 9
+    global MIN_SECONDS, EPOCH_SECONDS, MAX_EPOCH_ANCHORS
+    repeats = args.repeats or (2 if args.quick else 3)
     MIN_SECONDS = 0.5 if args.quick else 1.0
+    EPOCH_SECONDS, MAX_EPOCH_ANCHORS = (0.75, 128) if args.quick else (2.0, 512)
     with tempfile.TemporaryDirectory(prefix="tsfreq-bench-") as tmp_name:
         tmp = Path(tmp_name)
         rows: list[dict[str, Any]] = []
@@ -435,8 +549,9 @@ def main() -> int:
         rows += throughput("pave", *pave_source(pave_out), repeats=repeats)
         cache = cache_rates(pave_out)
 
-    print("e2edriver Dataset under a DataLoader: frames/s, median ratio to the bare decode loop of the same bytes "
-          "(one core, paired runs) and [interquartile range of the ratio]")
+    print("e2edriver Dataset under a DataLoader (persistent workers, long epochs): frames/s, median ratio to the "
+          "bare decode loop of the same bytes with as many processes as workers (paired runs) and [interquartile "
+          "range of the ratio]")
     print("columns: ceiling = simplejpeg into batch-sized destinations / bare (what writing each frame to its own "
           "memory costs any loader); DataLoader workers; fresh = a new batch buffer per batch (reuse_buffers=0); "
           "float32 = normalised on the CPU; otherwise uint8 with the default recycled buffers")
@@ -463,10 +578,7 @@ def main() -> int:
         "target_ratio": 0.9,
         "meets_target_1w": all(r["ratio_1w"] >= 0.9 for r in targets),
     }
-    RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    line = json.dumps(result, sort_keys=True)
-    RESULTS.write_text(line + "\n")
-    print(line)
+    emit("datasets", {k: v for k, v in result.items() if k != "benchmark"}, quick=args.quick)
     return 0
 
 
