@@ -393,8 +393,8 @@ def throughput(name: str, partition: Path, root: Path, blobs: list[bytes], repea
         rows.append(row)
         for stream in epochs.values():
             stream.close()
-        for loop in parallel.values():
-            loop.close()
+        for bare_processes in parallel.values():
+            bare_processes.close()
         del epochs  # ends the persistent workers of this size
     return rows
 

@@ -161,6 +161,8 @@ def child_breakdown(root: Path, out: Path) -> dict[str, Any]:
         CallTimer()
         .wrap("tsfreq.adapters.nuscenes", "index_dataset", "index_dataset (read + compute)")
         .wrap("tsfreq.adapters.nuscenes", "_read_inputs", "read: JSON scans, small tables, CAN, input sha256 beside")
+        .wrap("tsfreq.adapters.nuscenes", "_scan", "JSON scans, summed over tables (the two big ones run at once)")
+        .wrap("tsfreq.adapters.nuscenes", "_read_can", "CAN-bus files")
         .wrap("tsfreq.adapters.nuscenes", "file_sha256", "input sha256, summed over files (beside the scans)")
         .wrap("tsfreq.timeline", "write_index", "write step (all of it)")
         .wrap("tsfreq.timeline", "write_parquet", "timeline + poses Parquet write")
@@ -328,6 +330,8 @@ def report(figures: dict[str, Any]) -> None:
     read_s = phases.get("read: JSON scans, small tables, CAN, input sha256 beside")
     if index_s is not None and read_s is not None:
         print(f"  {'compute (index_dataset - read)':70}{index_s - read_s:8.2f} s")
+    rest = b["process_seconds"] - b["import_seconds"] - b["command_seconds"]
+    print(f"  {'interpreter start + exit (process - imports - command)':70}{rest:8.2f} s")
     label = f"input sha256 alone, one core ({b['input_bytes'] / 1e9:.2f} GB)"
     print(f"  {label:70}{b['input_sha256_alone_seconds']:8.2f} s")
     if b["phases"]["missing_hooks"]:
