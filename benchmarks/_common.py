@@ -207,7 +207,7 @@ def run_process(
     *,
     env: dict[str, str] | None = None,
     cwd: Path | None = None,
-    poll_s: float = 0.02,
+    poll_s: float = 0.05,
     check: bool = True,
     timeout_s: float | None = None,
 ) -> ProcessRun:
@@ -220,17 +220,28 @@ def run_process(
     with tempfile.TemporaryFile() as out, tempfile.TemporaryFile() as err:
         start = time.perf_counter()
         process = subprocess.Popen(list(argv), stdout=out, stderr=err, env=env or child_env(), cwd=cwd)
-        tree_peak, most = 0, 1
-        while True:
-            pid, status, usage = os.wait4(process.pid, os.WNOHANG)
-            if pid:
-                seconds = time.perf_counter() - start
-                break
-            rss, count = _tree_rss_bytes(process.pid)
-            tree_peak, most = max(tree_peak, rss), max(most, count)
-            if timeout_s is not None and time.perf_counter() - start > timeout_s:
-                process.kill()
-            time.sleep(poll_s)
+        peaks = {"rss": 0, "processes": 1}
+        done = threading.Event()
+
+        def poll() -> None:  # beside the blocking wait, so the exit time is exact
+            while not done.wait(poll_s):
+                rss, count = _tree_rss_bytes(process.pid)
+                peaks["rss"], peaks["processes"] = max(peaks["rss"], rss), max(peaks["processes"], count)
+
+        poller = threading.Thread(target=poll, daemon=True)
+        poller.start()
+        timer = threading.Timer(timeout_s, process.kill) if timeout_s is not None else None
+        if timer is not None:
+            timer.start()
+        try:
+            _, status, usage = os.wait4(process.pid, 0)
+            seconds = time.perf_counter() - start
+        finally:
+            done.set()
+            if timer is not None:
+                timer.cancel()
+        poller.join()
+        tree_peak, most = peaks["rss"], peaks["processes"]
         process.returncode = os.waitstatus_to_exitcode(status)
         out.seek(0)
         err.seek(0)
