@@ -24,9 +24,13 @@ alone on one core) by timing the library functions it calls (``_common.CallTimer
 
 Targets (issue 14): tsfreq at least 5x faster than the devkit's load + walk and at most a
 third of its peak memory, as whole commands. Default: 85 and 850 scenes, 3 rounds (about
-8-10 minutes on 2 cores, the devkit is most of it); ``--quick``: 85 scenes, 2 rounds.
+5-6 minutes on an idle 2-core machine once the tables exist, the devkit is most of it;
+generating them takes another 1-2 minutes the first time); ``--quick``: 85 scenes, 2 rounds.
+``--devkit-no-thp`` adds the devkit with transparent huge pages off for its process, as
+tsfreq's adapter sets for itself: the comparison on equal terms, beside the one users get.
 
     python benchmarks/bench_nuscenes_index.py [--scenes 85,850] [--rounds 3] [--work DIR] [--quick]
+                                              [--devkit-no-thp]
 """
 
 from __future__ import annotations
@@ -39,6 +43,7 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -113,6 +118,14 @@ def child_devkit(root: Path) -> dict[str, Any]:
             "seconds": done - imported, "camera_records_walked": walked}
 
 
+def child_devkit_no_thp(root: Path) -> dict[str, Any]:
+    """The devkit with transparent huge pages off for the process (PR_SET_THP_DISABLE), as tsfreq does."""
+    import ctypes
+
+    ctypes.CDLL(None).prctl(41, 1, 0, 0, 0)
+    return child_devkit(root)
+
+
 def _scan(path: Path, columns: str) -> tuple[int, float]:
     import duckdb
 
@@ -183,7 +196,7 @@ def child_breakdown(root: Path, out: Path) -> dict[str, Any]:
             "peak_rss_mib": peak_rss_mib()}
 
 
-CHILDREN = ("generate", "devkit", "floor", "breakdown")
+CHILDREN = ("generate", "devkit", "devkit_no_thp", "floor", "breakdown")
 
 
 def child_main(args: argparse.Namespace) -> None:
@@ -191,6 +204,8 @@ def child_main(args: argparse.Namespace) -> None:
         result = child_generate(args.data, args.scenes_one)
     elif args.child == "devkit":
         result = child_devkit(args.data)
+    elif args.child == "devkit_no_thp":
+        result = child_devkit_no_thp(args.data)
     elif args.child == "floor":
         result = child_floor(args.data)
     else:
@@ -218,7 +233,7 @@ def prepared_root(work: Path, scenes: int) -> tuple[Path, float | None]:
     return root, run.seconds
 
 
-def measure(root: Path, rounds: int, scratch: Path) -> dict[str, Any]:
+def measure(root: Path, rounds: int, scratch: Path, no_thp: bool = False) -> dict[str, Any]:
     env = child_env()
 
     def tsfreq_side() -> dict[str, Any]:
@@ -231,9 +246,11 @@ def measure(root: Path, rounds: int, scratch: Path) -> dict[str, Any]:
         finally:
             shutil.rmtree(out, ignore_errors=True)
 
-    def devkit_side() -> dict[str, Any]:
-        run = run_process(self_argv("--child", "devkit", "--data", str(root)), env=env)
-        return {**run.record(), **run.last_json()}
+    def devkit(kind: str) -> Callable[[], dict[str, Any]]:
+        def side() -> dict[str, Any]:
+            run = run_process(self_argv("--child", kind, "--data", str(root)), env=env)
+            return {**run.record(), **run.last_json()}
+        return side
 
     def floor_side() -> dict[str, Any]:
         run = run_process(self_argv("--child", "floor", "--data", str(root)), env=env)
@@ -242,10 +259,10 @@ def measure(root: Path, rounds: int, scratch: Path) -> dict[str, Any]:
     def startup_side() -> dict[str, Any]:
         return run_process(python_argv("import tsfreq.cli"), env=env).record()
 
-    samples = paired_rounds(
-        {"tsfreq": tsfreq_side, "devkit": devkit_side, "floor": floor_side, "startup": startup_side},
-        rounds, log_stderr,
-    )
+    sides = {"tsfreq": tsfreq_side, "devkit": devkit("devkit"), "floor": floor_side, "startup": startup_side}
+    if no_thp:
+        sides["devkit_no_thp"] = devkit("devkit_no_thp")
+    samples = paired_rounds(sides, rounds, log_stderr)
     out = Path(tempfile.mkdtemp(prefix="breakdown-", dir=scratch))
     try:
         run = run_process(self_argv("--child", "breakdown", "--data", str(root), "--out", str(out)), env=env)
@@ -291,6 +308,10 @@ def summarise(scenes: int, measured: dict[str, Any], generated_s: float | None) 
         "memory_ratio_vs_devkit": memory,
         "ratio_to_floor": paired_ratios(s["tsfreq"], s["floor"], "process_seconds"),
         "meets_targets": bool(speed["median"] >= TARGET_SPEEDUP and memory["median"] <= TARGET_MEMORY_RATIO),
+        **({"devkit_no_thp_process_s": field_spread(s["devkit_no_thp"], "process_seconds"),
+            "devkit_no_thp_peak_rss_mib": field_spread(s["devkit_no_thp"], "peak_rss_mib", 1),
+            "speedup_vs_devkit_no_thp": paired_ratios(s["devkit_no_thp"], s["tsfreq"], "process_seconds")}
+           if "devkit_no_thp" in s else {}),
         "breakdown": measured["breakdown"],
         "all_runs": s,
     }
@@ -314,10 +335,16 @@ def report(figures: dict[str, Any]) -> None:
     for label, wall, cpu, rss in rows:
         print(f"{label:52}{fmt_spread(figures[wall]):>22}{fmt_spread(figures[cpu]) if cpu else '':>22}"
               f"{fmt_spread(figures[rss], digits=0) if rss else '':>24}")
+    if "devkit_no_thp_process_s" in figures:
+        label = "devkit load + walk, THP off like tsfreq (process)"
+        print(f"{label:52}{fmt_spread(figures['devkit_no_thp_process_s']):>22}{'':>22}"
+              f"{fmt_spread(figures['devkit_no_thp_peak_rss_mib'], digits=0):>24}")
     print(f"  in-process: devkit load {fmt_spread(figures['devkit_load_s'])} s + walk "
           f"{fmt_spread(figures['devkit_walk_s'])} s; floor scan {fmt_spread(figures['floor_in_process_s'])} s")
     speed, memory, floor = figures["speedup_vs_devkit"], figures["memory_ratio_vs_devkit"], figures["ratio_to_floor"]
     print(f"speed-up vs the devkit (whole process): {fmt_spread(speed)}x (target >= {TARGET_SPEEDUP:g}x)")
+    if "speedup_vs_devkit_no_thp" in figures:
+        print(f"speed-up vs the devkit with THP off: {fmt_spread(figures['speedup_vs_devkit_no_thp'])}x")
     print(f"memory vs the devkit (peak RSS): {fmt_spread(memory)} (target <= {TARGET_MEMORY_RATIO:.2f})")
     print(f"tsfreq over the DuckDB scan floor (whole processes): {fmt_spread(floor)}x")
     b = figures["breakdown"]
@@ -343,6 +370,8 @@ def main() -> None:
     parser.add_argument("--scenes", default="85,850", help="comma-separated scene counts")
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--quick", action="store_true", help="smoke run: 85 scenes, 2 rounds")
+    parser.add_argument("--devkit-no-thp", action="store_true",
+                        help="also run the devkit with transparent huge pages off (as tsfreq runs)")
     parser.add_argument("--work", type=Path, default=Path(tempfile.gettempdir()) / "tsfreq-bench-nuscenes",
                         help="where generated tables are kept and reused")
     parser.add_argument("--child", choices=CHILDREN, help=argparse.SUPPRESS)
@@ -362,7 +391,7 @@ def main() -> None:
             root, generated = prepared_root(args.work, scenes)
             if generated is not None:
                 log_stderr(f"generated {scenes} scenes into {root} in {generated:.0f} s")
-            figures = summarise(scenes, measure(root, rounds, Path(scratch)), generated)
+            figures = summarise(scenes, measure(root, rounds, Path(scratch), args.devkit_no_thp), generated)
             report(figures)
             by_scenes[str(scenes)] = figures
     emit("nuscenes_index", {
