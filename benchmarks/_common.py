@@ -370,8 +370,10 @@ class CallTimer:
         return timed
 
     def record(self) -> dict[str, Any]:
+        """Seconds and calls per label, in the order the labels were wrapped."""
+        order = [label for _, _, label in self._targets if label in self.seconds]
         return {
-            "seconds": {k: round(v, 3) for k, v in self.seconds.items()},
-            "calls": dict(self.calls),
+            "seconds": {label: round(self.seconds[label], 3) for label in order},
+            "calls": {label: self.calls[label] for label in order},
             "missing_hooks": self.missing,
         }
