@@ -25,7 +25,7 @@ app = typer.Typer(add_completion=False, no_args_is_help=True, help="Temporal sam
 console = Console(stderr=True)
 out_console = Console()
 
-COMMAND_MODULES = ("stats", "training", "sweep", "models")
+COMMAND_MODULES = ("stats", "training", "sweep", "models", "codebook")
 """Optional command modules: each exposes ``register(app)``; absent modules are skipped."""
 
 

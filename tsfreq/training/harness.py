@@ -130,6 +130,7 @@ RESULTS = pa.schema(
         pa.field("torch_version", pa.string()),
         pa.field("tsfreq_version", pa.string()),
         pa.field("finished_at", pa.string()),
+        pa.field("eval_counts", pa.string()),  # auto-patch: summed eval counts, JSON
     ]
 )
 """One row per finished run (``min_*`` columns are null for models without modes)."""
@@ -378,6 +379,7 @@ class ManifestRunData:
         self.future_step_s = float(contract["future_step_s"])
         self.future_steps = int(contract["future_steps"])
         self._datasets: tuple[Any, Any] | None = None
+        self.collate_fn: Callable[[Any], dict[str, Any]] | None = None  # auto-patch
 
     def datasets(self) -> tuple[Any, Any]:
         """(train, val) :class:`~tsfreq.training.datasets.ManifestDataset`, opened once."""
@@ -392,7 +394,7 @@ class ManifestRunData:
 
         from tsfreq.training.datasets import collate
 
-        return DataLoader(dataset, batch_size=batch_size, sampler=sampler, collate_fn=collate,
+        return DataLoader(dataset, batch_size=batch_size, sampler=sampler, collate_fn=self.collate_fn or collate,  # auto-patch
                           num_workers=num_workers, worker_init_fn=_seed_worker,
                           generator=torch.Generator().manual_seed(seed))
 
@@ -522,6 +524,7 @@ class RunOutcome:
     eval_s: float
     deterministic: bool
     notes: list[str]
+    counts: dict[str, int] = field(default_factory=dict)  # auto-patch
 
 
 def _steps_per_epoch(rows: int, batch_size: int) -> int:
@@ -542,6 +545,11 @@ def train_and_evaluate(spec: registry.ModelSpec, params: dict[str, Any], data: R
     total = steps if steps is not None else math.ceil((epochs or protocol.epochs) * per_epoch - 1e-9)
     with deterministic_mode(device, protocol.num_workers) as notes:
         seed_everything(seed)
+        # >>> auto: collate + counts wiring (interfaces.md; the lead keeps study's harness)
+        custom_collate = getattr(spec, "collate", None)
+        if custom_collate is not None and hasattr(data, "collate_fn"):
+            data.collate_fn = custom_collate(params)
+        # <<< auto
         model = spec.factory(**params).to(device)
         n_params = sum(p.numel() for p in model.parameters())
         optimizer = OPTIMIZERS[protocol.optimizer](model.parameters(), lr=protocol.lr,
@@ -586,7 +594,7 @@ def train_and_evaluate(spec: registry.ModelSpec, params: dict[str, Any], data: R
         eval_s = time.perf_counter() - tick
     deterministic = not any(n.startswith(("nondeterministic op", "CUDA without")) for n in notes)
     return RunOutcome(acc.result(), val_loss, loss_value, step / per_epoch, step, samples, acc.samples, n_params,
-                      train_s, compute_s, eval_s, deterministic, notes)
+                      train_s, compute_s, eval_s, deterministic, notes, dict(getattr(acc, "counts", {})))
 
 
 def evaluate(spec: registry.ModelSpec, model: torch.nn.Module, data: RunData, protocol: TrainProtocol,
@@ -605,6 +613,12 @@ def evaluate(spec: registry.ModelSpec, model: torch.nn.Module, data: RunData, pr
             loss_sum += float(spec.loss(batch, output)) * n
             loss_n += n
             acc.update(output["trajectory"], batch["future"], batch.get("future_mask"), output.get("modes"))
+            # >>> auto: collate + counts wiring (interfaces.md; the lead keeps study's harness)
+            counts = getattr(acc, "counts", {})
+            for key, value in (output.get("counts") or {}).items():
+                counts[key] = counts.get(key, 0) + int(value)
+            acc.counts = counts  # type: ignore[attr-defined]
+            # <<< auto
     model.train()
     return (loss_sum / loss_n if loss_n else math.nan), acc
 
@@ -726,6 +740,7 @@ def _result_row(plan: RunPlan, spec: registry.ModelSpec, data: RunData, outcome:
         "config": canonical_json(record).decode(), "device": str(device), "deterministic": outcome.deterministic,
         "determinism_notes": "; ".join(outcome.notes), "torch_version": torch.__version__,
         "tsfreq_version": __version__, "finished_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "eval_counts": json.dumps(outcome.counts, sort_keys=True),  # auto-patch
     }
     for key, value in outcome.metrics.items():
         if key in row:

@@ -9,6 +9,12 @@ The harness only relies on this interface:
   optionally ``"modes"``: [B, M, T, 2] and ``"mode_logits"``: [B, M] (min-over-modes
   metrics are reported separately, never instead).
 * ``loss(batch, output) -> torch.Tensor`` (a scalar), given by the spec.
+* optionally ``collate(params) -> collate_fn``: a model whose batches need more than
+  tsfreq's own collation (AutoVLA's chat inputs) builds its DataLoader collate function
+  from its resolved params; the harness uses it for train and val batches. A custom
+  collate keeps ``future`` (and ``future_mask``) and ``sample_id``.
+* during evaluation the output may carry ``"counts"``: dict[str, int] (summed over the
+  val set into the results row's ``eval_counts``), e.g. malformed generations.
 
 Registration is explicit (``register``) and lookup is by name, so sweep configs stay
 plain data.
@@ -31,6 +37,9 @@ class ModelSpec:
     loss: Callable[[dict[str, Any], dict[str, Any]], Any]  # (batch, output) -> scalar tensor
     presets: dict[str, dict[str, Any]] = field(default_factory=dict)  # e.g. "study", "cpu"
     description: str = ""
+    collate: Callable[[dict[str, Any]], Callable[[Any], dict[str, Any]]] | None = None
+    """Given the model's resolved preset params, the DataLoader collate_fn for its batches
+    (default None: tsfreq.training.datasets.collate)."""
 
 
 _REGISTRY: dict[str, ModelSpec] = {}
@@ -58,7 +67,7 @@ def names() -> list[str]:
     return sorted(_REGISTRY)
 
 
-BUILTIN_MODULES = ("tsfreq.training.models", "tsfreq.training.toy")
+BUILTIN_MODULES = ("tsfreq.training.models", "tsfreq.training.toy", "tsfreq.training.autovla")
 """Modules whose import registers the built-in models (absent ones are skipped)."""
 
 
