@@ -1,0 +1,346 @@
+"""AutoVLA end to end on CPU: codebook round trips, the SFT collator's answer-only labels, one optimisation
+step of the tiny Qwen2.5-VL model, generation to 10 poses and ADE/FDE, malformed-generation scoring, and a
+sweep with the cpu preset beside e2edriver plus its report."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+os.environ["HF_HUB_OFFLINE"] = "1"  # nothing is ever fetched from a hub
+os.environ["TRANSFORMERS_OFFLINE"] = "1"
+
+torch = pytest.importorskip("torch")
+pytest.importorskip("transformers")
+pytest.importorskip("tokenizers")
+
+from typer.testing import CliRunner  # noqa: E402
+
+from tsfreq.errors import OptionError  # noqa: E402
+from tsfreq.manifests.builder import BuildOptions, build_manifests  # noqa: E402
+from tsfreq.training.autovla import codebook as cb  # noqa: E402
+
+PAVE_TRAIN = "dataset=pave/model=autovla/split=train/hz=10"
+PAVE_VAL = "dataset=pave/model=autovla/split=val/hz=10"
+
+
+@pytest.fixture(autouse=True)
+def _one_thread() -> Any:
+    """One intra-op thread: the models are tiny, and on shared cores torch's thread pool spins."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.fixture(scope="module")
+def manifests(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("autovla-manifests")
+    build_manifests(BuildOptions(dataset="pave", hz=[2.0, 10.0], out=out, models=["autovla", "e2edriver"],
+                                 val_hz=10.0))
+    return out
+
+
+@pytest.fixture(scope="module")
+def codebook_file(manifests: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str]:
+    """A 256-token codebook from the bundled PAVE train futures (k-means: the sample has ~1200 primitives)."""
+    book = cb.build_from_partitions([manifests / PAVE_TRAIN], cb.BuildOptions(tokens=256))
+    path = book.save(tmp_path_factory.mktemp("codebook") / "codebook.parquet")
+    return path, book.content_hash
+
+
+# --------------------------------------------------------------------------- hand-made trajectories
+
+
+def _rollout(speed: float, yaw_rate: float, accel: float, steps: int = 10, dt: float = 0.5) -> np.ndarray:
+    """Poses at dt steps of a unicycle integrated finely (speed clipped at 0: a stopping car stays stopped)."""
+    fine = 0.01
+    x = y = h = 0.0
+    v = speed
+    out = []
+    for i in range(1, int(round(steps * dt / fine)) + 1):
+        x += v * np.cos(h) * fine
+        y += v * np.sin(h) * fine
+        h += (yaw_rate if v > 0 else 0.0) * fine
+        v = max(0.0, v + accel * fine)
+        if i % int(round(dt / fine)) == 0:
+            out.append((x, y, h))
+    return np.array(out)
+
+
+def _family(rng: np.random.Generator, n: int) -> np.ndarray:
+    speeds = rng.uniform(0, 20, n)
+    yaw = rng.uniform(-0.3, 0.3, n) * (rng.random(n) < 0.6)
+    accel = rng.uniform(-4, 2, n)
+    return np.stack([_rollout(s, w, a) for s, w, a in zip(speeds, yaw, accel, strict=True)])
+
+
+HAND_MADE = {
+    "straight": _rollout(12.3, 0.0, 0.0),
+    "turning": _rollout(8.0, 0.2, 0.0),
+    "stopping": _rollout(10.0, 0.0, -3.0),
+    "standing": _rollout(0.0, 0.0, 0.0),
+}
+
+
+def test_densify_is_exact_on_a_constant_velocity_line_and_keeps_the_true_poses() -> None:
+    future = HAND_MADE["straight"][None]
+    dense = cb.densify(future)
+    assert dense.shape == (1, 51, 3)
+    np.testing.assert_allclose(dense[0, :, 0], np.arange(51) * 0.1 * 12.3, atol=1e-9)
+    np.testing.assert_allclose(dense[0, 5::5], future[0], atol=1e-12)  # the 0.5 s poses are kept exactly
+
+
+def test_hand_made_straight_turning_and_stopping_round_trip_within_half_a_metre() -> None:
+    book = cb.build(_family(np.random.default_rng(0), 400), cb.BuildOptions(tokens=512))
+    assert len(book) == 512 and book.header["mode"].startswith("k-means")
+    for name, future in HAND_MADE.items():
+        errors = cb.reconstruction_errors(book, future[None])
+        assert errors["fde_5s"] < 0.5, (name, errors)
+        assert errors["ade_3s"] < 0.3, (name, errors)
+    tokens = book.encode(HAND_MADE["standing"][None])
+    assert (tokens == 0).all()  # token 0 is the zero motion
+    np.testing.assert_allclose(book.decode(tokens), 0.0, atol=1e-12)
+
+
+def test_manifest_futures_round_trip_within_the_stated_bounds(manifests: Path,
+                                                              codebook_file: tuple[Path, str]) -> None:
+    train = cb.read_futures(manifests / PAVE_TRAIN)
+    everything = cb.build(train.futures, cb.BuildOptions(tokens=2048))
+    assert everything.header["tokens"] < 2048 and "fewer" in everything.header["mode"]  # small data: all distinct
+    exact = cb.reconstruction_errors(everything, train.futures)
+    assert exact["max_fde_5s"] < 1e-6  # every primitive is a token: the closed loop reproduces the futures
+    book = cb.load(codebook_file[0])
+    on_train = cb.reconstruction_errors(book, train.futures)
+    assert on_train["ade_5s"] < 0.2 and on_train["fde_5s"] < 0.3
+    on_val = cb.evaluate_partitions(book, [manifests / PAVE_VAL])[0]
+    assert on_val["samples"] == 45 and on_val["ade_5s"] < 1.0 and on_val["fde_5s"] < 1.5
+
+
+def test_the_codebook_file_is_checked_by_content_hash(codebook_file: tuple[Path, str], tmp_path: Path) -> None:
+    path, digest = codebook_file
+    book = cb.load(path, digest[:16])
+    assert book.content_hash == digest
+    with pytest.raises(cb.CodebookError, match="not the expected"):
+        cb.load(path, "0" * 16)
+    import pyarrow.parquet as pq
+
+    table = pq.read_table(path)
+    xs = table.column("x").to_pylist()
+    xs[3][2] += 0.5
+    altered = table.set_column(table.schema.get_field_index("x"), "x", [xs])
+    pq.write_table(altered.replace_schema_metadata(table.schema.metadata), tmp_path / "altered.parquet")
+    with pytest.raises(cb.CodebookError, match="does not match"):
+        cb.load(tmp_path / "altered.parquet")
+
+
+def test_codebook_command_builds_and_evaluates(manifests: Path, tmp_path: Path) -> None:
+    from tsfreq.cli import app
+
+    target = tmp_path / "cb.parquet"
+    built = CliRunner().invoke(app, ["codebook", "build", str(manifests), "--to", str(target), "--tokens", "64",
+                                     "--json"])
+    assert built.exit_code == 0, built.output
+    summary = json.loads(built.stdout)
+    assert summary["tokens"] == 64 and target.is_file()
+    ev = CliRunner().invoke(app, ["codebook", "eval", str(target), str(manifests), "--json"])
+    assert ev.exit_code == 0, ev.output
+    rows = json.loads(ev.stdout)
+    assert [r["dataset"] for r in rows] == ["pave"] and rows[0]["codebook_hash"] == summary["content_hash"]
+    missing = CliRunner().invoke(app, ["codebook", "eval", str(tmp_path / "nope.parquet"), str(manifests)])
+    assert missing.exit_code == 2
+
+
+# --------------------------------------------------------------------------- SFT data path and model
+
+
+@pytest.fixture(scope="module")
+def params(codebook_file: tuple[Path, str]) -> dict[str, Any]:
+    from tsfreq.training.autovla import PRESETS
+
+    return {**PRESETS["cpu"], "codebook": str(codebook_file[0]), "codebook_hash": codebook_file[1][:16]}
+
+
+@pytest.fixture(scope="module")
+def batch(manifests: Path, params: dict[str, Any]) -> dict[str, Any]:
+    from tsfreq.training.autovla.model import collate_for
+    from tsfreq.training.datasets import ManifestDataset
+
+    ds = ManifestDataset(manifests / PAVE_TRAIN)
+    return collate_for(params)(ds.__getitems__([0, 7]))
+
+
+def test_video_patches_follow_the_processor_layout() -> None:
+    from tsfreq.training.autovla.chat import video_patches
+
+    frames = torch.randn(4, 3, 56, 84)
+    pixels, grid = video_patches([frames])
+    assert grid.tolist() == [[2, 4, 6]] and pixels.shape == (2 * 4 * 6, 3 * 2 * 14 * 14)
+    # row 0: frames 0-1, the top-left patch, ordered (channel, time, y, x)
+    np.testing.assert_array_equal(pixels[0].numpy(), frames[0:2, :, :14, :14].permute(1, 0, 2, 3).reshape(-1))
+    # row 1: the patch right of it inside the same 2x2 merge block
+    np.testing.assert_array_equal(pixels[1].numpy(), frames[0:2, :, :14, 14:28].permute(1, 0, 2, 3).reshape(-1))
+    # row 2: the patch below the first (second row of the merge block)
+    np.testing.assert_array_equal(pixels[2].numpy(), frames[0:2, :, 14:28, :14].permute(1, 0, 2, 3).reshape(-1))
+
+
+@pytest.mark.skipif(not __import__("tsfreq.training.autovla.chat", fromlist=["x"]).torchvision_available(),
+                    reason="transformers' video processor needs torchvision")
+def test_video_patches_equal_the_transformers_video_processor() -> None:
+    from transformers import Qwen2VLVideoProcessor
+
+    from tsfreq.training.autovla.chat import video_patches
+
+    frames = torch.randn(4, 3, 56, 84)
+    ours, grid = video_patches([frames])
+    theirs = Qwen2VLVideoProcessor(do_resize=False, do_rescale=False, do_normalize=False)(
+        videos=[frames], return_tensors="pt", do_sample_frames=False)
+    assert theirs["video_grid_thw"].tolist() == grid.tolist()
+    torch.testing.assert_close(theirs["pixel_values_videos"], ours)
+
+
+def test_the_labels_mask_everything_but_the_answer(batch: dict[str, Any], params: dict[str, Any]) -> None:
+    from tsfreq.training.autovla.chat import IM_END, VIDEO_PAD
+    from tsfreq.training.autovla.model import collate_for
+
+    codec = collate_for(params).codec
+    labels, ids, mask = batch["labels"], batch["input_ids"], batch["attention_mask"]
+    assert "images" not in batch and batch["future"].shape == (2, 10, 3)
+    for b in range(2):
+        kept = torch.nonzero(labels[b] != -100).flatten()
+        n = int(mask[b].sum())
+        assert kept.tolist() == list(range(n - 11, n))  # 10 action tokens + <|im_end|>, nothing else
+        answer = ids[b, kept]
+        assert codec.token_index(answer[:10]).tolist() == batch["action_tokens"][b].tolist()
+        assert int(answer[10]) == codec.tokenizer.convert_tokens_to_ids(IM_END)
+        prompt = codec.tokenizer.decode(ids[b, : n - 11])
+        assert prompt.count("<|vision_start|>") == 3 and "m/s" in prompt and prompt.endswith("assistant\n")
+    video_tokens = int((ids == codec.tokenizer.convert_tokens_to_ids(VIDEO_PAD)).sum())
+    assert video_tokens == int(batch["video_grid_thw"].prod(-1).sum()) // 4
+    # the action tokens are the codebook's closed-loop encoding of the future
+    book = cb.load(params["codebook"])
+    assert batch["action_tokens"].tolist() == book.encode(batch["future"].numpy()).tolist()
+    # the prompt for generation is the unmasked part, left-padded
+    for b in range(2):
+        n = int(mask[b].sum()) - 11
+        assert batch["prompt_input_ids"][b, -n:].tolist() == ids[b, :n].tolist()
+
+
+def test_one_optimisation_step_of_the_tiny_model_lowers_the_loss_on_a_real_batch(
+        batch: dict[str, Any], params: dict[str, Any]) -> None:
+    from tsfreq.training import registry
+
+    spec = registry.get("autovla")
+    torch.manual_seed(0)
+    model = spec.factory(**params)
+    visual = model.vlm.model.visual
+    assert not any(p.requires_grad for p in visual.parameters())  # vision tower frozen
+    assert all(p.requires_grad for p in model.vlm.model.language_model.parameters())
+    trainable = [p for p in model.parameters() if p.requires_grad]
+    optimizer = torch.optim.AdamW(trainable, lr=1e-3)
+    model.train()
+    before = spec.loss(batch, model(batch))
+    optimizer.zero_grad()
+    before.backward()
+    frozen = [p.clone() for p in visual.parameters()]
+    optimizer.step()
+    after = spec.loss(batch, model(batch))
+    assert float(after) < float(before)
+    assert all(torch.equal(a, b) for a, b in zip(frozen, visual.parameters(), strict=True))
+
+
+def test_generation_decodes_to_ten_poses_and_flows_into_ade_fde(batch: dict[str, Any],
+                                                                params: dict[str, Any]) -> None:
+    from tsfreq.training import registry
+    from tsfreq.training.metrics import DisplacementAccumulator
+
+    model = registry.get("autovla").factory(**params)
+    model.eval()
+    with torch.no_grad():
+        out = model(batch)
+    assert out["trajectory"].shape == (2, 10, 3) and torch.isfinite(out["trajectory"]).all()
+    assert out["counts"] == {"generated": 2, "malformed_generations": 0}  # constrained: always 10 tokens
+    book = cb.load(params["codebook"])
+    np.testing.assert_allclose(out["trajectory"].numpy(), book.decode(out["action_tokens"].numpy()), atol=1e-5)
+    acc = DisplacementAccumulator(0.5, 10, (3.0, 5.0))
+    acc.update(out["trajectory"], batch["future"], batch["future_mask"])
+    result = acc.result()
+    assert all(np.isfinite(result[k]) for k in ("ade_3s", "fde_3s", "ade_5s", "fde_5s"))
+
+
+def test_a_malformed_generation_is_counted_and_scored_by_holding_the_last_pose(params: dict[str, Any]) -> None:
+    from tsfreq.training.autovla.model import collate_for, decode_with_rule, parse_generation
+
+    codec = collate_for(params).codec
+    act = codec.action_ids
+    eos, text = codec.eos_id, 5  # 5: an ordinary text token
+    rows = torch.stack([
+        torch.cat([act[[1] * 10], torch.tensor([eos])]),  # well formed
+        torch.cat([act[[1] * 4], torch.tensor([eos] * 7)]),  # too short
+        torch.cat([act[[1] * 3], torch.tensor([text]), act[[1] * 6], torch.tensor([eos])]),  # a text token
+        torch.cat([act[[1] * 11]]),  # too long (no eos)
+    ])
+    tokens, malformed = parse_generation(codec, rows, 10)
+    assert malformed.tolist() == [False, True, True, True]
+    assert (tokens[1, :4] == 1).all() and (tokens[1, 4:] == -1).all()
+    assert (tokens[2, :3] == 1).all() and (tokens[2, 3:] == -1).all()
+    assert (tokens[3] == 1).all()
+    book = codec.codebook
+    poses = decode_with_rule(book, tokens)
+    np.testing.assert_allclose(poses[1, 4:], np.repeat(poses[1, 3:4], 6, axis=0))  # held at the 4th pose
+    np.testing.assert_allclose(poses[0], book.decode(tokens[:1])[0])
+    none = decode_with_rule(book, np.full((1, 10), -1))
+    np.testing.assert_array_equal(none, 0.0)
+
+
+def test_the_factory_requires_the_codebook_and_its_hash(codebook_file: tuple[Path, str]) -> None:
+    from tsfreq.training import registry
+
+    spec = registry.get("autovla")
+    with pytest.raises(OptionError, match="codebook_hash"):
+        spec.factory(size="tiny", codebook=str(codebook_file[0]))
+    with pytest.raises(cb.CodebookError, match="not the expected"):
+        spec.factory(size="tiny", codebook=str(codebook_file[0]), codebook_hash="0" * 16)
+    with torch.device("meta"):  # tsfreq models: counts without weights or a codebook
+        study = spec.factory(**spec.presets["study"])
+    assert 3.5e9 < sum(p.numel() for p in study.parameters()) < 4.0e9
+
+
+# --------------------------------------------------------------------------- the sweep
+
+
+def test_a_sweep_runs_autovla_cpu_beside_e2edriver_and_the_report_shows_it(
+        manifests: Path, codebook_file: tuple[Path, str], tmp_path: Path) -> None:
+    from tsfreq.cli import app
+    from tsfreq.training.harness import parse_config, read_results, run_sweep
+
+    data = {
+        "results": "results.parquet", "device": "cpu", "threads": 1, "hz": [2, 10], "seeds": [0],
+        "dataset": [{"name": "pave", "root": "bundled", "manifests": str(manifests), "val_hz": 10}],
+        "model": [
+            {"name": "autovla", "preset": "cpu",
+             "params": {"codebook": str(codebook_file[0]), "codebook_hash": codebook_file[1][:16]}},
+            {"name": "e2edriver", "preset": "cpu"},
+        ],
+        "protocol": {"optimizer": "adamw", "lr": 1e-3, "batch_size": 2, "steps": 2, "eval_batch_size": 16},
+    }
+    summary = run_sweep(parse_config(data, tmp_path), show_progress=False)
+    assert len(summary.ran) == 4
+    rows = read_results(tmp_path / "results.parquet")
+    vla = [r for r in rows if r["model_name"] == "autovla"]
+    assert sorted(r["hz"] for r in vla) == [2.0, 10.0]
+    for r in vla:
+        assert r["contract"] == "autovla" and r["val_samples"] == 45
+        assert all(np.isfinite(r[k]) for k in ("ade_3s", "fde_3s", "ade_5s", "fde_5s"))
+        assert codebook_file[1][:16] in r["config"]  # the codebook's hash is recorded in every run
+        counts = json.loads(r["eval_counts"])
+        assert counts == {"generated": 45, "malformed_generations": 0}
+    report = CliRunner().invoke(app, ["report", str(tmp_path / "results.parquet"), "--to", str(tmp_path / "rep")])
+    assert report.exit_code == 0, report.output
+    text = (tmp_path / "rep" / "report.md").read_text()
+    assert "autovla@cpu" in text and "e2edriver@cpu" in text
