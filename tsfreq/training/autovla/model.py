@@ -53,10 +53,11 @@ TINY: dict[str, Any] = {
                     "num_key_value_heads": 2, "max_position_embeddings": 8192, "tie_word_embeddings": True,
                     "rope_scaling": {"type": "mrope", "mrope_section": [2, 3, 3]}},
     "vision_config": {"depth": 2, "hidden_size": 32, "intermediate_size": 64, "num_heads": 2, "out_hidden_size": 64,
-                      "patch_size": 14, "spatial_merge_size": 2, "temporal_patch_size": 2, "window_size": 56,
+                      "patch_size": 14, "spatial_merge_size": 2, "temporal_patch_size": 2, "window_size": 448,
                       "fullatt_block_indexes": [1]},
 }
-"""The ``cpu`` preset: Qwen2.5-VL's architecture at tiny sizes, randomly initialised."""
+"""The ``cpu`` preset: Qwen2.5-VL's architecture at tiny sizes, randomly initialised (a 448 px attention
+window spans a whole frame of the bundled samples: a few large attention calls instead of thousands of tiny ones)."""
 
 DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
 
