@@ -254,6 +254,42 @@ def test_one_optimisation_step_of_the_tiny_model_lowers_the_loss_on_a_real_batch
     assert all(torch.equal(a, b) for a, b in zip(frozen, visual.parameters(), strict=True))
 
 
+def test_lora_trains_only_adapters_embeddings_and_head(batch: dict[str, Any], params: dict[str, Any]) -> None:
+    pytest.importorskip("peft")
+    from tsfreq.training import registry
+
+    spec = registry.get("autovla")
+    torch.manual_seed(0)
+    model = spec.factory(**{**params, "lora": {"r": 4, "alpha": 8}})
+    trainable = [n for n, p in model.named_parameters() if p.requires_grad]
+    assert trainable and all("lora_" in n or "modules_to_save" in n for n in trainable)
+    assert not any(".visual." in n for n in trainable)
+    optimizer = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-2)
+    model.train()
+    before = spec.loss(batch, model(batch))
+    optimizer.zero_grad()
+    before.backward()
+    optimizer.step()
+    assert float(spec.loss(batch, model(batch))) < float(before)
+
+
+def test_local_weights_load_from_a_directory(batch: dict[str, Any], params: dict[str, Any], tmp_path: Path) -> None:
+    from tsfreq.training import registry
+
+    spec = registry.get("autovla")
+    torch.manual_seed(1)
+    saved = spec.factory(**params)
+    saved.vlm.save_pretrained(tmp_path)  # a local model directory as transformers writes it
+    saved.codec.tokenizer.save_pretrained(tmp_path)
+    loaded = spec.factory(**{**params, "weights": str(tmp_path)})
+    saved.eval()
+    loaded.eval()
+    with torch.no_grad():
+        assert float(loaded.sft_loss(batch)) == pytest.approx(float(saved.sft_loss(batch)), rel=1e-6)
+    with pytest.raises(OptionError, match="no config.json"):
+        spec.factory(**{**params, "weights": str(tmp_path / "nothing")})
+
+
 def test_generation_decodes_to_ten_poses_and_flows_into_ade_fde(batch: dict[str, Any],
                                                                 params: dict[str, Any]) -> None:
     from tsfreq.training import registry
