@@ -11,6 +11,8 @@ from typing import Any
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 os.environ["HF_HUB_OFFLINE"] = "1"  # nothing is ever fetched from a hub
 os.environ["TRANSFORMERS_OFFLINE"] = "1"
@@ -94,6 +96,26 @@ def test_densify_is_exact_on_a_constant_velocity_line_and_keeps_the_true_poses()
     assert dense.shape == (1, 51, 3)
     np.testing.assert_allclose(dense[0, :, 0], np.arange(51) * 0.1 * 12.3, atol=1e-9)
     np.testing.assert_allclose(dense[0, 5::5], future[0], atol=1e-12)  # the 0.5 s poses are kept exactly
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.floats(-50, 50), min_size=6, max_size=6), st.floats(-3.1, 3.1), st.floats(-3.1, 3.1))
+def test_placing_a_pose_and_reading_it_back_is_the_identity(xy: list[float], h1: float, h2: float) -> None:
+    base = np.array([xy[0], xy[1], h1])
+    local = np.array([[xy[2], xy[3], h2], [xy[4], xy[5], -h2]])
+    np.testing.assert_allclose(cb.relative(base, cb.compose(base, local)), local, atol=1e-9)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.floats(0, 25), st.floats(-0.4, 0.4), st.floats(-4, 2))
+def test_densified_sub_poses_pass_through_every_true_pose(speed: float, yaw: float, accel: float) -> None:
+    future = _rollout(speed, yaw, accel)[None]
+    dense = cb.densify(future)
+    np.testing.assert_allclose(dense[0, 5::5, :2], future[0, :, :2], atol=1e-9)
+    np.testing.assert_allclose(np.cos(dense[0, 5::5, 2] - future[0, :, 2]), 1.0, atol=1e-9)
+    prims = cb.primitives(future)
+    assert prims.shape == (10, 6, 3)
+    np.testing.assert_allclose(prims[:, 0], 0.0, atol=1e-9)  # each primitive starts at its own origin
 
 
 def test_hand_made_straight_turning_and_stopping_round_trip_within_half_a_metre() -> None:
@@ -286,7 +308,7 @@ def test_local_weights_load_from_a_directory(batch: dict[str, Any], params: dict
     loaded.eval()
     with torch.no_grad():
         assert float(loaded.sft_loss(batch)) == pytest.approx(float(saved.sft_loss(batch)), rel=1e-6)
-    with pytest.raises(OptionError, match="no config.json"):
+    with pytest.raises(OptionError, match=r"no config\.json"):
         spec.factory(**{**params, "weights": str(tmp_path / "nothing")})
 
 

@@ -38,7 +38,7 @@ import numpy as np
 import torch
 
 from tsfreq.errors import OptionError
-from tsfreq.training.autovla.codebook import Codebook
+from tsfreq.training.autovla.codebook import STEP_S, Codebook
 from tsfreq.training.export import DEFAULT_TEMPLATE, load_template
 
 ACTION_TOKEN = "<|act_{:04d}|>"
@@ -111,7 +111,7 @@ def torchvision_available() -> bool:
 
 @dataclass
 class ChatCodec:
-    """The processor, the action tokens' ids and the codebook, shared by the collator and the model."""
+    """Tokenizer, processor, the action tokens' ids, the codebook and the prompt, shared by collator and model."""
 
     tokenizer: Any
     processor: Any  # None where torchvision is missing (video_backend "tsfreq")
@@ -150,7 +150,7 @@ def make_processor(weights: str | None, video_backend: str = "auto") -> tuple[An
         raise OptionError(f"video_backend must be auto, transformers or tsfreq, got {video_backend!r}")
     have_tv = torchvision_available()
     if video_backend == "transformers" and not have_tv:
-        raise OptionError("video_backend='transformers' needs torchvision (pip install 'tsfreq[vla]'); "
+        raise OptionError("video_backend='transformers' needs torchvision (the build that matches your torch); "
                           "use video_backend='auto' to lay the video patches out with tsfreq's own code")
     use_tv = have_tv and video_backend != "tsfreq"
     if weights:
@@ -185,12 +185,10 @@ def make_processor(weights: str | None, video_backend: str = "auto") -> tuple[An
 
 
 def _image_processor() -> Any:
-    import logging
+    """The processor's image part (unused: the views are videos); torchvision is there on this path."""
+    from transformers import Qwen2VLImageProcessor
 
-    from transformers.models.qwen2_vl.image_processing_pil_qwen2_vl import Qwen2VLImageProcessorPil
-
-    logging.getLogger("transformers").setLevel(logging.ERROR)
-    return Qwen2VLImageProcessorPil()
+    return Qwen2VLImageProcessor()
 
 
 _CODECS: dict[tuple[Any, ...], ChatCodec] = {}
@@ -270,13 +268,15 @@ class SFTCollator:
 
     def __init__(self, codec: ChatCodec) -> None:
         self.codec = codec
+        self.step_s = float(codec.codebook.header.get("future_step_s", STEP_S))
 
     def messages(self, batch: dict[str, Any], b: int) -> list[dict[str, Any]]:
         words = self.codec.template
         steps = int(batch["future"].shape[1])
+        step_s = self.step_s
         values = {"speed": float(batch["speed"][b]), "acceleration": float(batch["acceleration"][b]),
                   "instruction": batch["instruction"][b], "command": "", "trajectory": "",
-                  "horizon_s": steps * 0.5, "step_s": 0.5, "steps": steps}
+                  "horizon_s": steps * step_s, "step_s": step_s, "steps": steps}
         frames = int(batch["images"].shape[2])
         user: list[dict[str, Any]] = []
         for view in ("front", "front_left", "front_right")[: int(batch["images"].shape[1])]:
@@ -297,7 +297,7 @@ class SFTCollator:
         codec = self.codec
         count = len(batch["sample_id"])
         future = batch["future"].numpy()
-        tokens = codec.codebook.encode(future[..., :3])
+        tokens = codec.codebook.encode(future[..., :3], self.step_s)
         batch["action_tokens"] = torch.from_numpy(tokens)
         answer = ["".join(ACTION_TOKEN.format(int(t)) for t in row) + IM_END for row in tokens]
         prompts = [codec.tokenizer.apply_chat_template(self.messages(batch, b), tokenize=False,
@@ -325,8 +325,11 @@ class SFTCollator:
             if float_images:
                 kwargs.update(do_rescale=False, do_normalize=False)
             out = processor(text=texts, videos=videos, return_tensors="pt", padding=True, videos_kwargs=kwargs)
-            return {k: out[k] for k in ("input_ids", "attention_mask", "mm_token_type_ids", "pixel_values_videos",
-                                        "video_grid_thw", "second_per_grid_ts")}
+            result = {k: out[k] for k in ("input_ids", "attention_mask", "mm_token_type_ids", "pixel_values_videos",
+                                          "video_grid_thw")}
+            # the frames are 0.5 s apart whatever video metadata the processor assumed
+            result["second_per_grid_ts"] = torch.full((len(videos),), TEMPORAL_PATCH / FRAMES_FPS)
+            return result
         if not float_images:
             videos = [_normalise(v) for v in videos]
         pixels, grid = video_patches(videos)
