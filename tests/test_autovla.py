@@ -144,6 +144,23 @@ def test_manifest_futures_round_trip_within_the_stated_bounds(manifests: Path,
     assert on_val["samples"] == 45 and on_val["ade_5s"] < 1.0 and on_val["fde_5s"] < 1.5
 
 
+def test_a_build_is_deterministic_and_bounds_its_input_by_a_seeded_subsample() -> None:
+    futures = _family(np.random.default_rng(3), 120)
+    options = cb.BuildOptions(tokens=64, max_primitives=500)
+    first, again = cb.build(futures, options), cb.build(futures, options)
+    assert first.content_hash == again.content_hash
+    assert first.header["futures"] == 120 and first.header["futures_used"] == 50
+    other = cb.build(futures, cb.BuildOptions(tokens=64, max_primitives=500, seed=1))
+    assert other.content_hash != first.content_hash
+
+
+def test_medoids_pick_the_member_nearest_each_centre() -> None:
+    x = np.array([[0.0], [1.0], [1.2], [10.0], [11.0], [30.0]])
+    labels = np.array([0, 0, 0, 1, 1, 2])
+    centres = np.array([[0.9], [10.6], [30.0]])
+    assert cb.medoids(x, labels, centres).tolist() == [1, 4, 5]
+
+
 def test_the_codebook_file_is_checked_by_content_hash(codebook_file: tuple[Path, str], tmp_path: Path) -> None:
     path, digest = codebook_file
     book = cb.load(path, digest[:16])
@@ -176,6 +193,9 @@ def test_codebook_command_builds_and_evaluates(manifests: Path, tmp_path: Path) 
     assert [r["dataset"] for r in rows] == ["pave"] and rows[0]["codebook_hash"] == summary["content_hash"]
     missing = CliRunner().invoke(app, ["codebook", "eval", str(tmp_path / "nope.parquet"), str(manifests)])
     assert missing.exit_code == 2
+    other = manifests / "dataset=pave/model=e2edriver/split=train/hz=10"
+    wrong = CliRunner().invoke(app, ["codebook", "build", str(other), "--to", str(tmp_path / "x.parquet")])
+    assert wrong.exit_code == 2 and "autovla" in wrong.output and not (tmp_path / "x.parquet").exists()
 
 
 # --------------------------------------------------------------------------- SFT data path and model

@@ -23,6 +23,8 @@ actually driven (a mean of contours would not be a rigid box). When the data hol
 distinct primitives than the requested token count, every distinct primitive becomes a
 token (no clustering) and the codebook says so (``tokens`` < ``tokens_requested``). Token
 0 is always the zero motion (standing still), which a small sample may otherwise lack.
+Beyond ``max_primitives`` primitives (futures x steps) a seeded subsample of the futures
+is used, which bounds memory and fit time (the header records ``futures_used``).
 
 Encoding is closed-loop: starting from (0, 0, 0), each step picks the token whose contour,
 placed at the pose reached so far, is nearest (sum of squared corner distances) to the
@@ -279,7 +281,14 @@ def load(path: Path | str, expected_hash: str | None = None) -> Codebook:
 
 
 def _kmeans_pp(x: np.ndarray, k: int, rng: np.random.Generator) -> np.ndarray:
-    """k-means++ seeds (indices into ``x``), vectorised per seed."""
+    """k-means++ seeds (indices into ``x``), vectorised per seed.
+
+    Seeding is sequential (one pass over the points per seed), so on large inputs it runs on
+    a seeded sample of 16 k points; Lloyd's iterations then use every point.
+    """
+    if len(x) > 16 * k:
+        pool = np.sort(rng.choice(len(x), 16 * k, replace=False))
+        return pool[_kmeans_pp(x[pool], k, rng)]
     n = len(x)
     chosen = [int(rng.integers(n))]
     d2 = ((x - x[chosen[0]]) ** 2).sum(-1)
@@ -307,8 +316,8 @@ def _assign(x: np.ndarray, centres: np.ndarray) -> tuple[np.ndarray, np.ndarray]
     return labels, np.maximum(dist, 0.0)
 
 
-def kmeans(x: np.ndarray, k: int, seed: int, iterations: int) -> np.ndarray:
-    """Lloyd's k-means from k-means++ seeds; returns the labels. Empty clusters are reseeded at the worst-fit point."""
+def kmeans(x: np.ndarray, k: int, seed: int, iterations: int) -> tuple[np.ndarray, np.ndarray]:
+    """Lloyd's k-means from k-means++ seeds: (labels, centres). Empty clusters are reseeded at the worst-fit points."""
     rng = np.random.default_rng(seed)
     centres = x[_kmeans_pp(x, k, rng)].copy()
     labels = np.full(len(x), -1)
@@ -325,7 +334,16 @@ def kmeans(x: np.ndarray, k: int, seed: int, iterations: int) -> np.ndarray:
         if empty.any():
             worst = np.argsort(-dist)[: int(empty.sum())]
             centres[empty] = x[worst]
-    return labels
+    return labels, centres
+
+
+def medoids(x: np.ndarray, labels: np.ndarray, centres: np.ndarray) -> np.ndarray:
+    """Per non-empty cluster, the index of the member nearest its centre (ties: the lowest index)."""
+    d = ((x - centres[labels]) ** 2).sum(-1)
+    order = np.lexsort((np.arange(len(x)), d, labels))  # by cluster, then distance, then index
+    first = np.ones(len(order), dtype=bool)
+    first[1:] = labels[order][1:] != labels[order][:-1]
+    return order[first]
 
 
 @dataclass
@@ -350,28 +368,25 @@ def build(futures: np.ndarray, options: BuildOptions | None = None, step_s: floa
     futures = np.asarray(futures, dtype=np.float64)
     if futures.ndim != 3 or futures.shape[-1] != 3 or len(futures) == 0:
         raise InputError(f"no futures to build a codebook from (got shape {futures.shape})")
+    total = len(futures)
+    steps = futures.shape[1]
+    rng = np.random.default_rng(options.seed)
+    if total * steps > options.max_primitives:  # bounded memory and fit time: a seeded subsample of futures
+        keep = max(1, options.max_primitives // steps)
+        futures = futures[np.sort(rng.choice(total, keep, replace=False))]
     prims = primitives(futures, step_s)
     flat = np.round(prims, 6).reshape(len(prims), -1)
     distinct, first = np.unique(flat, axis=0, return_index=True)
-    prims_distinct = prims[np.sort(first)]
+    fit = prims[np.sort(first)]
     stop = np.zeros((1, SUB_POSES, 3))
     wanted = options.tokens - (1 if options.include_stop else 0)
-    if len(prims_distinct) <= wanted:
-        chosen = prims_distinct
+    if len(fit) <= wanted:
+        chosen = fit
         mode = "all distinct primitives (fewer than the requested tokens)"
     else:
-        rng = np.random.default_rng(options.seed)
-        fit = prims_distinct
-        if len(fit) > options.max_primitives:
-            fit = fit[np.sort(rng.choice(len(fit), options.max_primitives, replace=False))]
         x = contours(fit)
-        labels = kmeans(x, wanted, options.seed, options.iterations)
-        chosen_list = []
-        for c in np.unique(labels):
-            members = np.flatnonzero(labels == c)
-            centre = x[members].mean(0)
-            chosen_list.append(members[np.argmin(((x[members] - centre) ** 2).sum(-1))])
-        chosen = fit[np.array(chosen_list)]
+        labels, centres = kmeans(x, wanted, options.seed, options.iterations)
+        chosen = fit[medoids(x, labels, centres)]
         mode = "k-means over box-corner contours, medoid per cluster"
     if options.include_stop:
         moving = np.abs(chosen).reshape(len(chosen), -1).max(-1) > 1e-9
@@ -383,7 +398,8 @@ def build(futures: np.ndarray, options: BuildOptions | None = None, step_s: floa
         "mode": mode,
         "primitives": int(len(prims)),
         "distinct_primitives": int(len(distinct)),
-        "futures": int(len(futures)),
+        "futures": int(total),
+        "futures_used": int(len(futures)),
         "future_step_s": step_s,
         "sub_step_s": SUB_STEP_S,
         "box_m": [BOX_LENGTH_M, BOX_WIDTH_M],
