@@ -112,7 +112,7 @@ def sweep(pave_root: Path, tmp_path_factory: pytest.TempPathFactory) -> dict[str
 
 def test_a_sweep_writes_one_complete_row_per_run(sweep: dict[str, Any]) -> None:
     config, first = sweep["config"], sweep["first"]
-    rows = read_results(config.results)
+    rows = [r for r in read_results(config.results) if r["schedule"] != "baseline"]
     assert len(rows) == len(first.ran) == 2 * 2 * 2 * 2  # models x hz x seeds x (epochs, iteration-matched)
     for row in rows:
         for column in ("ade_3s", "fde_3s", "ade_5s", "fde_5s", "steps", "samples_seen", "wall_s", "params",
@@ -127,7 +127,7 @@ def test_a_sweep_writes_one_complete_row_per_run(sweep: dict[str, Any]) -> None:
 
 
 def test_iteration_matched_runs_take_the_reference_step_count(sweep: dict[str, Any]) -> None:
-    rows = read_results(sweep["config"].results)
+    rows = [r for r in read_results(sweep["config"].results) if r["schedule"] != "baseline"]
     matched = [r for r in rows if r["schedule"].startswith("iteration_matched")]
     reference = {r["steps"] for r in matched if r["hz"] == 10.0}
     assert len(reference) == 1 and {r["steps"] for r in matched} == reference
@@ -148,7 +148,7 @@ def test_a_run_is_deterministic_for_its_seed(sweep: dict[str, Any], tmp_path: Pa
     data.pop("iteration_matched")
     data["dataset"] = [dict(data["dataset"][0], manifests=str(sweep["folder"] / "manifests"))]
     run_sweep(parse_config(data, tmp_path), show_progress=False)
-    fresh = read_results(tmp_path / "results.parquet")[0]
+    fresh = next(r for r in read_results(tmp_path / "results.parquet") if r["schedule"] != "baseline")
     old = next(r for r in read_results(sweep["config"].results)
                if r["run_id"] == fresh["run_id"])
     assert fresh["ade_3s"] == old["ade_3s"] and fresh["final_train_loss"] == old["final_train_loss"]
@@ -162,12 +162,12 @@ def test_changing_the_protocol_reruns_and_replaces_rows(sweep: dict[str, Any], t
     data["protocol"] = dict(data["protocol"], lr=5e-3)
     second = run_sweep(parse_config(data, tmp_path), show_progress=False)
     assert len(second.ran) == 1
-    rows = read_results(tmp_path / "results.parquet")
+    rows = [r for r in read_results(tmp_path / "results.parquet") if r["schedule"] != "baseline"]
     assert len(rows) == 1 and rows[0]["run_id"] == second.ran[0]
 
 
 def test_the_report_table_matches_the_results_file(sweep: dict[str, Any], tmp_path: Path) -> None:
-    results = pl.read_parquet(sweep["config"].results)
+    results = pl.read_parquet(sweep["config"].results).filter(pl.col("schedule") != "baseline")
     files = write_report(sweep["config"].results, tmp_path)
     summary = pl.read_csv(files.summary_csv)
     expected = results.group_by("dataset", "model", "schedule", "hz").agg(
@@ -186,7 +186,7 @@ def test_the_report_table_matches_the_results_file(sweep: dict[str, Any], tmp_pa
     tiny = summary.filter((pl.col("model") == "test-history-mlp@tiny") & (pl.col("schedule") == "epochs")
                           & (pl.col("hz") == 2.0)).row(0, named=True)
     assert f"{tiny['ade_3s_mean']:.3f} ± {tiny['ade_3s_std']:.3f}" in text
-    assert len(files.plots) == 4 and all(p.stat().st_size > 1000 for p in files.plots)
+    assert len(files.plots) == 4 + 2 and all(p.stat().st_size > 1000 for p in files.plots)
 
 
 def test_config_errors_name_the_key(tmp_path: Path) -> None:

@@ -9,7 +9,6 @@ Tiny-SSR. Shapes follow :mod:`tsfreq.training.samples`.
 from __future__ import annotations
 
 import itertools
-from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -250,13 +249,3 @@ class BevEncoderLayer(nn.Module):
             bev = bev + self.self_attn(q, q, self.norm_self(bev), need_weights=False)[0]
         bev = bev + self.cross(self.norm_cross(bev) + pos, features, grid, valid, camera_mask)
         return bev + self.ffn(self.norm_ffn(bev))
-
-
-def count_parameters(module: nn.Module) -> int:
-    return sum(p.numel() for p in module.parameters())
-
-
-def check_options(name: str, options: dict[str, Any], allowed: set[str]) -> None:
-    unknown = sorted(set(options) - allowed)
-    if unknown:
-        raise OptionError(f"{name}: unknown option(s) {', '.join(unknown)}; known: {', '.join(sorted(allowed))}")

@@ -33,8 +33,10 @@ import torch
 from tsfreq.errors import InputError, OptionError
 from tsfreq.io import canonical_json, file_sha256
 from tsfreq.manifests.sampling import build_frame_index, canonical_hz, sample_anchors
-from tsfreq.training.harness import ModelEntry, RunData, RunPlan, SweepSummary, TrainProtocol, execute
+from tsfreq.training.config import ModelEntry, TrainProtocol
+from tsfreq.training.loop import RunData
 from tsfreq.training.sharding import epoch_order
+from tsfreq.training.sweep import RunPlan, SweepSummary, execute
 from tsfreq.training.toy.raster import CHANNELS, MapSegments, RasterSpec, RenderNoise, rasterise
 from tsfreq.training.toy.scenario import Scenario, read_scenarios
 from tsfreq.training.toy.synthetic import VEHICLE, generate_shard

@@ -1,0 +1,453 @@
+"""Sweep configuration: the TOML file ``tsfreq sweep`` reads, parsed into frozen dataclasses.
+
+Owns: :class:`TrainProtocol` (with its parameter groups), :class:`ModelEntry`,
+:class:`DatasetEntry`, :class:`IterationMatched`, :class:`PairedRun`, :class:`SweepConfig`,
+:func:`parse_config` / :func:`load_config` and the optimizer table. Every error names the
+config file and the key.
+
+Config (TOML; relative paths are relative to the config file)::
+
+    results = "results.parquet"        # default: beside the config
+    device = "cpu"                     # cpu, cuda, cuda:1 or auto
+    threads = 1                        # optional: torch intra-op threads (CPU runs on busy cores)
+    hz = [2, 4, 10]                    # training frequencies
+    seeds = [0, 1, 2]
+    rerun_diverged = false             # a resume skips diverged runs unless this is true
+
+    [[dataset]]
+    name = "pave"
+    root = "bundled"                   # or a dataset root folder
+    manifests = "manifests"            # built with build_manifests if a partition is missing
+    # val_hz = 10                      # default: the highest hz
+    # contracts = "my-contracts.toml"  # user contracts (``[mine] extends = "e2edriver"``)
+
+    [[model]]
+    name = "e2edriver"                 # a name in tsfreq.training.registry
+    preset = "cpu"                     # one of the spec's presets (optional)
+    label = "e2edriver-cpu"            # how results and reports name it (default: name@preset)
+    params = { width = 32 }            # overrides of the preset's factory arguments
+    # contract = "mine"                # a contract of the model's family (default: the spec's)
+
+    [protocol]
+    optimizer = "adamw"                # adamw, adam or sgd
+    lr = 1e-4
+    weight_decay = 0.0
+    batch_size = 16                    # per forward pass (micro-batch)
+    accumulate = 1                     # micro-batches per optimizer update
+    # effective_batch_size = 64        # or: this many samples per update (batch_size x accumulate)
+    epochs = 5                         # or: steps = 2000 optimizer updates (steps wins when both are given)
+    grad_clip = 0.0                    # 0: off
+    precision = "fp32"                 # fp32, bf16 or fp16 (autocast; fp16 with a gradient scaler, CUDA only)
+    lr_schedule = "constant"           # constant, cosine or linear (decay to 0 over the run)
+    warmup_steps = 0
+    max_loss = 1e4                     # a training loss above this (or not finite) marks the run diverged
+    num_workers = 0
+    eval_batch_size = 64
+    [[protocol.param_groups]]          # optional, first match wins; the rest use lr / weight_decay
+    match = "backbone.*"               # fnmatch pattern over parameter names
+    lr_mult = 0.1
+    # weight_decay = 0.01
+
+    [iteration_matched]                # optional: iteration-matched controls
+    reference_hz = 10                  # exact-step matching: every hz gets the optimizer steps of
+    epochs = 5                         # `epochs` epochs at reference_hz
+    pairs = [[6, 8, 10, 5]]            # the paper's paired form: 6 Hz x 8 epochs vs 10 Hz x 5 epochs
+"""
+
+from __future__ import annotations
+
+import fnmatch
+import math
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from tsfreq.errors import InputError, OptionError
+from tsfreq.manifests.sampling import canonical_hz
+from tsfreq.training import registry
+
+try:
+    import tomllib
+except ModuleNotFoundError:  # Python 3.10
+    import tomli as tomllib  # type: ignore[no-redef]
+
+SCHEDULE_EPOCHS = "epochs"
+PRECISIONS = ("fp32", "bf16", "fp16")
+LR_SCHEDULES = ("constant", "cosine", "linear")
+DEFAULT_MAX_LOSS = 1e4
+"""A training loss above this bound marks a run diverged (the study's losses are O(1)-O(100))."""
+
+OPTIMIZERS: dict[str, Callable[..., torch.optim.Optimizer]] = {
+    "adamw": torch.optim.AdamW,
+    "adam": torch.optim.Adam,
+    "sgd": torch.optim.SGD,
+}
+
+
+@dataclass(frozen=True)
+class ParamGroup:
+    """Parameters whose name matches ``match`` (fnmatch) train at ``lr * lr_mult`` with their own weight decay."""
+
+    match: str
+    lr_mult: float = 1.0
+    weight_decay: float | None = None  # None: the protocol's
+
+    def matches(self, name: str) -> bool:
+        return fnmatch.fnmatchcase(name, self.match)
+
+
+@dataclass(frozen=True)
+class TrainProtocol:
+    """The fixed training protocol every run of a sweep shares (see the module docstring for each field)."""
+
+    optimizer: str = "adamw"
+    lr: float = 1e-3
+    weight_decay: float = 0.0
+    batch_size: int = 32
+    epochs: float = 1.0
+    steps: int | None = None  # if set, the run length in optimizer updates (wins over epochs)
+    grad_clip: float = 0.0
+    num_workers: int = 0
+    eval_batch_size: int = 64
+    accumulate: int = 1
+    effective_batch_size: int | None = None
+    param_groups: tuple[ParamGroup, ...] = ()
+    precision: str = "fp32"
+    lr_schedule: str = "constant"
+    warmup_steps: int = 0
+    max_loss: float = DEFAULT_MAX_LOSS
+    early_stopping: int = 0  # patience in holdout evaluations (0: off; needs data with a holdout set)
+    eval_every: int = 0  # holdout evaluation every this many updates (0: off)
+
+    def __post_init__(self) -> None:
+        if self.optimizer not in OPTIMIZERS:
+            raise OptionError(f"protocol.optimizer: {self.optimizer!r} is not one of {', '.join(OPTIMIZERS)}")
+        if not (self.lr > 0 and math.isfinite(self.lr)):
+            raise OptionError(f"protocol.lr: {self.lr} must be a positive number")
+        if self.batch_size < 1 or self.eval_batch_size < 1:
+            raise OptionError("protocol.batch_size and eval_batch_size must be at least 1")
+        if self.steps is None and not self.epochs > 0:
+            raise OptionError(f"protocol.epochs: {self.epochs} must be positive (or give protocol.steps)")
+        if self.steps is not None and self.steps < 1:
+            raise OptionError(f"protocol.steps: {self.steps} must be at least 1")
+        if self.num_workers < 0:
+            raise OptionError("protocol.num_workers must be >= 0")
+        if self.accumulate < 1:
+            raise OptionError(f"protocol.accumulate: {self.accumulate} must be at least 1")
+        if self.effective_batch_size is not None:
+            eff = self.effective_batch_size
+            if eff < self.batch_size or eff % self.batch_size:
+                raise OptionError(f"protocol.effective_batch_size: {eff} must be a multiple of batch_size "
+                                  f"({self.batch_size})")
+            wanted = eff // self.batch_size
+            if self.accumulate not in (1, wanted):
+                raise OptionError(f"protocol.accumulate = {self.accumulate} contradicts effective_batch_size "
+                                  f"{eff} / batch_size {self.batch_size} = {wanted}")
+            object.__setattr__(self, "accumulate", wanted)
+        if self.precision not in PRECISIONS:
+            raise OptionError(f"protocol.precision: {self.precision!r} is not one of {', '.join(PRECISIONS)}")
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise OptionError(f"protocol.lr_schedule: {self.lr_schedule!r} is not one of {', '.join(LR_SCHEDULES)}")
+        if self.warmup_steps < 0 or self.early_stopping < 0 or self.eval_every < 0:
+            raise OptionError("protocol.warmup_steps, early_stopping and eval_every must be >= 0")
+        if self.early_stopping and not self.eval_every:
+            raise OptionError("protocol.early_stopping needs protocol.eval_every (updates between holdout evaluations)")
+        if not self.max_loss > 0:
+            raise OptionError(f"protocol.max_loss: {self.max_loss} must be positive")
+        groups = tuple(g if isinstance(g, ParamGroup) else _param_group(g) for g in self.param_groups)
+        object.__setattr__(self, "param_groups", groups)
+
+    @property
+    def samples_per_update(self) -> int:
+        return self.batch_size * self.accumulate
+
+    def as_record(self) -> dict[str, Any]:
+        """What defines the result (``num_workers`` and ``eval_batch_size`` do not change it).
+
+        Fields added after the first release appear only when they differ from their
+        default, so results of older sweeps keep their config hashes and resume cleanly.
+        """
+        record = asdict(self)
+        record.pop("num_workers")
+        record.pop("eval_batch_size")
+        record.pop("effective_batch_size")  # folded into accumulate
+        for f in fields(self):
+            if f.name in _LATER_FIELDS and record.get(f.name) == _DEFAULTS[f.name]:
+                record.pop(f.name)
+        if "param_groups" in record:
+            record["param_groups"] = [asdict(g) for g in self.param_groups]
+        return record
+
+
+_LATER_FIELDS = ("accumulate", "param_groups", "precision", "lr_schedule", "warmup_steps", "max_loss",
+                 "early_stopping", "eval_every")
+_DEFAULTS: dict[str, Any] = {"accumulate": 1, "param_groups": (), "precision": "fp32", "lr_schedule": "constant",
+                             "warmup_steps": 0, "max_loss": DEFAULT_MAX_LOSS, "early_stopping": 0, "eval_every": 0}
+
+
+def _param_group(item: Any) -> ParamGroup:
+    if not isinstance(item, dict) or "match" not in item:
+        raise OptionError(f"protocol.param_groups: each group is a table with a `match` pattern, got {item!r}")
+    unknown = sorted(set(item) - {"match", "lr_mult", "weight_decay"})
+    if unknown:
+        raise OptionError(f"protocol.param_groups: unknown keys {', '.join(unknown)} (known: lr_mult, match, "
+                          "weight_decay)")
+    group = ParamGroup(str(item["match"]), float(item.get("lr_mult", 1.0)),
+                       None if item.get("weight_decay") is None else float(item["weight_decay"]))
+    if not group.lr_mult > 0:
+        raise OptionError(f"protocol.param_groups: lr_mult {group.lr_mult} must be positive")
+    return group
+
+
+@dataclass(frozen=True)
+class ModelEntry:
+    """A registered model, a preset and overrides, under the label results use."""
+
+    name: str
+    preset: str | None = None
+    params: dict[str, Any] = field(default_factory=dict)
+    label: str = ""
+    contract: str | None = None  # a user contract of the spec's family; None: the spec's own
+
+    @property
+    def display(self) -> str:
+        return self.label or (f"{self.name}@{self.preset}" if self.preset else self.name)
+
+    def spec(self) -> registry.ModelSpec:
+        return registry.get(self.name)
+
+    @property
+    def partition_contract(self) -> str:
+        """The manifest contract whose partitions this model trains on."""
+        return self.contract or self.spec().contract
+
+    def resolved_params(self) -> dict[str, Any]:
+        """The preset's factory arguments updated with ``params``."""
+        spec = self.spec()
+        base: dict[str, Any] = {}
+        if self.preset is not None:
+            if self.preset not in spec.presets:
+                known = ", ".join(sorted(spec.presets)) or "none"
+                raise OptionError(f"model {self.name!r}: unknown preset {self.preset!r} (presets: {known})")
+            base = dict(spec.presets[self.preset])
+        return {**base, **self.params}
+
+
+@dataclass(frozen=True)
+class DatasetEntry:
+    name: str
+    root: Path | None  # None: the bundled sample
+    manifests: Path
+    val_hz: float | None = None
+    contracts: Path | None = None  # a user contracts TOML (built with --contracts)
+
+
+@dataclass(frozen=True)
+class PairedRun:
+    """One matched pair of the paper's iteration-matched table: ``hz`` x ``epochs`` against ``vs_hz`` x ``vs_epochs``."""
+
+    hz: float
+    epochs: float
+    vs_hz: float
+    vs_epochs: float
+
+    @property
+    def label(self) -> str:
+        return (f"{canonical_hz(self.hz)}Hz x {self.epochs:g}ep vs "
+                f"{canonical_hz(self.vs_hz)}Hz x {self.vs_epochs:g}ep")
+
+
+@dataclass(frozen=True)
+class IterationMatched:
+    """Exact-step matching (every hz gets the optimizer steps of ``epochs`` epochs at ``reference_hz``) and pairs."""
+
+    reference_hz: float | None
+    epochs: int | None
+    pairs: tuple[PairedRun, ...] = ()
+
+    @property
+    def schedule(self) -> str:
+        return f"iteration_matched@{canonical_hz(self.reference_hz or 0.0)}Hz"
+
+
+@dataclass(frozen=True)
+class SweepConfig:
+    datasets: tuple[DatasetEntry, ...]
+    models: tuple[ModelEntry, ...]
+    hz: tuple[float, ...]
+    seeds: tuple[int, ...]
+    protocol: TrainProtocol
+    results: Path
+    device: str = "cpu"
+    iteration_matched: IterationMatched | None = None
+    threads: int | None = None  # torch intra-op threads; None: torch's default
+    rerun_diverged: bool = False
+    source: Path | None = None  # the config file, for error messages
+
+
+def _path(value: Any, base: Path, key: str, source: Path) -> Path:
+    if not isinstance(value, str) or not value:
+        raise OptionError(f"{source}: {key}: expected a path string, got {value!r}")
+    path = Path(value).expanduser()
+    return path if path.is_absolute() else base / path
+
+
+def _table_list(data: dict[str, Any], key: str, source: Path) -> list[dict[str, Any]]:
+    value = data.get(key)
+    if isinstance(value, dict):
+        value = [value]
+    if not isinstance(value, list) or not value or not all(isinstance(v, dict) for v in value):
+        raise OptionError(f"{source}: needs at least one [[{key}]] table")
+    return value
+
+
+def _check_keys(item: dict[str, Any], known: set[str], where: str, source: Path) -> None:
+    unknown = sorted(set(item) - known)
+    if unknown:
+        raise OptionError(f"{source}: {where}: unknown keys {', '.join(unknown)} (known: {', '.join(sorted(known))})")
+
+
+def contract_family(name: str, contracts_file: Path | None) -> str:
+    """The built-in contract ``name`` descends from (through ``extends`` in ``contracts_file``), or ``name``."""
+    if contracts_file is None or not Path(contracts_file).is_file():
+        return name
+    try:
+        user = tomllib.loads(Path(contracts_file).read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise InputError(f"{contracts_file}: not valid TOML ({exc})") from None
+    seen: set[str] = set()
+    while isinstance(user.get(name), dict) and "extends" in user[name] and name not in seen:
+        seen.add(name)
+        name = str(user[name]["extends"])
+    return name
+
+
+def parse_config(data: dict[str, Any], base: Path, source: Path | str = "config") -> SweepConfig:
+    """A :class:`SweepConfig` from parsed TOML (see the module docstring); paths relative to ``base``."""
+    source = Path(source)
+    known = {"results", "device", "hz", "seeds", "dataset", "model", "protocol", "iteration_matched", "threads",
+             "rerun_diverged"}
+    _check_keys(data, known, "top level", source)
+    datasets = []
+    for item in _table_list(data, "dataset", source):
+        _check_keys(item, {"name", "root", "manifests", "val_hz", "contracts"}, "[[dataset]]", source)
+        if "name" not in item:
+            raise OptionError(f"{source}: a [[dataset]] table has no name")
+        root = item.get("root", "bundled")
+        datasets.append(DatasetEntry(
+            name=str(item["name"]),
+            root=None if root == "bundled" else _path(root, base, "dataset.root", source),
+            manifests=_path(item.get("manifests", "manifests"), base, "dataset.manifests", source),
+            val_hz=_number(item, "val_hz", "dataset.val_hz", source),
+            contracts=_path(item["contracts"], base, "dataset.contracts", source) if "contracts" in item else None,
+        ))
+    models = []
+    for item in _table_list(data, "model", source):
+        _check_keys(item, {"name", "preset", "label", "params", "contract"}, "[[model]]", source)
+        if "name" not in item:
+            raise OptionError(f"{source}: a [[model]] table has no name")
+        params = item.get("params", {})
+        if not isinstance(params, dict):
+            raise OptionError(f"{source}: model.params must be a table")
+        models.append(ModelEntry(str(item["name"]), item.get("preset"), dict(params), str(item.get("label", "")),
+                                 None if item.get("contract") is None else str(item["contract"])))
+    hz = data.get("hz")
+    if not isinstance(hz, list) or not hz or not all(isinstance(h, int | float) and h > 0 for h in hz):
+        raise OptionError(f"{source}: hz must be a non-empty list of positive frequencies")
+    seeds = data.get("seeds", [0])
+    if not isinstance(seeds, list) or not seeds or not all(isinstance(s, int) for s in seeds):
+        raise OptionError(f"{source}: seeds must be a non-empty list of integers")
+    proto = data.get("protocol", {})
+    if not isinstance(proto, dict):
+        raise OptionError(f"{source}: [protocol] must be a table")
+    _check_keys(proto, {f.name for f in fields(TrainProtocol)}, "[protocol]", source)
+    try:
+        values: dict[str, Any] = {k: tuple(v) if k == "param_groups" else v for k, v in proto.items()}
+        protocol = TrainProtocol(**values)
+    except OptionError as exc:
+        raise OptionError(f"{source}: {exc}") from None
+    except TypeError as exc:
+        raise OptionError(f"{source}: [protocol]: {exc}") from None
+    for model in models:
+        _check_model(model, datasets, source)
+    rerun = data.get("rerun_diverged", False)
+    if not isinstance(rerun, bool):
+        raise OptionError(f"{source}: rerun_diverged must be true or false")
+    return SweepConfig(
+        datasets=tuple(datasets), models=tuple(models), hz=tuple(sorted({float(h) for h in hz})),
+        seeds=tuple(dict.fromkeys(int(s) for s in seeds)), protocol=protocol,
+        results=_path(data.get("results", "results.parquet"), base, "results", source),
+        device=str(data.get("device", "cpu")), iteration_matched=_matched(data, source),
+        threads=_threads(data, source), rerun_diverged=rerun, source=source,
+    )
+
+
+def _check_model(model: ModelEntry, datasets: list[DatasetEntry], source: Path) -> None:
+    """The model is registered, its preset exists and a user contract is of its family."""
+    try:
+        spec = model.spec()
+        model.resolved_params()
+    except OptionError as exc:
+        raise OptionError(f"{source}: [[model]] {model.name!r}: {exc}") from None
+    if model.contract is not None:
+        families = {contract_family(model.contract, d.contracts) for d in datasets}
+        if families != {spec.contract}:
+            raise OptionError(f"{source}: model.contract: {model.contract!r} is not of {spec.name}'s family "
+                              f"{spec.contract!r} (it extends {', '.join(sorted(families))}; give the "
+                              "contracts file as dataset.contracts)")
+
+
+def _number(item: dict[str, Any], key: str, name: str, source: Path) -> float | None:
+    if key not in item:
+        return None
+    value = item[key]
+    if isinstance(value, bool) or not isinstance(value, int | float) or not value > 0:
+        raise OptionError(f"{source}: {name}: expected a positive number, got {value!r}")
+    return float(value)
+
+
+def _matched(data: dict[str, Any], source: Path) -> IterationMatched | None:
+    if "iteration_matched" not in data:
+        return None
+    im = data["iteration_matched"]
+    if not isinstance(im, dict):
+        raise OptionError(f"{source}: [iteration_matched] must be a table")
+    _check_keys(im, {"reference_hz", "epochs", "pairs"}, "[iteration_matched]", source)
+    if ("reference_hz" in im) != ("epochs" in im):
+        raise OptionError(f"{source}: [iteration_matched] needs both reference_hz and epochs (or only pairs)")
+    reference = _number(im, "reference_hz", "iteration_matched.reference_hz", source)
+    epochs = _number(im, "epochs", "iteration_matched.epochs", source)
+    pairs = []
+    for pair in im.get("pairs", []):
+        if (not isinstance(pair, list) or len(pair) != 4
+                or not all(isinstance(v, int | float) and not isinstance(v, bool) and v > 0 for v in pair)):
+            raise OptionError(f"{source}: iteration_matched.pairs: each pair is [hz, epochs, vs_hz, vs_epochs] "
+                              f"of positive numbers, got {pair!r}")
+        pairs.append(PairedRun(*(float(v) for v in pair)))
+    if reference is None and not pairs:
+        raise OptionError(f"{source}: [iteration_matched] needs reference_hz and epochs, or pairs")
+    return IterationMatched(reference, None if epochs is None else int(epochs), tuple(pairs))
+
+
+def _threads(data: dict[str, Any], source: Path) -> int | None:
+    value = data.get("threads")
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise OptionError(f"{source}: threads must be a positive integer, got {value!r}")
+    return value
+
+
+def load_config(path: Path) -> SweepConfig:
+    """Read a sweep config TOML file (relative paths resolve against its folder)."""
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise InputError(f"{path}: no such config file") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise InputError(f"{path}: not valid TOML ({exc})") from None
+    return parse_config(data, path.resolve().parent, path)

@@ -1,0 +1,343 @@
+"""One run: seed, build the model and optimizer, train for a fixed number of updates, evaluate.
+
+Owns: :class:`RunData` (what a run trains on), :class:`RunOutcome`,
+:func:`train_and_evaluate`, :func:`build_optimizer` (per-group lr and weight decay over
+the trainable parameters only), :func:`lr_lambda`, :func:`resolve_device`,
+:func:`seed_everything` and :func:`deterministic_mode`.
+
+An *update* is one optimizer step over ``accumulate`` micro-batches of ``batch_size``
+samples. Each micro-batch's loss is weighted by its share of the update's samples, so
+for losses that are means over the samples of a batch the gradient of batch 16 x 1
+equals that of batch 4 x 4 (up to float rounding; layers that mix samples, such as
+batch norm, break this).
+
+Divergence: a training loss that is not finite or exceeds ``protocol.max_loss`` ends the
+run there; its outcome is marked ``diverged`` (with the step and the value), it is not
+evaluated, and the report leaves it out of means (the paper's dagger rows).
+
+Early stopping (``protocol.early_stopping`` > 0 with ``eval_every``): every
+``eval_every`` updates the model is scored on the data's *holdout* batches (a part of
+train, never val); the run stops after ``early_stopping`` evaluations without a new
+best, and the best weights are restored before the val evaluation.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import math
+import os
+import random
+import time
+import warnings
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+import torch
+
+from tsfreq.errors import InputError, OptionError
+from tsfreq.training import registry
+from tsfreq.training.config import OPTIMIZERS, TrainProtocol
+from tsfreq.training.evaluation import autocast, batch_size_of, evaluate, to_device
+
+
+class RunData(Protocol):
+    """What a run trains and evaluates on: batches of a contract's sample dicts and their identity.
+
+    Optional attributes the harness reads with ``getattr``: ``holdout_batches(batch_size,
+    num_workers)`` (early stopping), ``val_hz``, ``train_dropped`` and
+    ``train_keyframe_fraction`` (report columns).
+    """
+
+    train_rows: int
+    val_rows: int
+    train_hash: str
+    val_hash: str
+    future_step_s: float
+    future_steps: int
+
+    def train_batches(self, epoch: int, batch_size: int, seed: int, num_workers: int) -> Iterable[dict[str, Any]]:
+        """One epoch of training batches, in an order that is a function of (seed, epoch) alone."""
+        ...
+
+    def val_batches(self, batch_size: int, num_workers: int) -> Iterable[dict[str, Any]]:
+        """The validation set, in a fixed order."""
+        ...
+
+
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        device = torch.device(name)
+    except RuntimeError:
+        raise OptionError(f"device: {name!r} is not a torch device") from None
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise OptionError(f"device: {name!r} requested but CUDA is not available")
+    return device
+
+
+def seed_everything(seed: int) -> None:
+    """Seed Python's ``random``, NumPy's global generator and torch (all devices)."""
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+@contextlib.contextmanager
+def deterministic_mode(device: torch.device, num_workers: int) -> Iterator[list[str]]:
+    """Deterministic algorithms on for the block; yields the notes on what still is not reproducible.
+
+    Ops without a deterministic kernel warn (``warn_only``) instead of failing the run;
+    each such warning becomes a note, and the run is then marked non-deterministic.
+    """
+    notes: list[str] = []
+    previous = torch.are_deterministic_algorithms_enabled()
+    previous_warn = torch.is_deterministic_algorithms_warn_only_enabled()
+    cudnn = torch.backends.cudnn
+    previous_cudnn = (cudnn.benchmark, cudnn.deterministic)
+    if device.type == "cuda":
+        cudnn.benchmark, cudnn.deterministic = False, True
+        if os.environ.get("CUBLAS_WORKSPACE_CONFIG") not in (":4096:8", ":16:8"):
+            notes.append("CUDA without CUBLAS_WORKSPACE_CONFIG=:4096:8: cuBLAS matmuls may not be reproducible")
+    if device.type == "cpu":
+        notes.append(f"CPU: bitwise reproducible for the same torch build and thread count ({torch.get_num_threads()})")
+    if num_workers > 0:
+        notes.append(f"{num_workers} DataLoader workers: batch order is fixed by (seed, epoch), worker RNGs are "
+                     "seeded from the loader generator; rerun with the same num_workers")
+    torch.use_deterministic_algorithms(True, warn_only=True)
+    try:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            yield notes
+        for w in caught:
+            text = str(w.message)
+            if "determinis" in text.lower():
+                note = "nondeterministic op: " + text.splitlines()[0][:200]
+                if note not in notes:
+                    notes.append(note)
+            else:
+                warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
+    finally:
+        torch.use_deterministic_algorithms(previous, warn_only=previous_warn)
+        cudnn.benchmark, cudnn.deterministic = previous_cudnn
+
+
+@dataclass
+class RunOutcome:
+    """What one run measured (the metric and timing columns of its results row)."""
+
+    metrics: dict[str, float]
+    val_loss: float
+    final_train_loss: float
+    epochs: float
+    steps: int
+    samples_seen: int
+    val_samples: int
+    params: int
+    train_s: float
+    compute_s: float
+    eval_s: float
+    deterministic: bool
+    notes: list[str]
+    diverged: bool = False
+    diverged_reason: str = ""
+    eval_counts: dict[str, int] = field(default_factory=dict)
+    best_step: int | None = None  # early stopping: the update whose weights were kept
+    holdout_loss: float | None = None
+
+
+def build_optimizer(model: torch.nn.Module, protocol: TrainProtocol) -> torch.optim.Optimizer:
+    """The protocol's optimizer over the parameters with ``requires_grad``, one group per ``param_groups`` entry.
+
+    A parameter joins the first group whose pattern matches its name; the others form
+    the default group (``lr``, ``weight_decay``). Empty groups are left out.
+    """
+    buckets: list[list[torch.nn.Parameter]] = [[] for _ in range(len(protocol.param_groups) + 1)]
+    for name, param in model.named_parameters():
+        if not param.requires_grad:
+            continue
+        index = next((i for i, g in enumerate(protocol.param_groups) if g.matches(name)), len(protocol.param_groups))
+        buckets[index].append(param)
+    groups: list[dict[str, Any]] = []
+    for i, params in enumerate(buckets):
+        if not params:
+            continue
+        if i < len(protocol.param_groups):
+            g = protocol.param_groups[i]
+            wd = protocol.weight_decay if g.weight_decay is None else g.weight_decay
+            groups.append({"params": params, "lr": protocol.lr * g.lr_mult, "weight_decay": wd, "name": g.match})
+        else:
+            groups.append({"params": params, "lr": protocol.lr, "weight_decay": protocol.weight_decay,
+                           "name": "default"})
+    if not groups:
+        raise InputError("the model has no trainable parameter (requires_grad everywhere False)")
+    return OPTIMIZERS[protocol.optimizer](groups, lr=protocol.lr, weight_decay=protocol.weight_decay)
+
+
+def lr_lambda(protocol: TrainProtocol, total: int) -> Callable[[int], float]:
+    """The lr multiplier after ``step`` updates: linear warm-up, then constant, cosine or linear decay to 0."""
+    warmup = min(protocol.warmup_steps, max(total - 1, 0))
+
+    def factor(step: int) -> float:
+        if warmup and step < warmup:
+            return (step + 1) / (warmup + 1)
+        if protocol.lr_schedule == "constant":
+            return 1.0
+        span = max(total - warmup, 1)
+        progress = min(max(step - warmup, 0) / span, 1.0)
+        if protocol.lr_schedule == "cosine":
+            return 0.5 * (1.0 + math.cos(math.pi * progress))
+        return 1.0 - progress
+
+    return factor
+
+
+def _steps_per_epoch(rows: int, protocol: TrainProtocol) -> int:
+    return max(1, math.ceil(math.ceil(rows / protocol.batch_size) / protocol.accumulate))
+
+
+def run_length(rows: int, protocol: TrainProtocol, epochs: float | None, steps: int | None) -> int:
+    """Updates of a run: ``steps`` if given, else ``ceil(epochs * updates per epoch)``."""
+    if steps is not None:
+        return steps
+    return math.ceil((epochs or protocol.epochs) * _steps_per_epoch(rows, protocol) - 1e-9)
+
+
+def accumulate_gradients(model: torch.nn.Module, loss: Callable[[dict[str, Any], dict[str, Any]], torch.Tensor],
+                         micro: list[dict[str, Any]], device: torch.device, precision: str = "fp32",
+                         scaler: Any = None) -> float:
+    """Forward and backward over the micro-batches of one update; returns the update's sample-weighted loss.
+
+    Gradients are accumulated into ``.grad`` (the caller zeroes them before and steps after).
+    """
+    sizes = [batch_size_of(b) for b in micro]
+    total = sum(sizes)
+    value = 0.0
+    for batch, n in zip(micro, sizes, strict=True):
+        batch = to_device(batch, device)
+        with autocast(device, precision):
+            output = model(batch)
+            part = loss(batch, output)
+        weighted = part.float() * (n / total)
+        (scaler.scale(weighted) if scaler is not None else weighted).backward()
+        value += float(part.detach()) * (n / total)
+    return value
+
+
+def _holdout_loss(spec: registry.ModelSpec, model: torch.nn.Module, data: RunData, protocol: TrainProtocol,
+                  device: torch.device) -> float:
+    batches = data.holdout_batches(protocol.eval_batch_size, protocol.num_workers)  # type: ignore[attr-defined]
+    value, _, _ = evaluate(spec.loss, model, data, batches, device, protocol.precision)
+    return value
+
+
+def train_and_evaluate(spec: registry.ModelSpec, params: dict[str, Any], data: RunData, protocol: TrainProtocol,
+                       seed: int, device: torch.device, epochs: float | None = None, steps: int | None = None,
+                       on_step: Callable[[int, int], None] | None = None) -> RunOutcome:
+    """Train ``spec``'s model on ``data`` for ``steps`` (or ``epochs``) optimizer updates, then evaluate.
+
+    Length: ``steps`` if given, else ``ceil(epochs * updates_per_epoch)``; a fractional
+    epoch count ends inside an epoch. ``on_step(done, total)`` reports progress.
+    """
+    if data.train_rows == 0:
+        raise InputError("the training partition has no anchors")
+    if protocol.precision == "fp16" and device.type != "cuda":
+        raise OptionError("protocol.precision = 'fp16' needs a CUDA device (use bf16 on the CPU)")
+    early = protocol.early_stopping > 0 and protocol.eval_every > 0
+    if early and not hasattr(data, "holdout_batches"):
+        raise OptionError("protocol.early_stopping needs a holdout part of train; this data has none")
+    per_epoch = _steps_per_epoch(data.train_rows, protocol)
+    total = run_length(data.train_rows, protocol, epochs, steps)
+    with deterministic_mode(device, protocol.num_workers) as notes:
+        seed_everything(seed)
+        model = spec.factory(**params).to(device)
+        n_params = sum(p.numel() for p in model.parameters())
+        optimizer = build_optimizer(model, protocol)
+        scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lr_lambda(protocol, total))
+        scaler = torch.amp.GradScaler("cuda") if protocol.precision == "fp16" else None
+        trainable = [p for p in model.parameters() if p.requires_grad]
+        step = samples = epoch = 0
+        compute_s = 0.0
+        loss_value = math.nan
+        diverged, reason = False, ""
+        best: tuple[float, int, dict[str, Any]] | None = None
+        holdout_loss: float | None = None
+        since_best = 0
+        start = time.perf_counter()
+        model.train()
+        micro: list[dict[str, Any]] = []
+        stop = False
+        while step < total and not stop:
+            produced = 0
+            for batch in data.train_batches(epoch, protocol.batch_size, seed, protocol.num_workers):
+                if step >= total or stop:
+                    break
+                n = batch_size_of(batch)
+                if n == 0:
+                    continue
+                produced += 1
+                micro.append(batch)
+                if len(micro) < protocol.accumulate:
+                    continue
+                tick = time.perf_counter()
+                optimizer.zero_grad(set_to_none=True)
+                loss_value = accumulate_gradients(model, spec.loss, micro, device, protocol.precision, scaler)
+                samples += sum(batch_size_of(b) for b in micro)
+                micro = []
+                if not math.isfinite(loss_value) or loss_value > protocol.max_loss:
+                    diverged, reason = True, (f"training loss {loss_value:.6g} at update {step + 1} "
+                                              f"(bound {protocol.max_loss:g})")
+                    compute_s += time.perf_counter() - tick
+                    stop = True
+                    break
+                if scaler is not None:
+                    scaler.unscale_(optimizer)
+                if protocol.grad_clip > 0:
+                    torch.nn.utils.clip_grad_norm_(trainable, protocol.grad_clip)
+                if scaler is not None:
+                    scaler.step(optimizer)
+                    scaler.update()
+                else:
+                    optimizer.step()
+                scheduler.step()
+                compute_s += time.perf_counter() - tick
+                step += 1
+                if on_step is not None:
+                    on_step(step, total)
+                if early and step % protocol.eval_every == 0:
+                    value = _holdout_loss(spec, model, data, protocol, device)
+                    holdout_loss = value
+                    if best is None or value < best[0]:
+                        best = (value, step, copy.deepcopy(model.state_dict()))
+                        since_best = 0
+                    else:
+                        since_best += 1
+                        stop = since_best >= protocol.early_stopping
+            if produced == 0 and not stop:
+                raise InputError("an epoch produced no usable batch (every sample dropped?)")
+            epoch += 1
+        train_s = time.perf_counter() - start
+        best_step = None
+        if early and not diverged:
+            value = _holdout_loss(spec, model, data, protocol, device)
+            if best is None or value < best[0]:
+                best = (value, step, copy.deepcopy(model.state_dict()))
+            model.load_state_dict(best[2])
+            holdout_loss, best_step = best[0], best[1]
+        tick = time.perf_counter()
+        metrics: dict[str, float] = {}
+        val_loss, val_samples = math.nan, 0
+        counts: dict[str, int] = {}
+        if not diverged:
+            val_loss, acc, counts = evaluate(spec.loss, model, data,
+                                             data.val_batches(protocol.eval_batch_size, protocol.num_workers),
+                                             device, protocol.precision)
+            metrics, val_samples = acc.result(), acc.samples
+        eval_s = time.perf_counter() - tick
+    deterministic = not any(n.startswith(("nondeterministic op", "CUDA without")) for n in notes)
+    return RunOutcome(metrics, val_loss, loss_value, step / per_epoch, step, samples, val_samples, n_params,
+                      train_s, compute_s, eval_s, deterministic, notes, diverged, reason, counts, best_step,
+                      holdout_loss)

@@ -1,0 +1,199 @@
+"""The results file: one row per finished run (and per baseline on each val set), written atomically.
+
+Owns: :data:`RESULTS` (the schema), :func:`read_results`, :func:`write_results`,
+:func:`config_record`, :func:`run_identity`, :func:`result_row`, :func:`baseline_rows`
+and :func:`row_key`.
+
+Resumption: a run is identified by ``run_id``, a hash of what determines its result
+(dataset, model, frequency, seed, the train and val manifests' content hashes and the
+config hash). A row with the same :func:`row_key` but another ``run_id`` (the manifest
+or the config changed) is replaced when the run is redone. Baseline rows have
+``schedule = "baseline"`` and ``model_name = "baseline"``; a diverged run has
+``diverged = true``, null metrics and the reason in ``diverged_reason``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+import torch
+
+from tsfreq import __version__
+from tsfreq.io import canonical_json, write_parquet
+from tsfreq.manifests.sampling import canonical_hz
+from tsfreq.training.config import TrainProtocol
+from tsfreq.training.evaluation import HORIZONS_S, METRIC_COLUMNS
+
+if TYPE_CHECKING:
+    from tsfreq.training.loop import RunData, RunOutcome
+    from tsfreq.training.sweep import RunPlan
+
+SCHEDULE_BASELINE = "baseline"
+
+RESULTS = pa.schema(
+    [
+        pa.field("run_id", pa.string()),
+        pa.field("dataset", pa.string()),
+        pa.field("model", pa.string()),  # the config's label (a baseline's name for baseline rows)
+        pa.field("model_name", pa.string()),  # the registry name ("baseline" for baseline rows)
+        pa.field("preset", pa.string()),
+        pa.field("contract", pa.string()),
+        pa.field("schedule", pa.string()),  # "epochs", "epochs@<E>", "iteration_matched@<ref>Hz" or "baseline"
+        pa.field("hz", pa.float64()),
+        pa.field("hz_label", pa.string()),
+        pa.field("seed", pa.int64()),
+        *[pa.field(c, pa.float64()) for c in METRIC_COLUMNS],
+        pa.field("val_loss", pa.float64()),
+        pa.field("final_train_loss", pa.float64()),
+        pa.field("epochs", pa.float64()),
+        pa.field("steps", pa.int64()),
+        pa.field("samples_seen", pa.int64()),
+        pa.field("train_rows", pa.int64()),
+        pa.field("val_rows", pa.int64()),
+        pa.field("val_samples", pa.int64()),
+        pa.field("params", pa.int64()),
+        pa.field("wall_s", pa.float64()),
+        pa.field("train_s", pa.float64()),
+        pa.field("compute_s", pa.float64()),  # forward + loss + backward + optimizer step
+        pa.field("eval_s", pa.float64()),
+        pa.field("train_hash", pa.string()),
+        pa.field("val_hash", pa.string()),
+        pa.field("config_hash", pa.string()),
+        pa.field("config", pa.string()),  # the canonical JSON the config hash is taken over
+        pa.field("device", pa.string()),
+        pa.field("deterministic", pa.bool_()),
+        pa.field("determinism_notes", pa.string()),
+        pa.field("torch_version", pa.string()),
+        pa.field("tsfreq_version", pa.string()),
+        pa.field("finished_at", pa.string()),
+        pa.field("diverged", pa.bool_()),
+        pa.field("diverged_reason", pa.string()),
+        pa.field("eval_counts", pa.string()),  # JSON object of the model's summed counts ("{}" if none)
+        pa.field("pairs", pa.string()),  # JSON list of the iteration-matched pair labels the run belongs to
+        pa.field("best_step", pa.int64()),  # early stopping: the update whose weights were evaluated
+        pa.field("holdout_loss", pa.float64()),
+        pa.field("train_dropped", pa.int64()),  # anchors Valid_m dropped from the train partition
+        pa.field("train_keyframe_fraction", pa.float64()),  # nuScenes: share of train anchors on keyframes
+        pa.field("val_hz", pa.float64()),
+    ]
+)
+"""One row per finished run (``min_*`` columns are null for models without modes)."""
+
+
+def read_results(path: Path) -> list[dict[str, Any]]:
+    """The rows of a results file (empty if it does not exist)."""
+    path = Path(path)
+    if not path.is_file():
+        return []
+    rows: list[dict[str, Any]] = pq.read_table(path).to_pylist()
+    return rows
+
+
+def row_key(row: dict[str, Any]) -> tuple[Any, ...]:
+    """What a row stands for: a redone run with this key replaces the old row."""
+    return (row["dataset"], row["model"], row.get("contract"), row["schedule"], canonical_hz(float(row["hz"])),
+            int(row["seed"]))
+
+
+def write_results(path: Path, rows: list[dict[str, Any]]) -> None:
+    """Write ``rows`` atomically with the :data:`RESULTS` schema, sorted for a stable file."""
+    ordered = sorted(rows, key=lambda r: (r["dataset"], r["model"], str(r.get("contract")), r["schedule"], r["hz"],
+                                          r["seed"]))
+    table = pa.Table.from_pylist([{f.name: r.get(f.name) for f in RESULTS} for r in ordered], schema=RESULTS)
+    write_parquet(Path(path), table)
+
+
+def config_record(plan: RunPlan, protocol: TrainProtocol, device: torch.device) -> dict[str, Any]:
+    """Everything besides the data that decides a run's result (its hash is the config hash)."""
+    record = {
+        "model": plan.model.name,
+        "params": plan.model.resolved_params(),
+        "protocol": protocol.as_record(),
+        "schedule": {"name": plan.schedule, "epochs": plan.epochs, "steps": plan.steps},
+        "device": device.type,
+        "horizons_s": list(HORIZONS_S),
+    }
+    if plan.model.contract is not None:
+        record["contract"] = plan.model.contract
+    return record
+
+
+def sha256(value: Any) -> str:
+    return hashlib.sha256(canonical_json(value)).hexdigest()
+
+
+def run_identity(plan: RunPlan, train_hash: str, val_hash: str, config_hash: str) -> str:
+    return sha256({
+        "dataset": plan.dataset, "model": plan.model.display, "hz": canonical_hz(plan.hz), "seed": plan.seed,
+        "train_hash": train_hash, "val_hash": val_hash, "config_hash": config_hash,
+    })[:20]
+
+
+def _now() -> str:
+    return datetime.now(timezone.utc).isoformat(timespec="seconds")
+
+
+def _data_columns(data: RunData) -> dict[str, Any]:
+    return {"train_dropped": getattr(data, "train_dropped", None),
+            "train_keyframe_fraction": getattr(data, "train_keyframe_fraction", None),
+            "val_hz": getattr(data, "val_hz", None)}
+
+
+def result_row(plan: RunPlan, contract: str, data: RunData, outcome: RunOutcome, run_id: str, config_hash: str,
+               record: dict[str, Any], device: torch.device, wall_s: float) -> dict[str, Any]:
+    row: dict[str, Any] = {
+        "run_id": run_id, "dataset": plan.dataset, "model": plan.model.display, "model_name": plan.model.name,
+        "preset": plan.model.preset, "contract": contract, "schedule": plan.schedule, "hz": float(plan.hz),
+        "hz_label": canonical_hz(plan.hz), "seed": plan.seed,
+        **{c: None for c in METRIC_COLUMNS},
+        "val_loss": None if math.isnan(outcome.val_loss) else outcome.val_loss,
+        "final_train_loss": outcome.final_train_loss if math.isfinite(outcome.final_train_loss) else None,
+        "epochs": outcome.epochs,
+        "steps": outcome.steps, "samples_seen": outcome.samples_seen, "train_rows": data.train_rows,
+        "val_rows": data.val_rows, "val_samples": outcome.val_samples, "params": outcome.params, "wall_s": wall_s,
+        "train_s": outcome.train_s, "compute_s": outcome.compute_s, "eval_s": outcome.eval_s,
+        "train_hash": data.train_hash, "val_hash": data.val_hash, "config_hash": config_hash,
+        "config": canonical_json(record).decode(), "device": str(device), "deterministic": outcome.deterministic,
+        "determinism_notes": "; ".join(outcome.notes), "torch_version": torch.__version__,
+        "tsfreq_version": __version__, "finished_at": _now(),
+        "diverged": outcome.diverged, "diverged_reason": outcome.diverged_reason or None,
+        "eval_counts": json.dumps(dict(sorted(outcome.eval_counts.items()))),
+        "pairs": json.dumps(list(plan.pairs)), "best_step": outcome.best_step, "holdout_loss": outcome.holdout_loss,
+        **_data_columns(data),
+    }
+    for key, value in outcome.metrics.items():
+        if key in row:
+            row[key] = None if math.isnan(value) else value
+    return row
+
+
+def baseline_run_id(dataset: str, contract: str, val_hash: str, name: str) -> str:
+    return sha256({"baseline": name, "dataset": dataset, "contract": contract, "val_hash": val_hash})[:20]
+
+
+def baseline_rows(dataset: str, contract: str, data: RunData, metrics: dict[str, dict[str, float]]
+                  ) -> list[dict[str, Any]]:
+    """One results row per baseline on ``data``'s val set (hz: the val frequency where known, else 0)."""
+    val_hz = getattr(data, "val_hz", None)
+    hz = float(val_hz) if val_hz else 0.0
+    rows = []
+    for name, values in metrics.items():
+        row: dict[str, Any] = {
+            "run_id": baseline_run_id(dataset, contract, data.val_hash, name), "dataset": dataset, "model": name,
+            "model_name": "baseline", "preset": None, "contract": contract, "schedule": SCHEDULE_BASELINE,
+            "hz": hz, "hz_label": canonical_hz(hz), "seed": 0, "val_rows": data.val_rows, "val_hash": data.val_hash,
+            "params": 0, "steps": 0, "diverged": False, "eval_counts": "{}", "pairs": "[]",
+            "torch_version": torch.__version__, "tsfreq_version": __version__, "finished_at": _now(),
+            "val_hz": val_hz,
+        }
+        for key, value in values.items():
+            row[key] = None if math.isnan(value) else value
+        rows.append(row)
+    return rows
