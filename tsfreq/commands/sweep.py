@@ -32,19 +32,23 @@ def register(app: typer.Typer) -> None:
 
     @app.command()
     def sweep(
-        config: Annotated[Path, typer.Argument(help="Sweep config TOML (see tsfreq.training.harness)")],
+        config: Annotated[Path, typer.Argument(help="Sweep config TOML (see tsfreq.training.config)")],
         quiet: Annotated[bool, typer.Option("--quiet", help="No progress bars")] = False,
+        rerun_diverged: Annotated[bool, typer.Option(
+            "--rerun-diverged", help="Run again the runs a previous call marked diverged")] = False,
     ) -> None:
         """Train every (dataset, model, hz, seed) of CONFIG and append one row per run to its results file."""
         from tsfreq.cli import console, out_console, run_guarded
 
         def work():
-            from tsfreq.training.harness import run_sweep
+            from tsfreq.training.sweep import run_sweep
 
-            return run_sweep(config, console=console, show_progress=not quiet)
+            return run_sweep(config, console=console, show_progress=not quiet,
+                             rerun_diverged=True if rerun_diverged else None)
 
         summary = run_guarded(work)
-        out_console.print(f"{len(summary.ran)} run(s) done, {len(summary.skipped)} already finished; "
+        out_console.print(f"{len(summary.ran)} run(s) done ({len(summary.diverged)} diverged), "
+                          f"{len(summary.skipped)} already finished; "
                           f"{summary.rows} row(s) in {summary.results}", highlight=False, soft_wrap=True)
 
     @app.command()
@@ -64,13 +68,24 @@ def register(app: typer.Typer) -> None:
     @app.command()
     def toy(
         out: Annotated[Path, typer.Option("--out", help="Output folder (results.parquet, report/)")] = Path("toy-study"),
-        scenarios: Annotated[list[Path] | None, typer.Option("--scenarios", help="Waymo Motion TFRecord shard(s); default: synthetic")] = None,
-        quick: Annotated[bool, typer.Option("--quick", help="A study in under 2 minutes on 2 cores")] = False,
-        widths: Annotated[str | None, typer.Option("--widths", help="Model widths W, e.g. 16,48,64")] = None,
+        scenarios: Annotated[list[Path] | None, typer.Option(
+            "--scenarios", help="Real Waymo Motion TFRecord shard(s) instead of the synthetic scenarios")] = None,
+        quick: Annotated[bool, typer.Option("--quick", help="A small study (under 3 minutes on 2 cores)")] = False,
+        widths: Annotated[str | None, typer.Option("--widths", help="Model widths W (default 16,48,64)")] = None,
         hz: Annotated[str | None, typer.Option("--hz", help="Training frequencies (default 2,4,6,7,8,9,10)")] = None,
-        seeds: Annotated[str | None, typer.Option("--seeds", help="Seeds, e.g. 0,1,2")] = None,
-        noise: Annotated[float | None, typer.Option("--noise", help="Render-noise level (1: background 0.5, jitter 1 m / 0.05 rad)")] = None,
-        epochs: Annotated[float | None, typer.Option("--epochs", help="Epochs per run")] = None,
+        seeds: Annotated[str | None, typer.Option("--seeds", help="Seeds (default 0,1,2)")] = None,
+        noise: Annotated[float | None, typer.Option(
+            "--noise", help="Render-noise level (1: background std 0.5, jitter 1 m / 0.05 rad)")] = None,
+        raster: Annotated[int | None, typer.Option("--raster", help="BEV raster size in pixels (default 32)")] = None,
+        m_per_px: Annotated[float | None, typer.Option("--m-per-px", help="Metres per pixel (default 2)")] = None,
+        scenario_count: Annotated[int | None, typer.Option(
+            "--synthetic-scenarios", help="How many synthetic scenarios (default 4)")] = None,
+        schedule: Annotated[str | None, typer.Option(
+            "--schedule", help="steps: the same update budget at every f (default); epochs: the same epochs")] = None,
+        steps: Annotated[int | None, typer.Option("--steps", help="Update budget per run (steps schedule)")] = None,
+        epochs: Annotated[float | None, typer.Option("--epochs", help="Epochs per run (epochs schedule)")] = None,
+        lr: Annotated[float | None, typer.Option("--lr", help="Peak learning rate (default 5e-3)")] = None,
+        threads: Annotated[int | None, typer.Option("--threads", help="torch threads (default 1)")] = None,
         device: Annotated[str, typer.Option("--device", help="cpu, cuda or auto")] = "cpu",
         quiet: Annotated[bool, typer.Option("--quiet", help="No progress bars")] = False,
     ) -> None:
@@ -78,6 +93,7 @@ def register(app: typer.Typer) -> None:
         from tsfreq.cli import console, out_console, run_guarded
 
         def work():
+            from tsfreq.training.toy.raster import RasterSpec
             from tsfreq.training.toy.study import ToyOptions, quick_options, run_toy
 
             options = quick_options(out) if quick else ToyOptions(out=out)
@@ -92,8 +108,24 @@ def register(app: typer.Typer) -> None:
                 changes["seeds"] = _ints(seeds, "--seeds")
             if noise is not None:
                 changes["noise"] = noise
+            if raster is not None or m_per_px is not None:
+                size = raster or options.raster.size
+                scale = m_per_px or options.raster.m_per_px * options.raster.size / size
+                changes["raster"] = RasterSpec(size=size, m_per_px=scale, ego_row=0.75 * size)
+            if scenario_count is not None:
+                changes["synthetic_count"] = scenario_count
+            if schedule is not None:
+                changes["schedule"] = schedule
             if epochs is not None:
-                changes["protocol"] = replace(options.protocol, epochs=epochs)
+                changes["epochs"] = epochs
+            if threads is not None:
+                changes["threads"] = threads
+            protocol = options.protocol
+            if steps is not None:
+                protocol = replace(protocol, steps=steps)
+            if lr is not None:
+                protocol = replace(protocol, lr=lr)
+            changes["protocol"] = protocol
             options = replace(options, **changes)  # type: ignore[arg-type]
             summary, data = run_toy(options, console=console, show_progress=not quiet)
             return summary, data
@@ -102,6 +134,7 @@ def register(app: typer.Typer) -> None:
         best = (out / "report" / "best.csv").read_text().strip().splitlines()
         out_console.print(f"{data.dataset}: {data.sequences['train']} train / {data.sequences['val']} val "
                           f"sequences, {len(data.val)} val anchors at 10 Hz; {len(summary.ran)} run(s) done, "
-                          f"{len(summary.skipped)} skipped", highlight=False, soft_wrap=True)
+                          f"{len(summary.skipped)} skipped, {len(summary.diverged)} diverged", highlight=False,
+                          soft_wrap=True)
         out_console.print("best frequency per width (best.csv):\n" + "\n".join(best), highlight=False)
         out_console.print(f"report: {out / 'report' / 'report.md'}", highlight=False, soft_wrap=True)

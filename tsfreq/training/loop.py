@@ -270,6 +270,8 @@ def train_and_evaluate(spec: registry.ModelSpec, params: dict[str, Any], data: R
         model.train()
         micro: list[dict[str, Any]] = []
         stop = False
+        if early:  # the untrained model is a candidate too: early stopping never keeps worse weights
+            best = (_holdout_loss(spec, model, data, protocol, device), 0, copy.deepcopy(model.state_dict()))
         while step < total and not stop:
             produced = 0
             for batch in data.train_batches(epoch, protocol.batch_size, seed, protocol.num_workers):
@@ -322,9 +324,11 @@ def train_and_evaluate(spec: registry.ModelSpec, params: dict[str, Any], data: R
         train_s = time.perf_counter() - start
         best_step = None
         if early and not diverged:
-            value = _holdout_loss(spec, model, data, protocol, device)
-            if best is None or value < best[0]:
-                best = (value, step, copy.deepcopy(model.state_dict()))
+            if step % protocol.eval_every:  # the last weights were not scored yet
+                value = _holdout_loss(spec, model, data, protocol, device)
+                if best is None or value < best[0]:
+                    best = (value, step, copy.deepcopy(model.state_dict()))
+            assert best is not None
             model.load_state_dict(best[2])
             holdout_loss, best_step = best[0], best[1]
         tick = time.perf_counter()

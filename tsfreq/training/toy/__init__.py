@@ -11,7 +11,8 @@ registers the model ``toy-bev`` with presets ``w16``, ``w48`` and ``w64``.
 from __future__ import annotations
 
 from tsfreq.training import registry
-from tsfreq.training.toy.model import ToyBEVNet, toy_loss
+from tsfreq.training.evaluation import register_kinematics
+from tsfreq.training.toy.model import ToyBEVNet, toy_kinematics, toy_loss
 
 PRESETS: dict[str, dict[str, int]] = {f"w{w}": {"width": w} for w in (16, 48, 64)}
 
@@ -23,3 +24,4 @@ SPEC = registry.register(registry.ModelSpec(
     presets=PRESETS,
     description="toy temporal CNN + MLP on two noisy BEV frames and the ego history (tsfreq toy)",
 ))
+register_kinematics("toy-bev", toy_kinematics)

@@ -7,6 +7,12 @@ every weight scales with W^2, so parameters grow about quadratically with W (W =
 64 give 290,892, 2,577,516 and 4,573,308 parameters with 6 input channels, 11 history
 steps and 30 future steps, for any raster size; :func:`parameter_count` says exactly).
 
+With ``residual=True`` (the default) the network predicts a correction to the
+constant-velocity extrapolation of the ego's last history velocity (``v * k * 0.1 s``),
+and its last layer starts at zero, so an untrained model *is* constant velocity and
+every gain over that baseline is learned from the BEV frames and the history. This adds
+no parameter; ``residual=False`` regresses the positions directly.
+
 Batch keys (the toy's own contract, ``toy-bev``): ``bev`` [B, 2C, H, W] (frame at t - 0.5 s,
 then t), ``history`` [B, Th, 4] (x, y, vx, vy in the anchor ego frame, oldest first),
 ``future`` [B, T, 2], ``future_mask`` [B, T].
@@ -24,7 +30,8 @@ POSITION_SCALE = 10.0  # metres per unit of the network's output and history inp
 
 
 class ToyBEVNet(nn.Module):
-    def __init__(self, width: int = 16, in_channels: int = 6, history_steps: int = 11, future_steps: int = 30) -> None:
+    def __init__(self, width: int = 16, in_channels: int = 6, history_steps: int = 11, future_steps: int = 30,
+                 residual: bool = True, step_s: float = 0.1) -> None:
         super().__init__()
         w = int(width)
         if w < 1:
@@ -41,12 +48,24 @@ class ToyBEVNet(nn.Module):
         self.head = nn.Sequential(nn.Linear(32 * w + 2 * w, 4 * w), nn.ReLU(inplace=True),
                                   nn.Linear(4 * w, 4 * w), nn.ReLU(inplace=True), nn.Linear(4 * w, future_steps * 2))
         self.future_steps = future_steps
+        self.residual = residual
+        last = self.head[-1]
+        assert isinstance(last, nn.Linear)
+        if residual:
+            nn.init.zeros_(last.weight)
+            nn.init.zeros_(last.bias)
+        self.register_buffer("times", torch.arange(1, future_steps + 1, dtype=torch.float32) * step_s,
+                             persistent=False)
 
     def forward(self, batch: dict[str, Any]) -> dict[str, torch.Tensor]:
         bev = batch["bev"].float()
         history = batch["history"].float().flatten(1) / POSITION_SCALE
         fused = torch.cat([self.cnn(bev), self.history(history)], dim=1)
         trajectory = self.head(fused).view(-1, self.future_steps, 2) * POSITION_SCALE
+        if self.residual:
+            velocity = batch["history"][:, -1, 2:4].float()
+            times: torch.Tensor = self.times  # type: ignore[assignment]
+            trajectory = trajectory + velocity[:, None, :] * times[None, :, None]
         return {"trajectory": trajectory}
 
 
@@ -55,6 +74,15 @@ def toy_loss(batch: dict[str, Any], output: dict[str, Any]) -> torch.Tensor:
     mask = batch["future_mask"].unsqueeze(-1).to(output["trajectory"].dtype)
     err = (output["trajectory"] - batch["future"]) / POSITION_SCALE
     return (err.square() * mask).sum() / (mask.sum() * 2).clamp(min=1)
+
+
+def toy_kinematics(batch: dict[str, Any]) -> tuple[torch.Tensor, torch.Tensor]:
+    """The anchor's velocity (last history step) and acceleration (velocity change over the last 0.5 s)."""
+    history = batch["history"].double()
+    velocity = history[:, -1, 2:4]
+    lag = min(5, history.shape[1] - 1)
+    acceleration = (velocity - history[:, -1 - lag, 2:4]) / (0.1 * lag) if lag else torch.zeros_like(velocity)
+    return velocity, acceleration
 
 
 def parameter_count(width: int, **kwargs: Any) -> int:
