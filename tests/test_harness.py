@@ -103,7 +103,7 @@ def sweep(pave_root: Path, tmp_path_factory: pytest.TempPathFactory) -> dict[str
         "dataset": [{"name": "pave", "root": str(pave_root), "manifests": "manifests"}],
         "model": [{"name": "test-history-mlp", "preset": "tiny"}, {"name": "test-history-mlp", "preset": "modes"}],
         "protocol": {"lr": 1e-2, "batch_size": 16, "epochs": 2},
-        "iteration_matched": {"reference_hz": 10, "epochs": 2},
+        "iteration_matched": {"reference_hz": 10, "epochs": 2, "pairs": [[2, 4, 10, 2]]},
     }
     config = parse_config(data, folder)
     first = run_sweep(config, show_progress=False)
@@ -113,7 +113,9 @@ def sweep(pave_root: Path, tmp_path_factory: pytest.TempPathFactory) -> dict[str
 def test_a_sweep_writes_one_complete_row_per_run(sweep: dict[str, Any]) -> None:
     config, first = sweep["config"], sweep["first"]
     rows = [r for r in read_results(config.results) if r["schedule"] != "baseline"]
-    assert len(rows) == len(first.ran) == 2 * 2 * 2 * 2  # models x hz x seeds x (epochs, iteration-matched)
+    # models x seeds x (hz x (epochs, iteration-matched) + the pair's 2 Hz x 4 epochs; its 10 Hz x 2 epochs
+    # side is the main schedule's run)
+    assert len(rows) == len(first.ran) == 2 * 2 * (2 * 2 + 1)
     for row in rows:
         for column in ("ade_3s", "fde_3s", "ade_5s", "fde_5s", "steps", "samples_seen", "wall_s", "params",
                        "train_hash", "val_hash", "config_hash", "device"):
@@ -133,6 +135,24 @@ def test_iteration_matched_runs_take_the_reference_step_count(sweep: dict[str, A
     assert len(reference) == 1 and {r["steps"] for r in matched} == reference
     plain = {r["hz"]: r["steps"] for r in rows if r["schedule"] == "epochs"}
     assert plain[2.0] < plain[10.0]
+    paired = [r for r in rows if r["schedule"] == "epochs@4"]
+    assert {r["hz"] for r in paired} == {2.0} and all(r["steps"] == 2 * plain[2.0] for r in paired)
+    label = "2Hz x 4ep vs 10Hz x 2ep"
+    assert all(label in r["pairs"] for r in paired)
+    assert all(label in r["pairs"] for r in rows if r["schedule"] == "epochs" and r["hz"] == 10.0)
+
+
+def test_the_report_has_the_paired_table(sweep: dict[str, Any], tmp_path: Path) -> None:
+    files = write_report(sweep["config"].results, tmp_path, plots=False)
+    assert files.paired_csv is not None
+    paired = pl.read_csv(files.paired_csv)
+    assert paired.height == 2 and set(paired["config"]) == {"2 Hz x 4 ep"}
+    rows = pl.read_parquet(sweep["config"].results)
+    for r in paired.iter_rows(named=True):
+        mine = rows.filter((pl.col("model") == r["model"]) & (pl.col("schedule") == "epochs") & (pl.col("hz") == 10.0))
+        assert r["vs_ade_3s"] == pytest.approx(mine["ade_3s"].mean())
+        assert r["delta_ade_3s_pct"] == pytest.approx(100 * (r["ade_3s"] - r["vs_ade_3s"]) / r["vs_ade_3s"])
+    assert "## Iteration-matched pairs" in files.markdown.read_text()
 
 
 def test_a_second_sweep_skips_every_finished_run(sweep: dict[str, Any]) -> None:
@@ -186,7 +206,7 @@ def test_the_report_table_matches_the_results_file(sweep: dict[str, Any], tmp_pa
     tiny = summary.filter((pl.col("model") == "test-history-mlp@tiny") & (pl.col("schedule") == "epochs")
                           & (pl.col("hz") == 2.0)).row(0, named=True)
     assert f"{tiny['ade_3s_mean']:.3f} ± {tiny['ade_3s_std']:.3f}" in text
-    assert len(files.plots) == 4 + 2 and all(p.stat().st_size > 1000 for p in files.plots)
+    assert len(files.plots) == 6 + 3 and all(p.stat().st_size > 1000 for p in files.plots)
 
 
 def test_config_errors_name_the_key(tmp_path: Path) -> None:

@@ -233,6 +233,27 @@ def test_bev_model_without_calibration_says_which_contract_to_use(batches: dict[
 # --------------------------------------------------------------------------- evaluation
 
 
+def test_the_combined_head_trains_all_three_heads_with_the_weighted_loss() -> None:
+    from tsfreq.training.models.losses import gmm_nll, head_loss, mse_loss, wta_loss
+
+    torch.manual_seed(0)
+    head = TrajectoryHead("combined", 8, 16, steps=3, modes=4, loss_weights=(1.0, 0.5, 2.0))
+    out = head(torch.randn(5, 8))
+    batch = {"future": torch.randn(5, 3, 2), "future_mask": torch.ones(5, 3, dtype=torch.bool)}
+    target, mask = batch["future"], batch["future_mask"]
+    expected = (mse_loss(out["trajectory"], target, mask)
+                + 0.5 * gmm_nll(out["gmm_modes"], out["gmm_sigmas"], out["gmm_logits"], target, mask)
+                + 2.0 * wta_loss(out["modes"], out["mode_logits"], target, mask))
+    loss = head_loss(batch, out)
+    torch.testing.assert_close(loss, expected)
+    loss.backward()
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in head.parameters())
+    spec = registry.get("e2edriver")
+    assert spec.presets["cpu-combined"]["head"] == "combined"
+    with pytest.raises(OptionError, match="loss_weights"):
+        TrajectoryHead("combined", 8, 16, steps=3, loss_weights=(1.0, -1.0, 1.0))
+
+
 def test_heads_return_the_most_likely_mode_as_the_trajectory() -> None:
     for kind in ("gmm", "multimodal"):
         head = TrajectoryHead(kind, 8, 16, steps=3, modes=4)

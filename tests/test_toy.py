@@ -11,11 +11,21 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from tsfreq.training.harness import TrainProtocol  # noqa: E402
-from tsfreq.training.toy.model import parameter_count  # noqa: E402
+from tsfreq.training.config import TrainProtocol  # noqa: E402
+from tsfreq.training.toy.model import ToyBEVNet, parameter_count  # noqa: E402
+from tsfreq.training.toy.motion import motion_statistics  # noqa: E402
 from tsfreq.training.toy.raster import CHANNELS, MapSegments, RasterSpec, RenderNoise, rasterise  # noqa: E402
 from tsfreq.training.toy.scenario import MapFeature, Scenario, Track, read_scenarios  # noqa: E402
-from tsfreq.training.toy.study import TOY_HZ, ToyOptions, prepare, quick_options, run_toy  # noqa: E402
+from tsfreq.training.toy.study import (  # noqa: E402
+    TOY_HZ,
+    ToyOptions,
+    plans,
+    prepare,
+    quick_options,
+    run_protocol,
+    run_toy,
+    toy_verdict,
+)
 from tsfreq.training.toy.synthetic import generate_scenario, generate_shard  # noqa: E402
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
@@ -117,7 +127,7 @@ def test_the_toy_sweep_runs_on_the_real_scenario(tmp_path: Path) -> None:
                       val_hz=2.0, protocol=TrainProtocol(lr=1e-3, batch_size=32, steps=4))
     _, data = run_toy(options, show_progress=False)
     assert data.dataset == "waymo-motion" and data.sequences["train"] > 0 and data.sequences["val"] > 0
-    results = pl.read_parquet(tmp_path / "results.parquet")
+    results = pl.read_parquet(tmp_path / "results.parquet").filter(pl.col("schedule") != "baseline")
     assert results.height == 2 and results["ade_3s"].is_finite().all()
     assert results["ade_5s"].is_null().all()  # the toy's future is 3 s
     best = pl.read_csv(tmp_path / "report" / "best.csv")
@@ -129,3 +139,46 @@ def test_the_toy_sweep_runs_on_the_real_scenario(tmp_path: Path) -> None:
 def test_the_default_study_sweeps_the_studys_frequencies(tmp_path: Path) -> None:
     options = ToyOptions(out=tmp_path)
     assert options.hz == TOY_HZ == (2.0, 4.0, 6.0, 7.0, 8.0, 9.0, 10.0) and options.widths == (16, 48, 64)
+
+
+@pytest.mark.skipif(not REAL_SCENARIO.is_file(), reason="../shared/data/waymo is not available")
+def test_synthetic_scenarios_match_the_real_scenarios_motion_statistics() -> None:
+    real = motion_statistics(read_scenarios(REAL_SCENARIO))
+    synthetic = motion_statistics(generate_scenario(seed) for seed in range(4))
+    for key in ("agents", "vehicles", "moving_vehicles"):
+        assert synthetic[key] == pytest.approx(real[key], rel=0.1), key
+    for key, tolerance in (("speed_p50", 2.0), ("speed_p90", 2.0), ("accel_p10", 0.5), ("accel_p90", 0.5),
+                           ("curvature_p90", 0.005)):
+        assert abs(synthetic[key] - real[key]) < tolerance, (key, synthetic[key], real[key])
+
+
+def test_an_untrained_residual_model_is_constant_velocity() -> None:
+    model = ToyBEVNet(16, future_steps=3)
+    history = torch.zeros(2, 11, 4)
+    history[:, -1, 2:4] = torch.tensor([[10.0, 0.0], [0.0, -2.0]])
+    out = model({"bev": torch.randn(2, 6, 32, 32), "history": history})["trajectory"]
+    torch.testing.assert_close(out[0], torch.tensor([[1.0, 0.0], [2.0, 0.0], [3.0, 0.0]]))
+    torch.testing.assert_close(out[1], torch.tensor([[0.0, -0.2], [0.0, -0.4], [0.0, -0.6]]))
+    assert parameter_count(16, residual=False) == parameter_count(16)
+
+
+def test_the_step_schedule_gives_every_frequency_the_same_updates_and_epochs_do_not(tmp_path: Path) -> None:
+    options = replace(quick_options(tmp_path), synthetic_count=1)
+    data = prepare(options)
+    steps = {p.hz: p.steps for p in plans(options, data)}
+    assert set(steps.values()) == {options.protocol.steps}
+    epochs = replace(options, schedule="epochs", epochs=2.0)
+    assert run_protocol(epochs).steps is None
+    assert {p.epochs for p in plans(epochs, data)} == {2.0}
+    assert len(data.holdout) > 0 and not set(data.holdout) & set(data.val)  # early stopping never sees val
+    assert not set(data.holdout) & {a for anchors in data.train.values() for a in anchors}
+
+
+def test_the_verdict_says_whether_the_papers_shift_is_reproduced() -> None:
+    def best(hz: dict[int, float], tie: bool = False) -> pl.DataFrame:
+        return pl.DataFrame([{"model": f"toy-bev@w{w}", "best_hz": f, "tie": tie} for w, f in hz.items()])
+
+    assert toy_verdict(best({16: 7.0, 48: 9.0, 64: 10.0}))[0].startswith("reproduced:")
+    assert "nominally" in toy_verdict(best({16: 7.0, 48: 9.0, 64: 10.0}, tie=True))[0]
+    assert toy_verdict(best({16: 4.0, 48: 8.0, 64: 10.0}))[0].startswith("not reproduced exactly")
+    assert toy_verdict(best({16: 10.0, 48: 6.0, 64: 2.0}))[0].startswith("not reproduced:")

@@ -9,9 +9,10 @@ tiny-ssr       tiny-ssr        ~18 M        ResNet-18 + FPN, 50x50 BEV, waypoint
 =============  ==============  ===========  ==============================================
 
 Presets: ``study`` (the study's sizes), ``cpu`` (small enough for CPU sweeps on the
-bundled samples), and for the two E2EDriver families ``<preset>-gmm`` and
-``<preset>-multimodal`` selecting the other heads (``head`` can also be set as an
-option). Every factory accepts ``init_from=PATH`` to load local weights; models start
+bundled samples), and for the two E2EDriver families ``<preset>-gmm``,
+``<preset>-multimodal`` and ``<preset>-combined`` selecting the other heads (``head`` can
+also be set as an option; ``combined`` trains all three heads with the study's combined
+loss, weights ``loss_weights = [mse, gmm, mnll]``). Every factory accepts ``init_from=PATH`` to load local weights; models start
 from a random initialisation otherwise.
 """
 
@@ -37,7 +38,7 @@ _STUDY_AUGMENT: dict[str, Any] = {"image_noise": 0.1}  # E2EDriver's training no
 
 def _with_heads(study: dict[str, Any], cpu: dict[str, Any]) -> dict[str, dict[str, Any]]:
     presets = {"study": dict(study), "cpu": dict(cpu)}
-    for head in ("gmm", "multimodal"):
+    for head in ("gmm", "multimodal", "combined"):
         presets[f"study-{head}"] = {**study, "head": head}
         presets[f"cpu-{head}"] = {**cpu, "head": head}
     return presets

@@ -35,7 +35,8 @@ from tsfreq.training.models.layers import (
 class BevE2EDriverConfig:
     """Options of BEV-E2EDriver."""
 
-    head: str = "deterministic"  # deterministic | gmm | multimodal
+    head: str = "deterministic"  # deterministic | gmm | multimodal | combined
+    loss_weights: tuple[float, float, float] = (1.0, 1.0, 1.0)  # combined head: (mse, gmm, mnll)
     modes: int = 4
     bev_size: int = 32  # BEV cells per side
     bev_range: float = 51.2  # metres from the ego origin to the BEV edge, in x and in y
@@ -83,7 +84,7 @@ class BevE2EDriver(nn.Module):
         )
         self.ego = EgoEncoder(cfg.history_steps, cfg.command_dim, cfg.ego_dim, cfg.ego_hidden)
         self.head = TrajectoryHead(cfg.head, cfg.scene_dim + cfg.ego_dim, cfg.head_hidden, cfg.future_steps,
-                                   cfg.modes)
+                                   cfg.modes, loss_weights=cfg.loss_weights)
 
     def bev_features(self, batch: dict[str, Any]) -> torch.Tensor:
         """The encoded BEV map [B, dim, bev_size, bev_size] (row 0 ahead, column 0 left)."""

@@ -30,7 +30,8 @@ from tsfreq.training.models.layers import (
 class E2EDriverConfig:
     """Options of E2EDriver (and of the ego branch and heads BEV-E2EDriver shares)."""
 
-    head: str = "deterministic"  # deterministic | gmm | multimodal
+    head: str = "deterministic"  # deterministic | gmm | multimodal | combined
+    loss_weights: tuple[float, float, float] = (1.0, 1.0, 1.0)  # combined head: (mse, gmm, mnll)
     modes: int = 4  # K of the mixture, M of the multi-modal head
     dim: int = 512  # in-camera ViT width
     tokens: int = 16  # the CNN map is pooled to tokens x tokens
@@ -121,7 +122,8 @@ class E2EDriver(nn.Module):
         self.fusion = transformer(cfg.dim, cfg.fusion_heads, cfg.fusion_layers, cfg.fusion_mlp_ratio, cfg.dropout)
         self.fusion_norm = nn.LayerNorm(cfg.dim)
         self.ego = EgoEncoder(cfg.history_steps, cfg.command_dim, cfg.ego_dim, cfg.ego_hidden)
-        self.head = TrajectoryHead(cfg.head, cfg.dim + cfg.ego_dim, cfg.head_hidden, cfg.future_steps, cfg.modes)
+        self.head = TrajectoryHead(cfg.head, cfg.dim + cfg.ego_dim, cfg.head_hidden, cfg.future_steps, cfg.modes,
+                                   loss_weights=cfg.loss_weights)
 
     def camera_embeddings(self, images: torch.Tensor) -> torch.Tensor:
         """[B, V, 3, H, W] -> one embedding per camera [B, V, dim]."""

@@ -9,6 +9,7 @@ Tiny-SSR. Shapes follow :mod:`tsfreq.training.samples`.
 from __future__ import annotations
 
 import itertools
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -17,7 +18,7 @@ from torch import nn
 from tsfreq.errors import OptionError
 from tsfreq.training.frames import normalize_images
 
-HEADS = ("deterministic", "gmm", "multimodal")
+HEADS = ("deterministic", "gmm", "multimodal", "combined")
 """E2EDriver's trajectory heads: MSE regression, Gaussian mixture (NLL), winner-takes-all with mode probabilities."""
 
 
@@ -81,23 +82,43 @@ class TrajectoryHead(nn.Module):
       component.
     * ``multimodal``: M trajectories with mode logits (winner-takes-all + -log p of the
       winner); ``trajectory`` is the most probable mode.
+    * ``combined``: all three at once, trained with the study's combined objective
+      ``l_mse * MSE + l_gmm * GMM-NLL + l_mnll * multi-modal`` (``loss_weights``);
+      ``trajectory`` is the deterministic head's, ``modes`` / ``mode_logits`` the
+      multi-modal head's, the mixture's are ``gmm_modes`` / ``gmm_sigmas`` / ``gmm_logits``.
 
     Positions are predicted in units of ``position_scale`` metres so that a freshly
     initialised head starts at the right order of magnitude for 5 s of driving.
     """
 
     def __init__(self, kind: str, in_dim: int, hidden: int, steps: int, modes: int = 4,
-                 position_scale: float = 10.0, min_sigma: float = 0.01) -> None:
+                 position_scale: float = 10.0, min_sigma: float = 0.01,
+                 loss_weights: tuple[float, float, float] = (1.0, 1.0, 1.0)) -> None:
         super().__init__()
         if kind not in HEADS:
             raise OptionError(f"head {kind!r}: choose one of {', '.join(HEADS)}")
+        if len(loss_weights) != 3 or any(w < 0 for w in loss_weights):
+            raise OptionError(f"loss_weights {loss_weights!r}: three non-negative weights (mse, gmm, mnll)")
+        self.loss_weights = tuple(float(w) for w in loss_weights)
+        if kind == "combined":
+            self.parts = nn.ModuleDict({k: TrajectoryHead(k, in_dim, hidden, steps, modes, position_scale, min_sigma)
+                                        for k in ("deterministic", "gmm", "multimodal")})
+            self.kind, self.steps, self.modes = kind, steps, modes
+            return
         self.kind, self.steps, self.modes = kind, steps, (1 if kind == "deterministic" else modes)
         self.position_scale, self.min_sigma = position_scale, min_sigma
         per_mode = steps * 2 * (2 if kind == "gmm" else 1)
         logits = 0 if kind == "deterministic" else self.modes
         self.net = mlp([in_dim, hidden, self.modes * per_mode + logits])
 
-    def forward(self, feature: torch.Tensor) -> dict[str, torch.Tensor]:
+    def forward(self, feature: torch.Tensor) -> dict[str, Any]:
+        if self.kind == "combined":
+            det = self.parts["deterministic"](feature)
+            gmm = self.parts["gmm"](feature)
+            multi = self.parts["multimodal"](feature)
+            return {"trajectory": det["trajectory"], "modes": multi["modes"], "mode_logits": multi["mode_logits"],
+                    "gmm_modes": gmm["modes"], "gmm_sigmas": gmm["sigmas"], "gmm_logits": gmm["mode_logits"],
+                    "loss_weights": self.loss_weights}
         b = feature.shape[0]
         raw = self.net(feature)
         if self.kind == "deterministic":

@@ -105,10 +105,18 @@ def bev_reconstruction_loss(predicted: torch.Tensor, target: torch.Tensor) -> to
 def head_loss(batch: dict[str, Any], output: dict[str, Any], class_weight: float = 1.0) -> torch.Tensor:
     """The loss of whichever trajectory head produced ``output``.
 
+    ``gmm_modes`` present (the ``combined`` head): the study's combined objective
+    ``l_mse * MSE(trajectory) + l_gmm * GMM-NLL + l_mnll * (winner-takes-all + mode
+    classification)`` with ``(l_mse, l_gmm, l_mnll) = output["loss_weights"]``;
     ``sigmas`` present: Gaussian mixture NLL; ``modes`` present: winner-takes-all with
     mode classification; otherwise MSE on ``trajectory``.
     """
     target, mask = batch["future"], batch.get("future_mask")
+    if "gmm_modes" in output:
+        w_mse, w_gmm, w_mnll = output.get("loss_weights", (1.0, 1.0, 1.0))
+        return (w_mse * mse_loss(output["trajectory"], target, mask)
+                + w_gmm * gmm_nll(output["gmm_modes"], output["gmm_sigmas"], output["gmm_logits"], target, mask)
+                + w_mnll * wta_loss(output["modes"], output["mode_logits"], target, mask, class_weight))
     if "sigmas" in output:
         return gmm_nll(output["modes"], output["sigmas"], output["mode_logits"], target, mask)
     if "modes" in output:
