@@ -369,3 +369,20 @@ def test_a_user_contract_of_the_family_is_sweepable_and_the_collate_hook_is_used
         other = dict(data, dataset=[dict(data["dataset"][0], contracts=None)])
         other["dataset"][0].pop("contracts")
         parse_config(other, tmp_path, tmp_path / "sweep.toml")
+
+
+def test_the_keyframe_share_of_a_nuscenes_partition(tmp_path: Path) -> None:
+    from tsfreq.training.sweep import keyframe_fraction
+
+    def frame(uris: list[str], offset: float = 0.0) -> dict[str, Any]:
+        return {"offset_s": offset, "cameras": [{"uri": u} for u in uris]}
+
+    rows = [  # anchor 0 on a keyframe (its earlier context frame is a sweep: only t counts), anchor 1 is not
+        {"dataset": "nuscenes", "context_frames": [frame(["sweeps/CAM_FRONT/a.jpg"], -0.5),
+                                                   frame(["samples/CAM_FRONT/b.jpg", "samples/CAM_BACK/c.jpg"])]},
+        {"dataset": "nuscenes", "context_frames": [frame(["samples/CAM_FRONT/d.jpg", "sweeps/CAM_BACK/e.jpg"])]},
+    ]
+    pl.DataFrame(rows).write_parquet(tmp_path / "manifest.parquet")
+    assert keyframe_fraction(tmp_path) == pytest.approx(0.5)
+    pl.DataFrame([dict(rows[0], dataset="pave")]).write_parquet(tmp_path / "manifest.parquet")
+    assert keyframe_fraction(tmp_path) is None

@@ -437,7 +437,9 @@ def toy_section(best_csv: Path, options: ToyOptions, data: ToyData) -> str:
              f"raster {options.raster.size} px at {options.raster.m_per_px:g} m/px, noise level {options.noise:g}; "
              f"{length}; seeds {', '.join(map(str, options.seeds))}.", "",
              f"**Paper's shift (7 Hz at W16, 9 Hz at W48, 10 Hz at W64): {verdict}.**", "",
-             "| width | params | best hz (mean ± std over seeds) | runner-up | tie | paper | beats CV (ADE@3s) |",
+             "A tie: the runner-up's mean ADE@3s is within one seed std (the larger of the two) of the best's, "
+             "so the data do not single out the best frequency.", "",
+             "| width | params | best hz: ADE@3s mean ± std over seeds | runner-up | tie | paper | beats CV (ADE@3s) |",
              "|---:|---:|---|---|---|---:|---|"]
     for r in rows:
         spread = "" if r["std"] is None or (isinstance(r["std"], float) and math.isnan(r["std"])) else f" ± {r['std']:.3f}"
@@ -446,4 +448,16 @@ def toy_section(best_csv: Path, options: ToyOptions, data: ToyData) -> str:
         cv = "–" if r["cv_ade_3s"] is None else f"{'yes' if r['beats_cv'] else 'NO'} (CV {r['cv_ade_3s']:.3f})"
         lines.append(f"| {r['width']} | {r['params']:,} | {r['best_hz']:g} Hz: {r['value']:.3f}{spread} | {second} | "
                      f"{'yes' if r['tie'] else 'no'} | {paper} | {cv} |")
+    ca = _baseline_ade(Path(best_csv).parent / "baselines.csv", "constant-acceleration")
+    if ca is not None and rows:
+        beaten = [r for r in rows if r["value"] < ca]
+        lines += ["", f"Constant acceleration reaches ADE@3s {ca:.3f} on the same val anchors: "
+                  + (f"{len(beaten)} of {len(rows)} widths beat it." if beaten else "no width beats it.")]
     return "\n".join(lines) + "\n"
+
+
+def _baseline_ade(path: Path, name: str) -> float | None:
+    if not path.is_file():
+        return None
+    frame = pl.read_csv(path).filter(pl.col("model") == name)
+    return None if frame.height == 0 or frame["ade_3s"][0] is None else float(frame["ade_3s"][0])
