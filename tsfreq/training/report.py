@@ -329,6 +329,12 @@ def plot_capacity(best: pl.DataFrame, path: Path, title: str) -> Path:
         if r["tie"] and r["second_hz"] is not None:
             ax.plot([r["params"], r["params"]], [r["best_hz"], r["second_hz"]], color="tab:gray", lw=4, alpha=0.4)
     ax.set_xscale("log")
+    ax.minorticks_off()
+    params = ordered["params"].to_list()
+    ax.set_xticks(params, [f"{p / 1e6:.2f}M" for p in params])
+    if ordered["tie"].any():
+        ax.plot([], [], color="tab:gray", lw=4, alpha=0.4, label="tied runner-up")
+    ax.legend(fontsize=7)
     ax.set_xlabel("parameters")
     ax.set_ylabel("best training frequency (Hz)")
     ax.set_title(title, fontsize=9)
