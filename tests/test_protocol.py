@@ -285,11 +285,11 @@ def test_pairs_parse_from_the_config_and_name_the_file(tmp_path: Path) -> None:
     assert [p.label for p in config.iteration_matched.pairs] == ["6Hz x 8ep vs 10Hz x 5ep"]
     with pytest.raises(OptionError, match=r"s\.toml: iteration_matched\.pairs"):
         parse_config({**base, "iteration_matched": {"pairs": [[6, 8, 10]]}}, tmp_path, tmp_path / "s.toml")
-    with pytest.raises(OptionError, match=r"s\.toml: \[protocol\]: unknown keys lr_mul"):
+    with pytest.raises(OptionError, match=r"s\.toml: unknown keys protocol\.lr_mul"):
         parse_config({**base, "protocol": {"lr_mul": 2}}, tmp_path, tmp_path / "s.toml")
     with pytest.raises(OptionError, match=r"s\.toml: protocol\.precision"):
         parse_config({**base, "protocol": {"precision": "fp8"}}, tmp_path, tmp_path / "s.toml")
-    with pytest.raises(OptionError, match=r"s\.toml: \[\[model\]\] 'nope'"):
+    with pytest.raises(OptionError, match=r"s\.toml: model 'nope'"):
         parse_config({**base, "model": [{"name": "nope"}]}, tmp_path, tmp_path / "s.toml")
 
 

@@ -117,6 +117,8 @@ def test_sampling_keeps_anchors_every_one_over_f_seconds(tmp_path: Path) -> None
         gaps = {g for v in steps.values() for g in np.diff(v)}
         assert gaps == {round(10 / hz)}
     assert set(data.train[2.0]) <= set(data.train[10.0])  # a kept anchor is kept at every frequency it falls on
+    assert all(data.dropped[hz] > 0 for hz in (2.0, 5.0, 10.0))  # anchors without history or future are dropped
+    assert data.run_data(10.0, options.future_steps).train_dropped == data.dropped[10.0]
 
 
 @pytest.mark.skipif(not REAL_SCENARIO.is_file(), reason="../shared/data/waymo is not available")

@@ -300,14 +300,17 @@ def _table_list(data: dict[str, Any], key: str, source: Path) -> list[dict[str, 
     if isinstance(value, dict):
         value = [value]
     if not isinstance(value, list) or not value or not all(isinstance(v, dict) for v in value):
-        raise OptionError(f"{source}: needs at least one [[{key}]] table")
+        raise OptionError(f"{source}: {key}: needs at least one {key} table (an array of tables)")
     return value
 
 
 def _check_keys(item: dict[str, Any], known: set[str], where: str, source: Path) -> None:
+    """Unknown keys are an error naming each as a dotted config key (``protocol.lr_mul``)."""
     unknown = sorted(set(item) - known)
     if unknown:
-        raise OptionError(f"{source}: {where}: unknown keys {', '.join(unknown)} (known: {', '.join(sorted(known))})")
+        prefix = "" if where == "top level" else f"{where}."
+        raise OptionError(f"{source}: unknown keys {', '.join(prefix + k for k in unknown)} "
+                          f"(known: {', '.join(sorted(known))})")
 
 
 def contract_family(name: str, contracts_file: Path | None) -> str:
@@ -333,9 +336,9 @@ def parse_config(data: dict[str, Any], base: Path, source: Path | str = "config"
     _check_keys(data, known, "top level", source)
     datasets = []
     for item in _table_list(data, "dataset", source):
-        _check_keys(item, {"name", "root", "manifests", "val_hz", "contracts"}, "[[dataset]]", source)
+        _check_keys(item, {"name", "root", "manifests", "val_hz", "contracts"}, "dataset", source)
         if "name" not in item:
-            raise OptionError(f"{source}: a [[dataset]] table has no name")
+            raise OptionError(f"{source}: dataset.name: a dataset table has no name")
         root = item.get("root", "bundled")
         datasets.append(DatasetEntry(
             name=str(item["name"]),
@@ -346,9 +349,9 @@ def parse_config(data: dict[str, Any], base: Path, source: Path | str = "config"
         ))
     models = []
     for item in _table_list(data, "model", source):
-        _check_keys(item, {"name", "preset", "label", "params", "contract"}, "[[model]]", source)
+        _check_keys(item, {"name", "preset", "label", "params", "contract"}, "model", source)
         if "name" not in item:
-            raise OptionError(f"{source}: a [[model]] table has no name")
+            raise OptionError(f"{source}: model.name: a model table has no name")
         params = item.get("params", {})
         if not isinstance(params, dict):
             raise OptionError(f"{source}: model.params must be a table")
@@ -362,15 +365,15 @@ def parse_config(data: dict[str, Any], base: Path, source: Path | str = "config"
         raise OptionError(f"{source}: seeds must be a non-empty list of integers")
     proto = data.get("protocol", {})
     if not isinstance(proto, dict):
-        raise OptionError(f"{source}: [protocol] must be a table")
-    _check_keys(proto, {f.name for f in fields(TrainProtocol)}, "[protocol]", source)
+        raise OptionError(f"{source}: protocol must be a table")
+    _check_keys(proto, {f.name for f in fields(TrainProtocol)}, "protocol", source)
     try:
         values: dict[str, Any] = {k: tuple(v) if k == "param_groups" else v for k, v in proto.items()}
         protocol = TrainProtocol(**values)
     except OptionError as exc:
         raise OptionError(f"{source}: {exc}") from None
     except TypeError as exc:
-        raise OptionError(f"{source}: [protocol]: {exc}") from None
+        raise OptionError(f"{source}: protocol: {exc}") from None
     for model in models:
         _check_model(model, datasets, source)
     rerun = data.get("rerun_diverged", False)
@@ -391,7 +394,7 @@ def _check_model(model: ModelEntry, datasets: list[DatasetEntry], source: Path) 
         spec = model.spec()
         model.resolved_params()
     except OptionError as exc:
-        raise OptionError(f"{source}: [[model]] {model.name!r}: {exc}") from None
+        raise OptionError(f"{source}: model {model.name!r}: {exc}") from None
     if model.contract is not None:
         families = {contract_family(model.contract, d.contracts) for d in datasets}
         if families != {spec.contract}:
@@ -414,10 +417,10 @@ def _matched(data: dict[str, Any], source: Path) -> IterationMatched | None:
         return None
     im = data["iteration_matched"]
     if not isinstance(im, dict):
-        raise OptionError(f"{source}: [iteration_matched] must be a table")
-    _check_keys(im, {"reference_hz", "epochs", "pairs"}, "[iteration_matched]", source)
+        raise OptionError(f"{source}: iteration_matched must be a table")
+    _check_keys(im, {"reference_hz", "epochs", "pairs"}, "iteration_matched", source)
     if ("reference_hz" in im) != ("epochs" in im):
-        raise OptionError(f"{source}: [iteration_matched] needs both reference_hz and epochs (or only pairs)")
+        raise OptionError(f"{source}: iteration_matched needs both reference_hz and epochs (or only pairs)")
     reference = _number(im, "reference_hz", "iteration_matched.reference_hz", source)
     epochs = _number(im, "epochs", "iteration_matched.epochs", source)
     pairs = []
@@ -428,7 +431,7 @@ def _matched(data: dict[str, Any], source: Path) -> IterationMatched | None:
                               f"of positive numbers, got {pair!r}")
         pairs.append(PairedRun(*(float(v) for v in pair)))
     if reference is None and not pairs:
-        raise OptionError(f"{source}: [iteration_matched] needs reference_hz and epochs, or pairs")
+        raise OptionError(f"{source}: iteration_matched needs reference_hz and epochs, or pairs")
     return IterationMatched(reference, None if epochs is None else int(epochs), tuple(pairs))
 
 

@@ -205,15 +205,17 @@ def _valid_step(seq: Sequence, step: int, options: ToyOptions) -> bool:
     return first >= 0 and last < len(valid) and bool(valid[first:last + 1].all())
 
 
-def sample_split(seqs: list[Sequence], hz: float, options: ToyOptions) -> list[tuple[int, int]]:
-    """Sample_f then Valid_m over ``seqs``: the kept anchors as (sequence index, step), in timeline order."""
+def sample_split_counted(seqs: list[Sequence], hz: float, options: ToyOptions) -> tuple[list[tuple[int, int]], int]:
+    """Sample_f then Valid_m over ``seqs``: the kept anchors as (sequence index, step), in timeline order, and
+    how many Sample_f anchors Valid_m dropped."""
     if not seqs:
-        return []
+        return [], 0
     index = build_frame_index(_timeline(seqs))
     anchors, _ = sample_anchors(index, hz)
     position = {s.scene_id: i for i, s in enumerate(seqs)}
-    kept = [(position[scene], int(frame)) for scene, frame in anchors.select("scene_id", "frame").iter_rows()]
-    return sorted(k for k in kept if _valid_step(seqs[k[0]], k[1], options))
+    sampled = [(position[scene], int(frame)) for scene, frame in anchors.select("scene_id", "frame").iter_rows()]
+    kept = sorted(k for k in sampled if _valid_step(seqs[k[0]], k[1], options))
+    return kept, len(sampled) - len(kept)
 
 
 # --------------------------------------------------------------------------- samples
@@ -271,6 +273,7 @@ class ToyRunData:
         self.val_idx = np.array([store.position[k] for k in val], dtype=np.int64)
         self.holdout_idx = np.array([store.position[k] for k in holdout or []], dtype=np.int64)
         self.val_hz = val_hz
+        self.train_dropped: int | None = None
         self.train_rows, self.val_rows = len(train), len(val)
         self.train_hash, self.val_hash = train_hash, val_hash
         self.future_steps = future_steps
@@ -304,10 +307,13 @@ class ToyData:
     sequences: dict[str, int]
     holdout: list[tuple[int, int]] = field(default_factory=list)
     val_hz: float = 10.0
+    dropped: dict[float, int] = field(default_factory=dict)  # train anchors Valid_m dropped, per hz
 
     def run_data(self, hz: float, future_steps: int) -> ToyRunData:
-        return ToyRunData(self.store, self.train[hz], self.val, self.hashes[canonical_hz(hz)], self.hashes["val"],
+        data = ToyRunData(self.store, self.train[hz], self.val, self.hashes[canonical_hz(hz)], self.hashes["val"],
                           future_steps, self.holdout, self.val_hz)
+        data.train_dropped = self.dropped.get(hz)
+        return data
 
 
 def _anchor_hash(seqs: list[Sequence], anchors: list[tuple[int, int]], fingerprint: str,
@@ -328,11 +334,16 @@ def prepare(options: ToyOptions) -> ToyData:
     if not train_seqs or not val_seqs:
         raise InputError(f"toy: {len(seqs)} usable vehicle sequences, too few for a train/val split")
 
-    def split_anchors(indices: list[int], hz: float) -> list[tuple[int, int]]:
-        sub = [seqs[i] for i in indices]
-        return [(indices[s], step) for s, step in sample_split(sub, hz, options)]
+    dropped: dict[float, int] = {}
 
-    train = {float(h): split_anchors(train_seqs, float(h)) for h in options.hz}
+    def split_anchors(indices: list[int], hz: float, record: bool = False) -> list[tuple[int, int]]:
+        sub = [seqs[i] for i in indices]
+        kept, lost = sample_split_counted(sub, hz, options)
+        if record:
+            dropped[hz] = lost
+        return [(indices[s], step) for s, step in kept]
+
+    train = {float(h): split_anchors(train_seqs, float(h), True) for h in options.hz}
     val = split_anchors(val_seqs, options.val_hz)
     holdout = split_anchors(holdout_seqs, options.holdout_hz)
     if not val or not all(train.values()):
@@ -343,7 +354,7 @@ def prepare(options: ToyOptions) -> ToyData:
     store = SampleStore(seqs, [a for anchors in train.values() for a in anchors] + val + holdout, options)
     return ToyData(dataset, store, train, val, hashes,
                    {"train": len(train_seqs), "val": len(val_seqs), "holdout": len(holdout_seqs)}, holdout,
-                   options.val_hz)
+                   options.val_hz, dropped)
 
 
 def _loader(data: ToyData, hz: float, future_steps: int) -> Callable[[], RunData]:
