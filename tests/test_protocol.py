@@ -386,3 +386,14 @@ def test_the_keyframe_share_of_a_nuscenes_partition(tmp_path: Path) -> None:
     assert keyframe_fraction(tmp_path) == pytest.approx(0.5)
     pl.DataFrame([dict(rows[0], dataset="pave")]).write_parquet(tmp_path / "manifest.parquet")
     assert keyframe_fraction(tmp_path) is None
+
+
+def test_on_the_nuscenes_sample_the_2hz_grid_lands_on_keyframes_only(tmp_path: Path) -> None:
+    from tsfreq.manifests.builder import BuildOptions, build_manifests, partition_path
+    from tsfreq.training.sweep import keyframe_fraction
+
+    build_manifests(BuildOptions("nuscenes", [2.0, 12.0], tmp_path, models=["e2edriver"]))
+    two = keyframe_fraction(tmp_path / partition_path("nuscenes", "e2edriver", "train", 2.0))
+    twelve = keyframe_fraction(tmp_path / partition_path("nuscenes", "e2edriver", "train", 12.0))
+    assert two == 1.0
+    assert twelve is not None and 0.0 < twelve < 0.5  # keyframes come at 2 Hz among 12 Hz camera frames

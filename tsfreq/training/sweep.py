@@ -99,8 +99,12 @@ def keyframe_fraction(partition: Path) -> float | None:
     frame = pl.read_parquet(path, columns=["dataset", "context_frames"])
     if frame.height == 0 or frame["dataset"][0] != "nuscenes":
         return None
-    at_t = (frame.with_row_index("row").explode("context_frames").unnest("context_frames")
-            .filter(pl.col("offset_s") == 0.0).explode("cameras").unnest("cameras"))
+    context = pl.col("context_frames")
+    at_t = (frame.with_row_index("row").explode("context_frames")
+            .select("row", context.struct.field("offset_s").alias("offset_s"),
+                    context.struct.field("cameras").alias("cameras"))
+            .filter(pl.col("offset_s") == 0.0).explode("cameras")
+            .select("row", pl.col("cameras").struct.field("uri").alias("uri")).drop_nulls("uri"))
     if at_t.height == 0:
         return None
     per_anchor = at_t.group_by("row").agg(pl.col("uri").str.starts_with("samples/").all().alias("key"))
