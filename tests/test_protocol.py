@@ -397,3 +397,15 @@ def test_on_the_nuscenes_sample_the_2hz_grid_lands_on_keyframes_only(tmp_path: P
     twelve = keyframe_fraction(tmp_path / partition_path("nuscenes", "e2edriver", "train", 12.0))
     assert two == 1.0
     assert twelve is not None and 0.0 < twelve < 0.5  # keyframes come at 2 Hz among 12 Hz camera frames
+
+
+def test_the_report_needs_no_torch(tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    results = Path(__file__).resolve().parents[1] / "benchmarks" / "results" / "toy" / "results.parquet"
+    code = ("import sys; sys.modules['torch'] = None\n"  # any import of torch now fails
+            "from tsfreq.training.report import write_report\n"
+            f"write_report({str(results)!r}, {str(tmp_path / 'r')!r}, plots=False)\n")
+    subprocess.run([sys.executable, "-c", code], check=True, cwd=Path(__file__).resolve().parents[1])
+    assert (tmp_path / "r" / "report.md").read_text().startswith("# Frequency response")

@@ -2,8 +2,9 @@
 
 Owns: :class:`TrainProtocol` (with its parameter groups), :class:`ModelEntry`,
 :class:`DatasetEntry`, :class:`IterationMatched`, :class:`PairedRun`, :class:`SweepConfig`,
-:func:`parse_config` / :func:`load_config` and the optimizer table. Every error names the
-config file and the key.
+:func:`parse_config` / :func:`load_config`, the optimizer names and the metric columns.
+Every error names the config file and the key. No torch here: the report reads results
+with this module alone.
 
 Config (TOML; relative paths are relative to the config file)::
 
@@ -58,12 +59,9 @@ from __future__ import annotations
 
 import fnmatch
 import math
-from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
-
-import torch
 
 from tsfreq.errors import InputError, OptionError
 from tsfreq.manifests.sampling import canonical_hz
@@ -80,11 +78,12 @@ LR_SCHEDULES = ("constant", "cosine", "linear")
 DEFAULT_MAX_LOSS = 1e4
 """A training loss above this bound marks a run diverged (the study's losses are O(1)-O(100))."""
 
-OPTIMIZERS: dict[str, Callable[..., torch.optim.Optimizer]] = {
-    "adamw": torch.optim.AdamW,
-    "adam": torch.optim.Adam,
-    "sgd": torch.optim.SGD,
-}
+OPTIMIZERS = ("adamw", "adam", "sgd")
+"""torch.optim.AdamW, Adam and SGD (:func:`tsfreq.training.loop.build_optimizer`)."""
+HORIZONS_S = (3.0, 5.0)
+METRIC_COLUMNS = tuple(
+    f"{prefix}{kind}_{h:g}s" for prefix in ("", "min_") for h in HORIZONS_S for kind in ("ade", "fde")
+)
 
 
 @dataclass(frozen=True)

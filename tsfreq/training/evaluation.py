@@ -1,6 +1,6 @@
 """Evaluation on the shared val anchors: a model's ADE/FDE, its summed counts, and the kinematic baselines.
 
-Owns: :data:`HORIZONS_S`, :data:`METRIC_COLUMNS`, :func:`evaluate` and the baselines
+Owns: :func:`evaluate` and the baselines
 (:data:`BASELINES`, :func:`baseline_metrics`, :func:`register_kinematics`).
 
 Baselines, on exactly the val anchors the models are scored on (ego frame at the anchor,
@@ -25,12 +25,9 @@ from typing import Any, Protocol
 
 import torch
 
+from tsfreq.training.config import HORIZONS_S
 from tsfreq.training.metrics import DisplacementAccumulator
 
-HORIZONS_S = (3.0, 5.0)
-METRIC_COLUMNS = tuple(
-    f"{prefix}{kind}_{h:g}s" for prefix in ("", "min_") for h in HORIZONS_S for kind in ("ade", "fde")
-)
 BASELINES = ("standing-still", "constant-velocity", "constant-acceleration")
 
 Kinematics = Callable[[dict[str, Any]], tuple[torch.Tensor, torch.Tensor]]

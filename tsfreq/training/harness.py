@@ -14,7 +14,8 @@ keeps working. By concern:
 from __future__ import annotations
 
 from tsfreq.training.config import (
-    OPTIMIZERS,
+    HORIZONS_S,
+    METRIC_COLUMNS,
     SCHEDULE_EPOCHS,
     DatasetEntry,
     IterationMatched,
@@ -26,9 +27,10 @@ from tsfreq.training.config import (
     load_config,
     parse_config,
 )
-from tsfreq.training.evaluation import BASELINES, HORIZONS_S, METRIC_COLUMNS, evaluate
+from tsfreq.training.evaluation import BASELINES, evaluate
 from tsfreq.training.iteration import matched_schedule, paired_table
 from tsfreq.training.loop import (
+    OPTIMIZERS,
     RunData,
     RunOutcome,
     build_optimizer,

@@ -39,8 +39,14 @@ import torch
 
 from tsfreq.errors import InputError, OptionError
 from tsfreq.training import registry
-from tsfreq.training.config import OPTIMIZERS, TrainProtocol
+from tsfreq.training.config import TrainProtocol
 from tsfreq.training.evaluation import autocast, batch_size_of, evaluate, to_device
+
+OPTIMIZERS: dict[str, Callable[..., torch.optim.Optimizer]] = {
+    "adamw": torch.optim.AdamW,
+    "adam": torch.optim.Adam,
+    "sgd": torch.optim.SGD,
+}
 
 
 class RunData(Protocol):

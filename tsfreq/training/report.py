@@ -36,8 +36,7 @@ import polars as pl
 
 from tsfreq.errors import InputError, OptionError
 from tsfreq.io import atomic_write_bytes
-from tsfreq.training.config import SCHEDULE_EPOCHS
-from tsfreq.training.evaluation import METRIC_COLUMNS
+from tsfreq.training.config import METRIC_COLUMNS, SCHEDULE_EPOCHS
 from tsfreq.training.iteration import paired_table
 
 GROUP = ("dataset", "model", "schedule")

@@ -28,8 +28,7 @@ import torch
 from tsfreq import __version__
 from tsfreq.io import canonical_json, write_parquet
 from tsfreq.manifests.sampling import canonical_hz
-from tsfreq.training.config import TrainProtocol
-from tsfreq.training.evaluation import HORIZONS_S, METRIC_COLUMNS
+from tsfreq.training.config import HORIZONS_S, METRIC_COLUMNS, TrainProtocol
 
 if TYPE_CHECKING:
     from tsfreq.training.loop import RunData, RunOutcome
