@@ -403,7 +403,9 @@ def test_the_report_needs_no_torch(tmp_path: Path) -> None:
     import subprocess
     import sys
 
-    results = Path(__file__).resolve().parents[1] / "benchmarks" / "results" / "toy" / "results.parquet"
+    results = tmp_path / "results.parquet"
+    execute(_plans(ModelEntry("test-linear", label="lin"), MemoryData(), [5.0, 10.0], [0]), TrainProtocol(),
+            results, show_progress=False)
     code = ("import sys; sys.modules['torch'] = None\n"  # any import of torch now fails
             "from tsfreq.training.report import write_report\n"
             f"write_report({str(results)!r}, {str(tmp_path / 'r')!r}, plots=False)\n")
