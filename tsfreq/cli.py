@@ -155,9 +155,14 @@ def build_manifest(
     gap_s: GapOpt = None,
     crc: CrcOpt = None,
     option: OptionOpt = None,
+    strict: Annotated[bool, typer.Option("--strict", help="An empty partition or a low kept share is an error")] = False,
+    clean: Annotated[bool, typer.Option("--clean", help="Remove this dataset's partitions the build does not produce")] = False,
     as_json: JsonOpt = False,
 ) -> None:
-    """Build one verified manifest per (model, split, frequency) under OUT."""
+    """Build one verified manifest per (model, split, frequency) under OUT.
+
+    Partitions of other models, frequencies and datasets already in OUT are kept.
+    """
     from rich.progress import Progress
 
     def work() -> Any:
@@ -165,23 +170,29 @@ def build_manifest(
         from tsfreq.manifests.builder import BuildOptions, build_manifests, parse_hz
 
         info = dataset_info(dataset)
-        freqs = parse_hz(hz) if hz else list(info.default_sweep_hz)
+        freqs = parse_hz(hz) if hz is not None else list(info.default_sweep_hz)
         models = [m.strip() for item in (model or []) for m in item.split(",") if m.strip()] or None
         options = BuildOptions(
             dataset=dataset, hz=[float(f) for f in freqs], out=out, root=root, models=models, phase_s=phase,
             phases=phases, val_hz=val_hz, tolerance_factor=tolerance, contracts_file=contracts,
             index=_index_options(split_file, val_fraction, workers, on_corrupt, gap_s, crc, option),
+            strict=strict, clean=clean,
         )
         with Progress(console=console, transient=True, disable=as_json) as bar:
             task = bar.add_task(f"building {dataset}", total=None)
             return build_manifests(options, progress=lambda s: bar.advance(task))
 
     report = run_guarded(work)
+    for note in report.notes:
+        console.print(f"[bold]note:[/] {note}", highlight=False, soft_wrap=True)
+    for warning in report.warnings:
+        console.print(f"[bold yellow]warning:[/] {warning}", highlight=False, soft_wrap=True)
     if as_json:
         emit_json({
             "out": str(report.out), "dataset": report.dataset, "native_hz": report.native_hz,
             "frames": report.frames, "scenes": report.scenes, "skipped": report.skipped,
-            "partitions": [p.__dict__ for p in report.partitions],
+            "partitions": [p.__dict__ for p in report.partitions], "warnings": report.warnings,
+            "notes": report.notes,
         })
         return
     table = Table(title=f"{report.dataset}: {report.frames} frames, {report.scenes} scenes, native {report.native_hz:.2f} Hz")
@@ -206,8 +217,7 @@ def verify(
 
     def work() -> Any:
         from tsfreq.errors import OptionError
-        from tsfreq.manifests.release_bundle import opened_release
-        from tsfreq.manifests.verify import verify_hashes, verify_rebuild
+        from tsfreq.manifests.release_bundle import verify_release
 
         roots = {}
         for item in root or []:
@@ -215,17 +225,13 @@ def verify(
                 raise OptionError(f"--root {item!r}: use DATASET=DIR")
             name, path = item.split("=", 1)
             roots[name] = Path(path)
-        with opened_release(out) as folder:  # a manifest folder or a `tsfreq release` bundle
-            report = verify_hashes(folder)
-            if rebuild:
-                again = verify_rebuild(folder, roots)
-                report.checked += again.checked
-                report.failures.extend(again.failures)
-        return report
+        return verify_release(out, rebuild, roots)  # a manifest folder or a `tsfreq release` bundle
 
     report = run_guarded(work)
+    for note in report.notes:
+        console.print(f"[bold]note:[/] {note}", highlight=False, soft_wrap=True)
     if as_json:
-        emit_json({"ok": report.ok, "checked": report.checked, "failures": report.failures})
+        emit_json({"ok": report.ok, "checked": report.checked, "failures": report.failures, "notes": report.notes})
     else:
         for failure in report.failures:
             console.print(f"[bold red]mismatch:[/] {failure}", highlight=False, soft_wrap=True)

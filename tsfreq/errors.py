@@ -30,3 +30,7 @@ class VerifyError(TsfreqError):
     """A manifest, hash or rebuild does not match what was recorded."""
 
     exit_code = 1
+
+
+class OutputError(TsfreqError):
+    """The output folder cannot be written (disk full, read-only, not a folder, locked by another build)."""

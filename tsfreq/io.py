@@ -3,12 +3,17 @@
 Every file tsfreq writes goes to a temporary name in the destination folder and is
 renamed into place only when complete, so an interrupted or failed run never leaves a
 partial file behind. Parquet is written with fixed options so that the same table gives
-the same bytes on every run with the same library versions.
+the same bytes on every run with the same library versions. Temporary files and folders
+get the modes the process umask gives ordinary files (0644 / 0755 by default), not the
+0600 / 0700 of :mod:`tempfile`, since they are renamed into place as the final output.
+:func:`output_errors` turns a failed file-system operation (disk full, read-only, not a
+folder, permission denied) into one named :class:`~tsfreq.errors.OutputError`.
 """
 
 from __future__ import annotations
 
 import contextlib
+import errno
 import hashlib
 import json
 import os
@@ -32,10 +37,34 @@ PARQUET_OPTIONS: dict[str, Any] = {
 }
 
 
+def current_umask() -> int:
+    """The process umask (read by setting and restoring it; there is no getter)."""
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+def file_mode() -> int:
+    """The mode a plain ``open(path, "w")`` would give a new file: 0o666 less the umask."""
+    return 0o666 & ~current_umask()
+
+
+def dir_mode() -> int:
+    """The mode ``mkdir`` would give a new folder: 0o777 less the umask."""
+    return 0o777 & ~current_umask()
+
+
+def temp_file(folder: Path, name: str) -> tuple[int, str]:
+    """A temporary file beside ``folder / name`` with the umask's mode (mkstemp makes it 0600)."""
+    fd, tmp = tempfile.mkstemp(prefix=f".{name}.", suffix=".tmp", dir=folder)
+    os.fchmod(fd, file_mode())
+    return fd, tmp
+
+
 def atomic_write_bytes(path: Path, data: bytes) -> None:
     """Write ``data`` to ``path`` through a temporary file in the same folder."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    fd, tmp = temp_file(path.parent, path.name)
     try:
         with os.fdopen(fd, "wb") as handle:
             handle.write(data)
@@ -58,7 +87,7 @@ def atomic_write_json(path: Path, value: Any) -> None:
 def write_parquet(path: Path, table: pa.Table) -> None:
     """Write ``table`` to ``path`` deterministically and atomically."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    fd, tmp = temp_file(path.parent, path.name)
     os.close(fd)
     try:
         pq.write_table(table, tmp, **PARQUET_OPTIONS)
@@ -105,6 +134,7 @@ def staging_dir(final_parent: Path, prefix: str = ".tsfreq-staging-") -> Iterato
     """A scratch folder beside the final output, removed whatever happens."""
     final_parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=prefix, dir=final_parent))
+    os.chmod(tmp, dir_mode())
     try:
         yield tmp
     finally:
@@ -121,3 +151,32 @@ def replace_dir(src: Path, dst: Path) -> None:
     os.replace(src, dst)
     if old is not None:
         shutil.rmtree(old, ignore_errors=True)
+
+
+def _describe(exc: OSError) -> str:
+    reasons = {
+        errno.ENOSPC: "no space left on the device",
+        errno.EDQUOT: "disk quota exceeded",
+        errno.EROFS: "the file system is read-only",
+        errno.EACCES: "permission denied",
+        errno.EPERM: "operation not permitted",
+        errno.ENOTDIR: "a path component is a file, not a folder",
+        errno.EEXIST: "a file is in the way",
+    }
+    return reasons.get(exc.errno or 0, exc.strerror or type(exc).__name__)
+
+
+@contextlib.contextmanager
+def output_errors(out: Path, what: str = "writing") -> Iterator[None]:
+    """Turn an OSError raised inside into one :class:`OutputError` line naming the path.
+
+    Raised errors of tsfreq's own types pass through unchanged.
+    """
+    from tsfreq.errors import OutputError
+
+    try:
+        yield
+    except OSError as exc:
+        where = exc.filename or out
+        raise OutputError(f"{where}: {_describe(exc)} while {what} {out}; nothing of the previous "
+                          "build was changed") from None

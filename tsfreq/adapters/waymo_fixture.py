@@ -13,6 +13,10 @@ docs/formats.md. What it reproduces, so the adapter is tested against the awkwar
 * plausible kinematics from one integrated rear-axle path per sequence (a straight drive
   with a full stop, a left turn, a right turn), so intents vary and headings are known.
 
+``future_states="positions"`` writes future states with pos_x/pos_y/pos_z only, as the
+real WOD-E2E releases do (no velocities or accelerations); the default ``"full"`` writes
+all seven arrays (the bundled sample).
+
 ``jpeg="small"`` writes distinct tiny JPEGs (96 px wide, the role's colour, a bar that
 moves with the frame index): a few MB in all. ``jpeg="realistic"`` writes one ~100-300 KB
 JPEG per camera at the release's image sizes and reuses its bytes in every record, for
@@ -290,8 +294,9 @@ def _pose_matrix(x: float, y: float, yaw: float) -> np.ndarray:
 class _RecordWriter:
     """Builds E2EDFrame records for one fixture configuration (calibrations encoded once)."""
 
-    def __init__(self, jpeg: str, seed: int) -> None:
+    def __init__(self, jpeg: str, seed: int, future_states: str = "full") -> None:
         self.jpeg = jpeg
+        self.future_states = future_states
         self.sizes = SMALL_SIZES if jpeg == "small" else REALISTIC_SIZES
         self.rng = np.random.default_rng(seed)
         self.realistic = (
@@ -340,7 +345,8 @@ class _RecordWriter:
         future = motion.ego_states(t0, FUTURE_DT)
         past = motion.ego_states(t0, PAST_DT)
         out = field_bytes(1, frame)
-        out += field_bytes(5, encode_states(future, packed))
+        shipped = future if self.future_states == "full" else {k: future[k] for k in ("x", "y", "z")}
+        out += field_bytes(5, encode_states(shipped, packed))
         out += field_bytes(6, encode_states(past, not packed if index % 3 == 0 else packed))
         intent = intent_for(spec, index)
         if intent:
@@ -360,18 +366,22 @@ def generate(
     shards: int = 4,
     seed: int = 0,
     jpeg: str = "small",
+    future_states: str = "full",
 ) -> Path:
     """Write ``shards`` E2EDFrame shards into ``out/WOD_E2E_sample`` and return that dataset root.
 
     Deterministic in all arguments. The defaults give three 20 s sequences (about 600
     records, ~4 MB) in a few seconds; ``jpeg="realistic"`` gives ~1.6 MB records for
-    benchmarks (keep ``sequences * seconds`` small there).
+    benchmarks (keep ``sequences * seconds`` small there). ``future_states="positions"``
+    writes positions-only futures (see the module docstring).
     """
     if jpeg not in ("small", "realistic"):
         raise ValueError(f"jpeg must be 'small' or 'realistic', not {jpeg!r}")
+    if future_states not in ("full", "positions"):
+        raise ValueError(f"future_states must be 'full' or 'positions', not {future_states!r}")
     root = Path(out) / SAMPLE_FOLDER
     root.mkdir(parents=True, exist_ok=True)
-    writer = _RecordWriter(jpeg, seed)
+    writer = _RecordWriter(jpeg, seed, future_states)
     specs = default_sequences(sequences, seconds)
     keys = [(spec, index) for spec in specs for index in spec.indices]
     order = np.random.default_rng(seed + 1).permutation(len(keys))

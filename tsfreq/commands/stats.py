@@ -105,13 +105,14 @@ def _stats_tables(table: pa.Table) -> list[Table]:
     return tables
 
 
-def _session_table(out: Path, compute: Callable[[Any], pa.Table], csv: Path | None) -> pa.Table:
+def _session_table(out: Path, compute: Callable[[Any], pa.Table], csv: Path | None,
+                   allow_files: bool = False) -> pa.Table:
     """``compute`` over a DuckDB session on the manifests at ``out`` (errors reported by the CLI), also to CSV."""
     from tsfreq import cli
     from tsfreq.manifests.stats import stats_session, write_csv
 
     def work() -> pa.Table:
-        with stats_session(out) as con:
+        with stats_session(out, allow_files=allow_files) as con:
             table = compute(con)
             if csv is not None:
                 write_csv(con, table, csv)
@@ -153,12 +154,16 @@ def query_command(
     as_json: JsonOpt = False,
     csv: CsvOpt = None,
     max_rows: Annotated[int, typer.Option("--max-rows", help="Rows shown in the table (JSON/CSV get all)")] = 100,
+    allow_files: Annotated[bool, typer.Option("--allow-files", help="Let the SQL read files outside OUT")] = False,
 ) -> None:
-    """Run your own SQL against the manifest views and print the result."""
+    """Run your own read-only SQL against the manifest views and print the result.
+
+    The statement cannot write any file; it reads only OUT's own files unless --allow-files.
+    """
     from tsfreq import cli
     from tsfreq.manifests.stats import run_query
 
-    table = _session_table(out, lambda con: run_query(con, sql), csv)
+    table = _session_table(out, lambda con: run_query(con, sql), csv, allow_files)
     if as_json:
         cli.emit_json(json_rows(table))
         return

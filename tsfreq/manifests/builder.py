@@ -3,12 +3,25 @@
 The train split is built at every requested frequency; the val split once, at the
 highest frequency (or ``val_hz``), so every training frequency is evaluated on the same
 anchors. Everything is computed and written into a staging folder first; partitions
-replace earlier ones in ``out`` only when the whole build has succeeded.
+replace earlier ones in ``out`` only when the whole build has succeeded, through the
+lock and crash-safe swap of :mod:`tsfreq.manifests.publish`.
+
+A build replaces exactly the partitions it builds (and its dataset's timeline) and keeps
+every other partition in ``out``. It refuses to leave ``out`` inconsistent: a model keeps
+one val partition, so a build whose val frequency differs from the one in ``out`` for
+that model, or a build from different inputs than the partitions it would keep, is an
+:class:`OptionError` naming them unless ``clean`` is set, which removes every partition
+of the dataset the build did not produce. A partition that keeps no anchor, or a build
+that keeps under :data:`MIN_KEPT_SHARE` of its anchors, is reported in
+:attr:`BuildReport.warnings` with the top drop reasons; ``strict`` makes it an error.
 """
 
 from __future__ import annotations
 
+import json
+import math
 import re
+import shutil
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -22,11 +35,12 @@ import pyarrow.parquet as pq
 
 from tsfreq import __version__
 from tsfreq.adapters import IndexOptions, dataset_info, index_dataset
-from tsfreq.errors import OptionError
-from tsfreq.io import PartitionWriter, atomic_write_json, file_sha256, replace_dir, staging_dir
+from tsfreq.errors import InputError, OptionError
+from tsfreq.io import PartitionWriter, atomic_write_json, file_sha256, output_errors
 from tsfreq.manifests.assemble import assemble
 from tsfreq.manifests.contracts import Contract, resolve_contracts
 from tsfreq.manifests.hashing import content_hash_parquet
+from tsfreq.manifests.publish import PublishPlan, fault_point, locked, new_stage, publish, recover
 from tsfreq.manifests.sampling import (
     DEFAULT_TOLERANCE_FACTOR,
     build_frame_index,
@@ -40,6 +54,22 @@ from tsfreq.schema import DROPPED, MANIFEST, MANIFEST_SCHEMA_VERSION, TIMELINE_S
 from tsfreq.timeline import native_rate_hz, timeline_dir, write_index
 
 TRAIN, VAL = "train", "val"
+TIMELINE_FILES = ("timeline.parquet", "poses.parquet", "index.json", "build.json")
+"""The files of OUT/timeline/dataset=<d>/ whose sha256 release.json records."""
+MAX_FREQUENCIES = 256
+"""Most frequencies one build may ask for."""
+MAX_PHASES = 64
+"""Most phase-shifted replicas (``phases``) of one build."""
+MAX_PARTITIONS = 2_048
+"""Most partitions one build may write (each holds two open Parquet writers while building)."""
+MIN_KEPT_SHARE = 0.05
+"""A build that keeps fewer than this share of the anchors Valid_m judged (kept + Valid_m drops) warns."""
+SAMPLING_REASONS = frozenset({"no_native_frame", "duplicate_snap"})
+"""Drops made by Sample_f (the grid), not by a contract: not counted against the kept share."""
+
+
+class LowYieldError(InputError):
+    """``strict``: a partition kept no anchor, or the build kept under MIN_KEPT_SHARE (exit 2)."""
 
 
 def parse_hz(text: str) -> list[float]:
@@ -60,12 +90,18 @@ def parse_hz(text: str) -> list[float]:
         step = second - first
         if step <= 0 or last < second:
             raise OptionError(f"--hz {text!r}: the range must increase")
+        if not all(math.isfinite(v) for v in (first, second, last)):
+            raise OptionError(f"--hz {text!r}: the range bounds must be finite numbers")
         count = int(round((last - first) / step))
+        if count + 1 > MAX_FREQUENCIES:
+            raise OptionError(f"--hz {text!r}: {count + 1} frequencies, at most {MAX_FREQUENCIES}")
         if abs(first + count * step - last) > 1e-9:
             raise OptionError(f"--hz {text!r}: {last:g} is not reached in steps of {step:g} from {first:g}")
         values = [round(first + k * step, 9) for k in range(count + 1)]
     if not values:
-        raise OptionError("--hz: no frequency given")
+        raise OptionError(f"--hz {text!r}: no frequency given")
+    if len(values) > MAX_FREQUENCIES:
+        raise OptionError(f"--hz {text!r}: {len(values)} frequencies, at most {MAX_FREQUENCIES}")
     for hz in values:
         if not np.isfinite(hz) or hz <= 0:
             raise OptionError(f"--hz: {hz:g} is not a positive frequency")
@@ -86,6 +122,54 @@ class BuildOptions:
     contracts_file: Path | None = None
     index: IndexOptions = field(default_factory=IndexOptions)
     chunk_frames: int = 50_000  # scenes are processed in chunks of about this many frames
+    strict: bool = False  # an empty partition or a low kept share is an error, not a warning
+    clean: bool = False  # remove every partition of the dataset this build does not produce
+
+    def validate(self) -> None:
+        """Refuse options that are not finite or not in range, before any work (OptionError)."""
+        if not self.hz:
+            raise OptionError("--hz: no frequency given")
+        if len(self.hz) > MAX_FREQUENCIES:
+            raise OptionError(f"--hz: {len(self.hz)} frequencies, at most {MAX_FREQUENCIES}")
+        for hz in [*self.hz, *([self.val_hz] if self.val_hz is not None else [])]:
+            if isinstance(hz, bool) or not isinstance(hz, (int, float)) or not math.isfinite(hz) or hz <= 0:
+                raise OptionError(f"--hz/--val-hz: {hz!r} is not a positive finite frequency")
+        checks = (
+            ("--phase", self.phase_s, math.isfinite(self.phase_s) and self.phase_s >= 0),
+            ("--tolerance", self.tolerance_factor, math.isfinite(self.tolerance_factor) and self.tolerance_factor > 0),
+            ("--val-fraction", self.index.val_fraction,
+             math.isfinite(self.index.val_fraction) and 0 <= self.index.val_fraction <= 1),
+        )
+        for name, value, ok in checks:
+            if not ok:
+                raise OptionError(f"{name}: {value!r} is out of range (a finite number; see --help)")
+        if isinstance(self.phases, bool) or not 1 <= self.phases <= MAX_PHASES:
+            raise OptionError(f"--phases: {self.phases} must be between 1 and {MAX_PHASES}")
+        if self.chunk_frames < 1:
+            raise OptionError(f"chunk_frames: {self.chunk_frames} must be at least 1")
+
+    @classmethod
+    def from_record(cls, record: dict[str, Any], out: Path, root: Path | None,
+                    contracts_file: Path | None = None) -> BuildOptions:
+        """The options of a recorded build (:meth:`as_record`), to rebuild it into ``out``."""
+        idx = record["index"]
+        return cls(
+            dataset=record["dataset"],
+            hz=parse_hz(",".join(record["hz"])),
+            out=out,
+            root=root if record["source"] != "bundled-sample" else None,
+            models=record["models"],
+            phase_s=record["phase_s"],
+            phases=record["phases"],
+            val_hz=float(record["val_hz"]) if record["val_hz"] else None,
+            tolerance_factor=record["tolerance_factor"],
+            contracts_file=contracts_file,
+            index=IndexOptions(
+                val_fraction=idx["val_fraction"],
+                on_corrupt=idx["on_corrupt"],
+                extra={k: v for k, v in idx.items() if k not in ("val_fraction", "on_corrupt", "split_file")},
+            ),
+        )
 
     def as_record(self) -> dict[str, Any]:
         """The options that define the build (no absolute paths)."""
@@ -125,6 +209,8 @@ class BuildReport:
     scenes: int
     skipped: dict[str, int]
     partitions: list[PartitionSummary]
+    warnings: list[str] = field(default_factory=list)  # empty partitions, a low kept share
+    notes: list[str] = field(default_factory=list)  # recovery, lock take-over, partitions removed
 
 
 def partition_path(dataset: str, model: str, split: str, hz: float) -> str:
@@ -145,71 +231,189 @@ def _split_plan(options: BuildOptions) -> dict[str, list[float]]:
 
 
 def build_manifests(options: BuildOptions, progress: Any = None) -> BuildReport:
-    """Build every partition of one dataset into ``options.out`` (see module docstring)."""
+    """Build every partition of one dataset into ``options.out`` (see module docstring).
+
+    Parameters
+    ----------
+    options
+        What to build; :meth:`BuildOptions.validate` runs first.
+    progress
+        Called with each finished :class:`PartitionSummary` (for a progress bar).
+
+    Raises :class:`OptionError` for bad options or a build that would leave ``out``
+    inconsistent, :class:`~tsfreq.errors.OutputError` when ``out`` cannot be written or
+    another build holds it, :class:`LowYieldError` with ``strict``. Whatever fails, the
+    previous content of ``out`` is unchanged.
+    """
+    options.validate()
     info = dataset_info(options.dataset)
     contracts = resolve_contracts(options.models, options.contracts_file)
-    if options.phases < 1:
-        raise OptionError(f"--phases: {options.phases} must be at least 1")
-    if not options.hz:
-        raise OptionError("--hz: no frequency given")
-    root = _resolve_root(options)
-    result = index_dataset(options.dataset, root, options.index)
-    timeline = result.timeline
-    native = native_rate_hz(timeline)
     plan = _split_plan(options)
-    for hz in sorted({h for hzs in plan.values() for h in hzs}):
-        check_frequency(hz, native, options.dataset)
-        phase_offsets(hz, options.phase_s, options.phases)
-
+    count = sum(len(h) for h in plan.values()) * len(contracts)
+    if count > MAX_PARTITIONS:
+        raise OptionError(f"--hz/--model: this build would write {count} partitions, at most {MAX_PARTITIONS}")
     out = Path(options.out)
-    summaries: list[PartitionSummary] = []
-    with staging_dir(out) as stage:
-        index_record = write_index(result, stage / "timeline", {"index": options.index.as_record()})
-        atomic_write_json(stage / "timeline" / "build.json", options.as_record())
-        inputs = {
-            "dataset": options.dataset,
-            "fingerprint": result.fingerprint,
-            "timeline_content_hash": index_record["timeline_content_hash"],
-        }
-        writers: dict[str, tuple[PartitionWriter, PartitionWriter]] = {}
-        partitions: list[tuple[str, Contract, float, str]] = []
+    with locked(out) as lock:
+        notes = [*lock.notes, *recover(out)]
+        root = _resolve_root(options)
+        result = index_dataset(options.dataset, root, options.index)
+        timeline = result.timeline
+        native = native_rate_hz(timeline)
+        for hz in sorted({h for hzs in plan.values() for h in hzs}):
+            check_frequency(hz, native, options.dataset)
+            phase_offsets(hz, options.phase_s, options.phases)
+        with output_errors(out, "building into"):
+            stage = new_stage(out)
+            try:
+                report = _build_into(stage, out, options, contracts, plan, result, info.camera_roles, progress)
+                report.native_hz, report.notes = native, notes + report.notes
+                fault_point("stage")
+                moves = (timeline_rel(options.dataset), *[p.path for p in report.partitions], "release.json")
+                publish(out, stage, PublishPlan(moves, tuple(report.removed)))
+            finally:
+                shutil.rmtree(stage, ignore_errors=True)
+    return report
+
+
+def timeline_rel(dataset: str) -> str:
+    return timeline_dir(Path(), dataset).as_posix()
+
+
+@dataclass
+class _StagedBuild(BuildReport):
+    removed: list[str] = field(default_factory=list)
+
+
+def _build_into(
+    stage: Path, out: Path, options: BuildOptions, contracts: list[Contract], plan: dict[str, list[float]],
+    result: Any, rig: tuple[str, ...], progress: Any,
+) -> _StagedBuild:
+    """Write every partition, the timeline and the final release.json into ``stage``."""
+    timeline = result.timeline
+    index_record = write_index(result, stage / timeline_rel(options.dataset), {"index": options.index.as_record()})
+    atomic_write_json(stage / timeline_rel(options.dataset) / "build.json", options.as_record())
+    inputs = {
+        "dataset": options.dataset,
+        "fingerprint": result.fingerprint,
+        "timeline_content_hash": index_record["timeline_content_hash"],
+    }
+    writers: dict[str, tuple[PartitionWriter, PartitionWriter]] = {}
+    partitions: list[tuple[str, Contract, float, str]] = []
+    try:
         for split, hz_list in plan.items():
             for contract in contracts:
                 for hz in hz_list:
                     rel = partition_path(options.dataset, contract.name, split, hz)
-                    folder = stage / "partitions" / rel
                     writers[rel] = (
-                        PartitionWriter(folder / "manifest.parquet", MANIFEST),
-                        PartitionWriter(folder / "dropped.parquet", DROPPED),
+                        PartitionWriter(stage / rel / "manifest.parquet", MANIFEST),
+                        PartitionWriter(stage / rel / "dropped.parquet", DROPPED),
                     )
                     partitions.append((rel, contract, hz, split))
-        try:
-            splits = pl.from_arrow(timeline.select(["split"]))
-            assert isinstance(splits, pl.DataFrame)
-            for split, hz_list in plan.items():
-                split_tl = timeline.filter(pa.array((splits["split"] == split).to_numpy()))
-                for chunk in scene_chunks(split_tl, options.chunk_frames):
-                    _build_chunk(chunk, split, hz_list, contracts, options, info.camera_roles, result.poses, writers)
-        finally:
-            for manifest_writer, dropped_writer in writers.values():
-                manifest_writer.close()
-                dropped_writer.close()
-        for rel, contract, hz, split in partitions:
-            summary = _finish_partition(stage / "partitions" / rel, rel, options, contract, hz, split, inputs)
-            summaries.append(summary)
-            if progress is not None:
-                progress(summary)
-        _publish(stage, out, options.dataset)
-    write_release(out)
-    return BuildReport(
-        out=out,
-        dataset=options.dataset,
-        native_hz=native,
-        frames=timeline.num_rows,
-        scenes=index_record["scenes"],
-        skipped=dict(result.skipped),
-        partitions=summaries,
-    )
+        splits = pl.from_arrow(timeline.select(["split"]))
+        assert isinstance(splits, pl.DataFrame)
+        for split, hz_list in plan.items():
+            split_tl = timeline.filter(pa.array((splits["split"] == split).to_numpy()))
+            for chunk in scene_chunks(split_tl, options.chunk_frames):
+                _build_chunk(chunk, split, hz_list, contracts, options, rig, result.poses, writers)
+    finally:
+        for manifest_writer, dropped_writer in writers.values():
+            manifest_writer.close()
+            dropped_writer.close()
+    summaries = []
+    for rel, contract, hz, split in partitions:
+        summary = _finish_partition(stage / rel, rel, options, contract, hz, split, inputs)
+        summaries.append(summary)
+        if progress is not None:
+            progress(summary)
+    warnings = yield_warnings(summaries)
+    if warnings and options.strict:
+        raise LowYieldError("--strict: " + "; ".join(warnings))
+    removed, notes = _reconcile(out, options, summaries, inputs)
+    sources = {rel: out / rel for rel in list_partitions(out) if rel not in removed}
+    sources.update({p.path: stage / p.path for p in summaries})
+    timelines = {d: timeline_dir(out, d) for d in {_dataset_of(r) for r in sources}}
+    timelines[options.dataset] = stage / timeline_rel(options.dataset)
+    atomic_write_json(stage / "release.json", release_record(sources, timelines))
+    return _StagedBuild(out=out, dataset=options.dataset, native_hz=float("nan"), frames=timeline.num_rows,
+                        scenes=index_record["scenes"], skipped=dict(result.skipped), partitions=summaries,
+                        warnings=warnings, notes=notes, removed=removed)
+
+
+def yield_warnings(summaries: list[PartitionSummary]) -> list[str]:
+    """One line per partition that kept no anchor, and one if the build kept under MIN_KEPT_SHARE.
+
+    The kept share counts only what Valid_m judged: grid points Sample_f dropped
+    (``no_native_frame``, ``duplicate_snap``) depend on the frequency, not on the data.
+    """
+    def top(reasons: dict[str, int]) -> str:
+        ranked = sorted(reasons.items(), key=lambda kv: (-kv[1], kv[0]))[:3]
+        return ", ".join(f"{r}={c}" for r, c in ranked) or "no grid point"
+
+    warnings = [f"{p.path}: kept no anchor (top drop reasons: {top(p.dropped_by_reason)})"
+                for p in summaries if p.rows == 0]
+    totals: dict[str, int] = {}
+    for p in summaries:
+        for reason, n in p.dropped_by_reason.items():
+            if reason not in SAMPLING_REASONS:
+                totals[reason] = totals.get(reason, 0) + n
+    kept = sum(p.rows for p in summaries)
+    judged = kept + sum(totals.values())
+    if judged and kept / judged < MIN_KEPT_SHARE:
+        warnings.append(f"the build kept {kept} of {judged} anchors ({kept / judged:.1%}, under "
+                        f"{MIN_KEPT_SHARE:.0%}; top drop reasons: {top(totals)})")
+    return warnings
+
+
+def _dataset_of(rel: str) -> str:
+    return rel.split("/", 1)[0].removeprefix("dataset=")
+
+
+def _read_sidecar(path: Path) -> dict[str, Any]:
+    try:
+        value = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise InputError(f"{path}: unreadable partition sidecar ({exc}); run `tsfreq verify`") from None
+    if not isinstance(value, dict):
+        raise InputError(f"{path}: partition sidecar is not a JSON object; run `tsfreq verify`")
+    return value
+
+
+def _reconcile(
+    out: Path, options: BuildOptions, summaries: list[PartitionSummary], inputs: dict[str, Any]
+) -> tuple[list[str], list[str]]:
+    """Which partitions of the dataset already in ``out`` go, and the notes saying so.
+
+    Kept by default; removed with ``clean``. Without ``clean``, a val partition of a
+    rebuilt model at another frequency, or a partition built from other inputs, is an
+    OptionError: keeping it would break the one-val-set-per-model invariant or mix inputs.
+    """
+    built = {p.path for p in summaries}
+    new_val = {p.model: p.hz for p in summaries if p.split == VAL}
+    existing = [r for r in list_partitions(out) if _dataset_of(r) == options.dataset and r not in built]
+    if options.clean:
+        return existing, [f"removed {rel} (--clean: not produced by this build)" for rel in existing]
+    conflicts = []
+    for rel in existing:
+        sidecar = _read_sidecar(out / rel / "manifest.json")
+        part = sidecar.get("partition", {})
+        if part.get("split") == VAL and part.get("model") in new_val:
+            trains = [r for r in existing if f"/model={part['model']}/split={TRAIN}/" in r]
+            conflicts.append(
+                f"{rel} is {part['model']}'s val set and this build's is hz={new_val[part['model']]}; "
+                f"train partitions built against the old one: {', '.join(trains) or 'none'} "
+                f"(pass --val-hz {part.get('hz')} to keep it)"
+            )
+        elif sidecar.get("inputs", {}).get("timeline_content_hash") != inputs["timeline_content_hash"]:
+            conflicts.append(f"{rel} was built from other inputs (timeline content hash "
+                             f"{str(sidecar.get('inputs', {}).get('timeline_content_hash'))[:12]}, now "
+                             f"{inputs['timeline_content_hash'][:12]})")
+    if conflicts:
+        raise OptionError(
+            f"{out}: this build would leave partitions inconsistent with it: " + "; ".join(conflicts)
+            + f". Pass --clean to replace them (removes every partition of dataset={options.dataset} "
+            "this build does not produce)"
+        )
+    return [], []
 
 
 def scene_chunks(timeline: pa.Table, max_frames: int) -> list[pa.Table]:
@@ -314,17 +518,6 @@ def _finish_partition(
                             dropped.num_rows, mhash, by_reason)
 
 
-def _publish(stage: Path, out: Path, dataset: str) -> None:
-    """Replace this dataset's timeline and partitions in ``out`` with the staged ones."""
-    import shutil
-
-    replace_dir(stage / "timeline", timeline_dir(out, dataset))
-    old = out / f"dataset={dataset}"
-    if old.exists():
-        shutil.rmtree(old)
-    replace_dir(stage / "partitions" / f"dataset={dataset}", old)
-
-
 _PARTITION = re.compile(r"^dataset=[^/]+/model=[^/]+/split=[^/]+/hz=[^/]+$")
 
 
@@ -336,25 +529,30 @@ def list_partitions(out: Path) -> list[str]:
         if _PARTITION.match(rel):
             found.append(rel)
 
-    def key(rel: str) -> tuple[str, float]:
-        head, hz = rel.rsplit("/hz=", 1)
-        try:
-            return head, float(hz)
-        except ValueError:
-            return head, float("inf")
-
-    return sorted(found, key=key)
+    return sorted(found, key=_partition_key)
 
 
-def write_release(out: Path) -> dict[str, Any]:
-    """Rewrite ``out/release.json`` from every partition sidecar present in ``out``."""
-    import json
+def _partition_key(rel: str) -> tuple[str, float]:
+    """Sort key of a partition path: frequencies in numeric order."""
+    head, hz = rel.rsplit("/hz=", 1)
+    try:
+        return head, float(hz)
+    except ValueError:
+        return head, float("inf")
 
+
+def release_record(sources: dict[str, Path], timelines: dict[str, Path]) -> dict[str, Any]:
+    """``release.json`` for the partitions at ``sources`` (relative path -> folder) and the timeline folders.
+
+    Every partition with its keys, counts and hashes (the sidecar's own sha256 included);
+    per dataset the inputs, the recorded build options and the sha256 of every timeline
+    file, so ``verify`` covers everything a build writes.
+    """
     partitions = []
     datasets: dict[str, Any] = {}
-    for rel in list_partitions(out):
-        sidecar_path = out / rel / "manifest.json"
-        sidecar = json.loads(sidecar_path.read_text())
+    for rel in sorted(sources, key=_partition_key):
+        sidecar_path = sources[rel] / "manifest.json"
+        sidecar = _read_sidecar(sidecar_path)
         partitions.append(
             {
                 "path": rel,
@@ -368,16 +566,30 @@ def write_release(out: Path) -> dict[str, Any]:
         )
         name = sidecar["partition"]["dataset"]
         if name not in datasets:
-            build_path = timeline_dir(out, name) / "build.json"
+            folder = timelines.get(name)
+            build_path = folder / "build.json" if folder is not None else None
+            files = {}
+            if folder is not None:
+                for file in TIMELINE_FILES:
+                    if (folder / file).is_file():
+                        files[file] = file_sha256(folder / file)
             datasets[name] = {
                 "inputs": sidecar["inputs"],
-                "build": json.loads(build_path.read_text()) if build_path.is_file() else None,
+                "build": json.loads(build_path.read_text()) if build_path is not None and build_path.is_file()
+                else None,
+                "files": files,
             }
-    release = {
+    return {
         "tsfreq_version": __version__,
         "manifest_schema_version": MANIFEST_SCHEMA_VERSION,
         "datasets": datasets,
         "partitions": partitions,
     }
+
+
+def write_release(out: Path) -> dict[str, Any]:
+    """Rewrite ``out/release.json`` from every partition sidecar and timeline folder present in ``out``."""
+    sources = {rel: out / rel for rel in list_partitions(out)}
+    release = release_record(sources, {d: timeline_dir(out, d) for d in {_dataset_of(r) for r in sources}})
     atomic_write_json(out / "release.json", release)
     return release

@@ -3,9 +3,13 @@
 A contract fixes, in absolute time relative to the anchor, which camera roles must be
 present, at which context-frame offsets, which ego-history and future steps must be
 covered by the trajectory, whether calibrations are required and whether a
-reconstruction frame is needed. Defaults live in ``contracts.toml``; a user's TOML file
-can override fields of a default (``[e2edriver] future_steps = 12``) or define a new
-contract (``[mine] extends = "e2edriver"``).
+reconstruction frame is needed, and which trajectory and ego-state fields the model
+consumes (``history_fields``, ``future_fields``, ``ego_fields``): Valid_m requires exactly
+those to be finite, so a dataset that ships future positions only (WOD-E2E) keeps its
+anchors for models that read positions only. Defaults live in ``contracts.toml``; a
+user's TOML file can override fields of a default (``[e2edriver] future_steps = 12``) or
+define a new contract (``[mine] extends = "e2edriver"``). Sizes are bounded
+(:data:`MAX_STEPS`, :data:`MAX_CONTEXT_OFFSETS`) so a typo cannot exhaust memory.
 """
 
 from __future__ import annotations
@@ -23,7 +27,16 @@ else:  # pragma: no cover - Python 3.10
     import tomli as tomllib
 
 from tsfreq.errors import ContractError
-from tsfreq.schema import CAMERA_ROLES
+from tsfreq.schema import CAMERA_ROLES, EGO_STATE_COLUMNS, TRAJECTORY_FIELDS
+
+MAX_STEPS = 1_000
+"""Most history or future steps a contract may ask for (a 1,000-step 10 Hz window is 100 s)."""
+MAX_CONTEXT_OFFSETS = 64
+"""Most context-frame offsets a contract may ask for."""
+POINT_FIELDS = TRAJECTORY_FIELDS[1:]
+"""Trajectory fields a contract can consume (``dt_s`` is the grid itself, always finite)."""
+DEFAULT_HISTORY_FIELDS = ("x", "y", "vx", "vy", "ax", "ay")
+DEFAULT_FUTURE_FIELDS = ("x", "y")
 
 _FIELDS = {
     "description": str,
@@ -35,7 +48,11 @@ _FIELDS = {
     "future_step_s": float,
     "requires_calibration": bool,
     "recon_offset_s": float,
+    "history_fields": list,
+    "future_fields": list,
+    "ego_fields": list,
 }
+_OPTIONAL = ("recon_offset_s", "history_fields", "future_fields", "ego_fields")
 
 
 @dataclass(frozen=True)
@@ -50,6 +67,9 @@ class Contract:
     future_step_s: float
     requires_calibration: bool
     recon_offset_s: float | None = None
+    history_fields: tuple[str, ...] = DEFAULT_HISTORY_FIELDS  # trajectory fields Valid_m requires finite
+    future_fields: tuple[str, ...] = DEFAULT_FUTURE_FIELDS
+    ego_fields: tuple[str, ...] = EGO_STATE_COLUMNS  # the anchor's own ego-state columns it reads
 
     def roles(self, rig: tuple[str, ...]) -> tuple[str, ...]:
         """The camera roles this contract needs on a dataset whose rig is ``rig``."""
@@ -68,6 +88,8 @@ class Contract:
         record = asdict(self)
         record["cameras"] = self.cameras if isinstance(self.cameras, str) else list(self.cameras)
         record["context_offsets_s"] = list(self.context_offsets_s)
+        for key in ("history_fields", "future_fields", "ego_fields"):
+            record[key] = list(getattr(self, key))
         return record
 
 
@@ -88,7 +110,7 @@ def _coerce(name: str, key: str, value: Any) -> Any:
 
 def _build(name: str, spec: dict[str, Any]) -> Contract:
     values = {k: _coerce(name, k, v) for k, v in spec.items() if k != "extends"}
-    missing = [k for k in _FIELDS if k not in values and k != "recon_offset_s"]
+    missing = [k for k in _FIELDS if k not in values and k not in _OPTIONAL]
     if missing:
         raise ContractError(f"contract {name!r}: missing field(s) {missing}")
     cameras = values["cameras"]
@@ -102,8 +124,11 @@ def _build(name: str, spec: dict[str, Any]) -> Contract:
     offsets = values["context_offsets_s"]
     if not offsets or not all(isinstance(o, (int, float)) and math.isfinite(o) for o in offsets):
         raise ContractError(f"contract {name!r}: context_offsets_s must be a non-empty list of numbers")
-    if values["history_steps"] < 1 or values["future_steps"] < 1:
-        raise ContractError(f"contract {name!r}: history_steps and future_steps must be at least 1")
+    if len(offsets) > MAX_CONTEXT_OFFSETS:
+        raise ContractError(f"contract {name!r}: {len(offsets)} context_offsets_s, at most {MAX_CONTEXT_OFFSETS}")
+    for key in ("history_steps", "future_steps"):
+        if not 1 <= values[key] <= MAX_STEPS:
+            raise ContractError(f"contract {name!r}: {key} = {values[key]} must be between 1 and {MAX_STEPS}")
     if values["history_step_s"] <= 0 or values["future_step_s"] <= 0:
         raise ContractError(f"contract {name!r}: step sizes must be positive")
     return Contract(
@@ -117,7 +142,23 @@ def _build(name: str, spec: dict[str, Any]) -> Contract:
         future_step_s=values["future_step_s"],
         requires_calibration=values["requires_calibration"],
         recon_offset_s=values.get("recon_offset_s"),
+        history_fields=_field_list(name, "history_fields", values.get("history_fields"), POINT_FIELDS,
+                                   DEFAULT_HISTORY_FIELDS),
+        future_fields=_field_list(name, "future_fields", values.get("future_fields"), POINT_FIELDS,
+                                  DEFAULT_FUTURE_FIELDS),
+        ego_fields=_field_list(name, "ego_fields", values.get("ego_fields"), EGO_STATE_COLUMNS, EGO_STATE_COLUMNS),
     )
+
+
+def _field_list(name: str, key: str, value: list[Any] | None, allowed: tuple[str, ...],
+                default: tuple[str, ...]) -> tuple[str, ...]:
+    """A declared list of consumed fields, checked against ``allowed`` (absent: ``default``)."""
+    if value is None:
+        return default
+    unknown = [v for v in value if v not in allowed]
+    if unknown:
+        raise ContractError(f"contract {name!r}: {key} has unknown field(s) {unknown} (known: {list(allowed)})")
+    return tuple(dict.fromkeys(value))
 
 
 def _default_specs() -> dict[str, dict[str, Any]]:

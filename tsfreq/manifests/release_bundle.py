@@ -9,7 +9,10 @@ run: members are sorted, with fixed mtimes, owners and modes, and the gzip heade
 name or time. :func:`opened_release` lets every command that reads a manifest folder
 (``verify``, ``stats``, ``query``) take a bundle instead, by extracting it to a
 temporary folder after checking that every member is a plain file at a path a tsfreq
-folder can contain.
+folder can contain, within :data:`MAX_MEMBERS` members and :data:`MAX_TOTAL_BYTES`.
+:func:`verify_release` verifies a folder or a bundle; for a bundle the card is covered
+too: it is rendered again from the bundle's own files and must equal ``CARD.md`` byte for
+byte (every fact in it is a function of those files, so this is stronger than a hash).
 """
 
 from __future__ import annotations
@@ -20,7 +23,6 @@ import io
 import json
 import os
 import re
-import shutil
 import tarfile
 import tempfile
 import zlib
@@ -30,8 +32,14 @@ from pathlib import Path
 from typing import Any
 
 from tsfreq.errors import InputError, OptionError, VerifyError
-from tsfreq.io import file_sha256
-from tsfreq.manifests.verify import load_release, verify_hashes
+from tsfreq.io import file_sha256, output_errors, temp_file
+from tsfreq.manifests.verify import (
+    VerifyReport,
+    load_release,
+    recover_before_reading,
+    verify_hashes,
+    verify_rebuild,
+)
 
 CARD_NAME = "CARD.md"
 ARCHIVE_MTIME = 0  # every member's mtime: the bytes must not depend on when files were written
@@ -41,6 +49,10 @@ ARCHIVE_MEMBER = re.compile(
     r"|dataset=[^/]+/model=[^/]+/split=[^/]+/hz=[^/]+/(manifest\.parquet|dropped\.parquet|manifest\.json))$"
 )
 """The only paths a bundle may contain (no links, folders or anything outside the layout)."""
+MAX_MEMBERS = 200_000
+"""Most members an extracted bundle may have (a release of 2,048 partitions has about 6,200)."""
+MAX_TOTAL_BYTES = 64 << 30
+"""Most bytes an extracted bundle may hold in all (64 GiB)."""
 
 
 @dataclass(frozen=True)
@@ -148,8 +160,13 @@ def write_bundle(out: Path, to: Path) -> BundleSummary:
         raise VerifyError(f"{out}: not released, {len(report.failures)} verify failure(s): {shown}")
     card = render_card(out, release).encode()
     members = bundle_members(out, release)
+    with output_errors(to, "writing the bundle"):
+        return _write_archive(out, to, release, members, card)
+
+
+def _write_archive(out: Path, to: Path, release: dict[str, Any], members: list[str], card: bytes) -> BundleSummary:
     to.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{to.name}.", suffix=".tmp", dir=to.parent)
+    fd, tmp = temp_file(to.parent, to.name)
     try:
         with (
             os.fdopen(fd, "wb") as raw,
@@ -171,24 +188,34 @@ def write_bundle(out: Path, to: Path) -> BundleSummary:
     return BundleSummary(to, len(members) + 1, len(release["partitions"]), to.stat().st_size, file_sha256(to))
 
 
-def extract_bundle(archive: Path, dest: Path) -> Path:
+def extract_bundle(archive: Path, dest: Path, max_members: int = MAX_MEMBERS,
+                   max_bytes: int = MAX_TOTAL_BYTES) -> Path:
     """Extract a bundle into ``dest`` after checking every member; returns ``dest``.
 
     Refuses (InputError, naming the member) anything but regular files at paths of the
-    tsfreq layout, duplicates, and an archive without ``release.json``, so extraction can
-    never write outside ``dest`` or plant a link.
+    tsfreq layout (so no link, absolute path or ``..`` can write outside ``dest``),
+    duplicates, more than ``max_members`` members or ``max_bytes`` in all (checked from
+    the headers before anything is written, and again while copying), and an archive
+    without ``release.json``.
     """
     archive, dest = Path(archive), Path(dest)
     try:
         with tarfile.open(archive, mode="r:gz") as tar:
-            members = tar.getmembers()
+            members: list[tarfile.TarInfo] = []
             seen: set[str] = set()
-            for member in members:
+            total = 0
+            for member in tar:  # headers one by one: a huge member list is refused before it is all read
+                if len(members) >= max_members:
+                    raise InputError(f"{archive}: more than {max_members} members; not a tsfreq release bundle")
                 if not member.isreg() or not ARCHIVE_MEMBER.match(member.name):
                     raise InputError(f"{archive}: member {member.name!r} is not part of a tsfreq release bundle")
                 if member.name in seen:
                     raise InputError(f"{archive}: member {member.name!r} appears twice")
+                total += member.size
+                if total > max_bytes:
+                    raise InputError(f"{archive}: members hold more than {max_bytes} bytes in all; refused")
                 seen.add(member.name)
+                members.append(member)
             if "release.json" not in seen:
                 raise InputError(f"{archive}: no release.json (is this a `tsfreq release` bundle?)")
             for member in members:
@@ -197,10 +224,49 @@ def extract_bundle(archive: Path, dest: Path) -> Path:
                 source = tar.extractfile(member)
                 assert source is not None  # regular files always have a reader
                 with source, open(target, "wb") as handle:
-                    shutil.copyfileobj(source, handle, 1 << 20)
+                    copied = 0
+                    for block in iter(lambda: source.read(1 << 20), b""):  # noqa: B023 - read in this iteration
+                        copied += len(block)
+                        if copied > member.size:
+                            raise InputError(f"{archive}: member {member.name!r} is longer than its header says")
+                        handle.write(block)
     except (tarfile.TarError, gzip.BadGzipFile, zlib.error, EOFError) as exc:
         raise InputError(f"{archive}: not a readable tar.gz release bundle ({exc})") from None
     return dest
+
+
+def verify_card(folder: Path) -> list[str]:
+    """Failures of an extracted bundle's card: it must be what :func:`render_card` gives for the bundle."""
+    card = folder / CARD_NAME
+    if not card.is_file():
+        return [f"{CARD_NAME}: missing from the bundle"]
+    try:
+        expected = render_card(folder, load_release(folder)).encode()
+    except (InputError, KeyError, TypeError, ValueError, OSError) as exc:
+        return [f"{CARD_NAME}: cannot be rendered from the bundle ({exc})"]
+    if card.read_bytes() != expected:
+        return [f"{CARD_NAME}: differs from the card the bundle's files give (was it edited?)"]
+    return []
+
+
+def verify_release(path: Path, rebuild: bool = False, roots: dict[str, Path] | None = None) -> VerifyReport:
+    """``tsfreq verify``: every check on a manifest folder or a bundle, and with ``rebuild`` a rebuild.
+
+    A folder whose last publish was interrupted is first recovered (reported in the notes).
+    """
+    path = Path(path)
+    notes = recover_before_reading(path) if path.is_dir() else []
+    with opened_release(path) as folder:
+        bundle = folder != path
+        report = verify_hashes(folder, bundle=bundle)
+        report.notes = notes
+        if bundle:
+            report.failures.extend(verify_card(folder))
+        if rebuild:
+            again = verify_rebuild(folder, roots)
+            report.checked += again.checked
+            report.failures.extend(again.failures)
+    return report
 
 
 @contextlib.contextmanager

@@ -8,6 +8,9 @@ path), and a small ``partitions`` table built from ``release.json`` and each par
 ``stats.sql``, which defines every statistic as one named view, so the numbers a user
 reads in ``tsfreq stats`` and the ones their own ``tsfreq query`` sees are the same SQL.
 
+The session is sealed before any user SQL runs (:func:`seal_session`): it reads only the
+folder's own files (unless ``allow_files``) and writes nothing, by any statement.
+
 Before any query the partition files are checked against the sha256 recorded in their
 sidecars and in ``release.json`` (a changed file raises :class:`VerifyError`). Only the
 file hashes are checked, not the content hashes that ``tsfreq verify`` recomputes from
@@ -170,24 +173,49 @@ def stats_sql() -> str:
     return resources.files("tsfreq.manifests").joinpath("stats.sql").read_text()
 
 
-def open_stats(out: Path, threads: int | None = None) -> duckdb.DuckDBPyConnection:
-    """An in-memory DuckDB over ``out`` with the base relations and every statistic view."""
+def open_stats(out: Path, threads: int | None = None, allow_files: bool = False) -> duckdb.DuckDBPyConnection:
+    """An in-memory DuckDB over ``out`` with the base relations and every statistic view, locked down.
+
+    Once the views exist the session is sealed (:func:`seal_session`): it can read the
+    manifest folder's own Parquet files and nothing else (``allow_files``: any file), it
+    cannot write a file by any statement, and its configuration cannot be changed.
+    """
     folder = load_folder(Path(out))
-    # user SQL must not fetch extensions from the network behind the user's back
-    con = duckdb.connect(":memory:", config={"autoinstall_known_extensions": False})
+    # user SQL must not fetch or load extensions behind the user's back
+    con = duckdb.connect(":memory:", config={"autoinstall_known_extensions": False,
+                                             "autoload_known_extensions": False})
     try:
         if threads is not None:
             con.execute(f"SET threads = {int(threads)}")
-        _create_relations(con, folder)
+        files = _create_relations(con, folder)
         con.execute(stats_sql())
+        seal_session(con, files, allow_files)
     except BaseException:
         con.close()
         raise
     return con
 
 
-def _create_relations(con: duckdb.DuckDBPyConnection, folder: ManifestFolder) -> None:
-    """The base relations stats.sql builds on: manifests, dropped, timeline, partitions."""
+def seal_session(con: duckdb.DuckDBPyConnection, readable: list[Path], allow_files: bool = False) -> None:
+    """Make ``con`` read-only for whatever SQL comes next.
+
+    DuckDB's own guards: external access off with only ``readable`` allowed (so COPY,
+    EXPORT DATABASE, ATTACH, INSTALL and reads elsewhere fail whatever the statement),
+    no spilling to a temp directory, no Python replacement scans, and the configuration
+    locked (no SET or PRAGMA can undo any of it). :func:`run_query` adds a statement
+    filter on top, so a write to one of the readable files is refused too. With
+    ``allow_files`` any file can be read; writes are then refused by the filter alone.
+    """
+    con.execute("SET temp_directory = ''")
+    con.execute("SET python_enable_replacements = false")
+    con.execute("SET allowed_paths = " + "[" + ", ".join(_sql_string(str(p)) for p in readable) + "]")
+    if not allow_files:
+        con.execute("SET enable_external_access = false")
+    con.execute("SET lock_configuration = true")
+
+
+def _create_relations(con: duckdb.DuckDBPyConnection, folder: ManifestFolder) -> list[Path]:
+    """The base relations stats.sql builds on: manifests, dropped, timeline, partitions; returns the files read."""
     base = folder.out.resolve()
     rels = sorted(folder.sidecars)
     con.execute(_parquet_view("manifests", [base / r / "manifest.parquet" for r in rels], MANIFEST.names, PARTITION_KEYS))
@@ -201,6 +229,7 @@ def _create_relations(con: duckdb.DuckDBPyConnection, folder: ManifestFolder) ->
     con.register("_partitions", partitions_table(folder))
     con.execute("CREATE TABLE partitions AS SELECT * FROM _partitions")
     con.unregister("_partitions")
+    return [*(base / r / f for r in rels for f in ("manifest.parquet", "dropped.parquet")), *timelines]
 
 
 def view_names(con: duckdb.DuckDBPyConnection) -> list[str]:
@@ -230,12 +259,32 @@ def run_query(con: duckdb.DuckDBPyConnection, sql: str) -> pa.Table:
     if len(statements) != 1:
         raise QueryError(f"query: expected one SQL statement, got {len(statements)}")
     kind = statements[0].type
-    if kind not in (duckdb.StatementType.SELECT, duckdb.StatementType.EXPLAIN):
-        raise QueryError(f"query: only read-only statements (SELECT ...) are allowed, got {kind.name}")
+    if kind == duckdb.StatementType.EXPLAIN:
+        kind = _explained_kind(con, statements[0].query)
+    if kind != duckdb.StatementType.SELECT:
+        raise QueryError(f"query: only read-only statements (SELECT ..., EXPLAIN [ANALYZE] SELECT ...) are "
+                         f"allowed, got {kind.name}")
     try:
         return con.sql(sql).to_arrow_table()
     except duckdb.Error as exc:
         raise QueryError(f"query: {_first_line(exc)}; relations: {', '.join(view_names(con))}") from None
+
+
+_EXPLAIN = re.compile(r"^(?:\s+|--[^\n]*(?:\n|$)|/\*.*?\*/)*explain\s+(?:analy[sz]e\s+)?", re.I | re.S)
+
+
+def _explained_kind(con: duckdb.DuckDBPyConnection, sql: str) -> duckdb.StatementType:
+    """The type of the statement an EXPLAIN [ANALYZE] wraps (EXPLAIN ANALYZE runs it)."""
+    match = _EXPLAIN.match(sql)
+    if match is None:  # EXPLAIN (options) ...: not worth parsing, refuse
+        raise QueryError("query: EXPLAIN with options is not supported; use EXPLAIN [ANALYZE] SELECT ...")
+    try:
+        inner = con.extract_statements(sql[match.end():])
+    except duckdb.Error as exc:
+        raise QueryError(f"query: {_first_line(exc)}") from None
+    if len(inner) != 1:
+        raise QueryError("query: EXPLAIN must wrap exactly one statement")
+    return inner[0].type
 
 
 def _first_line(exc: Exception) -> str:
@@ -275,23 +324,30 @@ def gap_samples(con: duckdb.DuckDBPyConnection) -> pa.Table:
 
 
 @contextlib.contextmanager
-def stats_session(path: Path, threads: int | None = None) -> Iterator[duckdb.DuckDBPyConnection]:
+def stats_session(path: Path, threads: int | None = None,
+                  allow_files: bool = False) -> Iterator[duckdb.DuckDBPyConnection]:
     """:func:`open_stats` over a manifest folder or a release bundle, closed on exit."""
     from tsfreq.manifests.release_bundle import opened_release
 
     with opened_release(Path(path)) as folder:
-        con = open_stats(folder, threads)
+        con = open_stats(folder, threads, allow_files)
         try:
             yield con
         finally:
             con.close()
 
 
-def write_csv(con: duckdb.DuckDBPyConnection, table: pa.Table, path: Path) -> None:
-    """Write ``table`` as CSV with a header; nested values (lists, structs, maps) as JSON text."""
+def write_csv(con: duckdb.DuckDBPyConnection | None, table: pa.Table, path: Path) -> None:
+    """Write ``table`` as CSV with a header; nested values (lists, structs, maps) as JSON text.
+
+    The statistics session is sealed against writes, so the CSV is written by a fresh
+    connection that sees only ``table`` (``con`` is accepted for compatibility, unused).
+    """
     path = Path(path)
     if not path.parent.is_dir():
         raise OptionError(f"--csv {path}: folder {path.parent} does not exist")
+    con = duckdb.connect(":memory:", config={"autoinstall_known_extensions": False,
+                                             "autoload_known_extensions": False})
     columns = []
     for field in table.schema:
         quoted = '"' + field.name.replace('"', '""') + '"'
@@ -303,7 +359,7 @@ def write_csv(con: duckdb.DuckDBPyConnection, table: pa.Table, path: Path) -> No
     except duckdb.IOException as exc:
         raise OptionError(f"--csv {path}: cannot write ({_first_line(exc)})") from None
     finally:
-        con.unregister("_csv_rows")
+        con.close()
 
 
 def _file_name(*parts: str) -> str:

@@ -113,6 +113,16 @@ def _segment_interp(
     upper *= w
     interp += upper
     del upper
+    # a zero weight must not carry a neighbour's NaN in (NaN * 0 is NaN): a field missing on
+    # the far side of a step (future velocities absent, past ones present) stays where it is
+    # (only NaN cells are replaced, so every finite result keeps its exact bits)
+    for weight, side in ((0.0, lo), (1.0, hi)):
+        rows = np.flatnonzero((w[:, 0] == weight) & np.isnan(interp).any(axis=1))
+        if len(rows):
+            block = interp[rows]
+            leaked = np.isnan(block)
+            block[leaked] = values[side[rows]][leaked]
+            interp[rows] = block
     interp[single] = values[np.clip(lo_bound[single], 0, len(key_t) - 1)]
     interp[~covered] = np.nan
     return interp, covered
@@ -243,11 +253,42 @@ def _segmented_cumsum(values: np.ndarray, starts: np.ndarray) -> np.ndarray:
     return total - base
 
 
+def consumed_finite(
+    timeline: pa.Table, points: np.ndarray, n_history: int, contract: Contract
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per frame: are the fields the contract consumes all finite, and a detail naming the first that is not.
+
+    Only ``contract.history_fields`` of the history points, ``future_fields`` of the
+    future points and ``ego_fields`` of the frame's own ego state are checked: a dataset
+    that ships future positions without velocities keeps its anchors for a model that
+    reads positions only.
+    """
+    n = timeline.num_rows
+    groups = [
+        ("history", points[:, :n_history], contract.history_fields),
+        ("future", points[:, n_history:], contract.future_fields),
+    ]
+    finite = np.ones(n, dtype=bool)
+    detail = np.full(n, "", dtype=object)
+    for what, values, fields in groups:
+        for name in fields:
+            ok = np.isfinite(values[:, :, TRAJECTORY_FIELDS.index(name)]).all(axis=1)
+            detail[finite & ~ok] = f"NaN or infinite {what} {name}"
+            finite &= ok
+    for name in contract.ego_fields:
+        ok = np.isfinite(timeline[name].to_numpy(zero_copy_only=False).astype(float))
+        detail[finite & ~ok] = f"NaN or infinite ego state {name}"
+        finite &= ok
+    return finite, detail
+
+
 def _points_column(points: np.ndarray) -> pa.ListArray:
+    """list<TRAJECTORY_POINT>; a non-finite value (a field the contract does not consume) is written as null."""
     n, k, _ = points.shape
     flat = points.reshape(n * k, -1)
     struct = pa.StructArray.from_arrays(
-        [pa.array(flat[:, i]) for i in range(flat.shape[1])], fields=list(TRAJECTORY_POINT)
+        [pa.array(flat[:, i], mask=~np.isfinite(flat[:, i])) for i in range(flat.shape[1])],
+        fields=list(TRAJECTORY_POINT),
     )
     return pa.ListArray.from_arrays(pa.array(np.arange(n + 1, dtype=np.int32) * k), struct)
 
@@ -358,9 +399,8 @@ def evaluate_frames(
     nh = len(hist_off)
     add("history_short", ~covered[:, :nh].all(axis=1), f"trajectory does not reach {hist_off[0]:g} s")
     add("future_short", ~covered[:, nh:].all(axis=1), f"trajectory does not reach +{fut_off[-1]:g} s")
-    ego = np.column_stack([timeline[c].to_numpy(zero_copy_only=False).astype(float) for c in ("speed", "vx", "vy", "ax", "ay")])
-    finite = np.isfinite(ego).all(axis=1) & np.isfinite(points).all(axis=(1, 2))
-    add("nonfinite_state", ~finite, "NaN or infinite ego state or trajectory value")
+    finite, which = consumed_finite(timeline, points, nh, contract)
+    add("nonfinite_state", ~finite, which)
 
     reason = np.full(n, None, dtype=object)
     detail = np.full(n, None, dtype=object)
@@ -385,8 +425,8 @@ def evaluate_frames(
             "context_frames": _context_column(ctx_offsets, ctx_rows, ctx_ok, timeline, cams),
             "recon_frame": recon_flat,
             "calibrations": calibs,
-            "history": _points_column(np.nan_to_num(points[:, :nh], nan=0.0)),
-            "future": _points_column(np.nan_to_num(points[:, nh:], nan=0.0)),
+            "history": _points_column(points[:, :nh]),
+            "future": _points_column(points[:, nh:]),
         }
     )
     return FrameValidity(reason, valid, detail, content)

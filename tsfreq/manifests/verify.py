@@ -1,33 +1,61 @@
-"""verify: re-hash every partition of a manifest folder and, optionally, rebuild and compare.
+"""verify: check every file a build wrote against the data and the records, and optionally rebuild.
 
-Checks, per partition listed in ``release.json``: both Parquet files' sha256 against the
-sidecar and the release, the sidecar's own sha256 against the release, and the content
-hash recomputed from the rows. Partitions on disk but not in the release, or listed but
-missing, are failures too. ``rebuild`` re-runs each dataset's recorded build into a
-scratch folder and compares every partition's hashes with what is on disk.
+:func:`verify_hashes` checks, per partition listed in ``release.json``: both Parquet
+files' sha256 against the sidecar and the release, the sidecar's sha256 against the
+release, the content hashes recomputed from the rows, and every count and key the
+sidecar and the release record (rows, dropped rows, drops by reason, the partition keys
+in the path, the sidecar and the rows themselves, the contract's name, the frequency
+among the recorded options, the inputs). Per dataset: the sha256 of the timeline,
+poses, ``index.json`` and ``build.json``, the timeline's row and scene counts and
+content hash against ``index.json``, and the recorded build options against
+``build.json``. Finally ``release.json`` itself must be byte for byte what its sidecars
+and timeline files give, so no field of it can be edited unnoticed. Partitions on disk
+but not in the release, or listed but missing, are failures too.
+
+:func:`verify_rebuild` re-runs each recorded build (partitions grouped by the options in
+their sidecars, contracts from the sidecars' contract records) into a scratch folder and
+compares every partition's hashes with what is on disk.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import tempfile
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-from tsfreq.adapters import IndexOptions
-from tsfreq.errors import InputError
-from tsfreq.io import file_sha256
-from tsfreq.manifests.builder import BuildOptions, build_manifests, list_partitions, parse_hz
+from tsfreq.errors import InputError, OutputError
+from tsfreq.io import canonical_json, file_sha256
+from tsfreq.manifests.builder import (
+    TIMELINE_FILES,
+    VAL,
+    BuildOptions,
+    build_manifests,
+    list_partitions,
+    release_record,
+)
 from tsfreq.manifests.hashing import content_hash
+from tsfreq.manifests.publish import JOURNAL_NAME, lock_holder, locked, recover
+from tsfreq.manifests.sampling import canonical_hz
+from tsfreq.timeline import timeline_dir
+
+PARQUET_FILES = ("manifest.parquet", "dropped.parquet")
+BUNDLE_OMITS = ("timeline.parquet", "poses.parquet")
+"""Timeline files a release bundle leaves out (their sha256 stays in release.json)."""
 
 
 @dataclass
 class VerifyReport:
     checked: int = 0
     failures: list[str] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
 
     @property
     def ok(self) -> bool:
@@ -41,99 +69,296 @@ def load_release(out: Path) -> dict[str, Any]:
     if not path.is_file():
         raise InputError(f"{path}: no release.json (is {out} a tsfreq manifest folder?)")
     try:
-        release: dict[str, Any] = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
+        release = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise InputError(f"{path}: not valid JSON ({exc})") from exc
+    if not isinstance(release, dict) or not isinstance(release.get("partitions", []), list):
+        raise InputError(f"{path}: not a tsfreq release record")
     return release
 
 
-def verify_hashes(out: Path) -> VerifyReport:
+def recover_before_reading(out: Path) -> list[str]:
+    """Undo an interrupted publish in ``out`` so the previous build can be read (notes of what was done).
+
+    Nothing is written unless a publish journal is present. A build that is publishing
+    right now is an OutputError: wait for it.
+    """
+    out = Path(out)
+    if not (out / JOURNAL_NAME).is_file():
+        return []
+    holder = lock_holder(out)
+    if holder is not None:
+        raise OutputError(f"{out}: a build is publishing right now (pid {holder.get('pid')} on "
+                          f"{holder.get('host')}); verify once it has finished")
+    with locked(out, "verify") as lock:
+        return [*lock.notes, *recover(out)]
+
+
+def _keys_of(rel: str) -> dict[str, str]:
+    return dict(part.split("=", 1) for part in rel.split("/"))
+
+
+def _in_file_values(table: pa.Table, column: str) -> list[Any]:
+    return pc.unique(table[column]).to_pylist() if column in table.column_names else []
+
+
+def _check_partition(out: Path, rel: str, entry: dict[str, Any], release: dict[str, Any],
+                     fail: Callable[[str], None]) -> None:
+    folder = out / rel
+    sidecar_path = folder / "manifest.json"
+    if file_sha256(sidecar_path) != entry.get("files", {}).get("manifest.json"):
+        fail("manifest.json differs from the sha256 in release.json")
+    try:
+        sidecar = json.loads(sidecar_path.read_text())
+        assert isinstance(sidecar, dict)
+    except (ValueError, AssertionError):
+        fail("manifest.json is not a JSON object")
+        return
+    keys = _keys_of(rel)
+    part = sidecar.get("partition", {})
+    if part != keys:
+        fail(f"manifest.json names partition {part}, the folder is {keys}")
+    for key in ("dataset", "model", "split", "hz", "rows", "dropped_rows", "content_hash", "dropped_content_hash"):
+        expected = keys[key] if key in keys else sidecar.get(key)
+        if entry.get(key) != expected:
+            fail(f"release.json {key} = {entry.get(key)!r}, the partition has {expected!r}")
+    tables: dict[str, pa.Table] = {}
+    for name in PARQUET_FILES:
+        path = folder / name
+        if not path.is_file():
+            fail(f"{name} missing")
+            continue
+        digest = file_sha256(path)
+        if digest != sidecar.get("files", {}).get(name) or digest != entry.get("files", {}).get(name):
+            fail(f"{name} sha256 does not match its sidecar / release.json")
+            continue
+        try:
+            tables[name] = pq.read_table(path)
+        except Exception as exc:  # a corrupt file is a verify failure, reported by name
+            fail(f"{name} cannot be read ({exc})")
+            continue
+        hash_key = "content_hash" if name == "manifest.parquet" else "dropped_content_hash"
+        if content_hash(tables[name]) != sidecar.get(hash_key):
+            fail(f"{name} content hash does not match")
+    if "manifest.parquet" in tables:
+        manifest = tables["manifest.parquet"]
+        if manifest.num_rows != sidecar.get("rows"):
+            fail(f"manifest.parquet has {manifest.num_rows} rows, manifest.json says {sidecar.get('rows')}")
+        for column in ("dataset", "model", "split"):
+            values = _in_file_values(manifest, column)
+            if values and values != [keys[column]]:
+                fail(f"manifest.parquet column {column} holds {values}, the partition is {keys[column]!r}")
+        hz_values = sorted({canonical_hz(v) for v in _in_file_values(manifest, "hz")})
+        if hz_values and hz_values != [keys["hz"]]:
+            fail(f"manifest.parquet column hz holds {hz_values}, the partition is {keys['hz']!r}")
+    if "dropped.parquet" in tables:
+        dropped = tables["dropped.parquet"]
+        if dropped.num_rows != sidecar.get("dropped_rows"):
+            fail(f"dropped.parquet has {dropped.num_rows} rows, manifest.json says {sidecar.get('dropped_rows')}")
+        counts = pc.value_counts(dropped["reason"]).to_pylist() if dropped.num_rows else []
+        by_reason = {c["values"]: c["counts"] for c in sorted(counts, key=lambda c: c["values"])}
+        if by_reason != sidecar.get("dropped_by_reason"):
+            fail(f"dropped_by_reason {sidecar.get('dropped_by_reason')} in manifest.json, the rows give {by_reason}")
+    contract = sidecar.get("contract", {})
+    if contract.get("name") != keys["model"]:
+        fail(f"manifest.json contract is {contract.get('name')!r}, the partition's model is {keys['model']!r}")
+    options = sidecar.get("options")
+    if options is None:  # a sidecar not written by build-manifest records no options to check
+        options = {"dataset": keys["dataset"], "hz": [keys["hz"]], "val_hz": keys["hz"], "models": None}
+    hz_options = [options.get("val_hz") or max(options.get("hz", ["0"]), key=float)] if keys["split"] == VAL \
+        else options.get("hz", [])
+    if options.get("dataset") != keys["dataset"] or keys["hz"] not in hz_options:
+        fail(f"manifest.json options (dataset {options.get('dataset')!r}, hz {hz_options}) do not produce this "
+             "partition")
+    models = options.get("models")
+    if models is not None and keys["model"] not in models:
+        fail(f"manifest.json options list models {models}, not {keys['model']!r}")
+    dataset = release.get("datasets", {}).get(keys["dataset"], {})
+    if sidecar.get("inputs") != dataset.get("inputs"):
+        fail("manifest.json inputs differ from the dataset's inputs in release.json")
+
+
+def _check_timeline(out: Path, name: str, meta: dict[str, Any], bundle: bool,
+                    fail: Callable[[str], None]) -> None:
+    folder = timeline_dir(out, name)
+    files = meta.get("files") or {}
+    for file, digest in sorted(files.items()):
+        path = folder / file
+        if file not in TIMELINE_FILES:
+            fail(f"release.json lists {file}, not a timeline file")
+        elif not path.is_file():
+            if not (bundle and file in BUNDLE_OMITS):
+                fail(f"{file} missing")
+        elif file_sha256(path) != digest:
+            fail(f"{file} sha256 does not match release.json")
+    if "build.json" in files:
+        try:
+            if json.loads((folder / "build.json").read_text()) != meta.get("build"):
+                fail("build.json differs from the build options in release.json")
+        except (OSError, ValueError) as exc:
+            fail(f"build.json unreadable ({exc})")
+    if "index.json" not in files:  # not written by `tsfreq index` / build-manifest: nothing to compare
+        return
+    try:
+        index = json.loads((folder / "index.json").read_text())
+    except (OSError, ValueError) as exc:
+        fail(f"index.json unreadable ({exc})")
+        return
+    inputs = meta.get("inputs", {})
+    if index.get("timeline_content_hash") != inputs.get("timeline_content_hash"):
+        fail("index.json timeline content hash differs from the inputs in release.json")
+    if index.get("fingerprint") != inputs.get("fingerprint"):
+        fail("index.json input fingerprint differs from the inputs in release.json")
+    for file, digest in (index.get("files") or {}).items():
+        if files.get(file) != digest:
+            fail(f"index.json sha256 of {file} differs from release.json")
+    timeline_path = folder / "timeline.parquet"
+    if timeline_path.is_file():
+        try:
+            timeline = pq.read_table(timeline_path)
+        except Exception as exc:
+            fail(f"timeline.parquet cannot be read ({exc})")
+            return
+        if timeline.num_rows != index.get("frames"):
+            fail(f"timeline.parquet has {timeline.num_rows} frames, index.json says {index.get('frames')}")
+        scenes = len(pc.unique(timeline["scene_id"])) if "scene_id" in timeline.column_names else -1
+        if scenes != index.get("scenes"):
+            fail(f"timeline.parquet has {scenes} scenes, index.json says {index.get('scenes')}")
+        if content_hash(timeline) != index.get("timeline_content_hash"):
+            fail("timeline.parquet content hash does not match index.json")
+    poses_path = folder / "poses.parquet"
+    if poses_path.is_file():
+        try:
+            poses = pq.read_table(poses_path)
+        except Exception as exc:
+            fail(f"poses.parquet cannot be read ({exc})")
+            return
+        if poses.num_rows != index.get("poses") or content_hash(poses) != index.get("poses_content_hash"):
+            fail("poses.parquet rows or content hash do not match index.json")
+
+
+def _check_release_bytes(out: Path, release: dict[str, Any], bundle: bool, fail: Callable[[str], None]) -> None:
+    """``release.json`` must be exactly what the sidecars and timeline files on disk give."""
+    sources = {rel: out / rel for rel in list_partitions(out)}
+    datasets = {p["dataset"] for p in release.get("partitions", []) if isinstance(p, dict) and "dataset" in p}
+    try:
+        expected = release_record(sources, {d: timeline_dir(out, d) for d in datasets})
+    except (InputError, KeyError, TypeError, OSError) as exc:
+        fail(f"release.json cannot be rebuilt from the sidecars ({exc})")
+        return
+    expected["tsfreq_version"] = release.get("tsfreq_version")  # informational; checked against the sidecars
+    if bundle:  # a bundle leaves the timeline Parquet files out; their recorded sha256 stands
+        for name, meta in expected["datasets"].items():
+            recorded = release.get("datasets", {}).get(name, {}).get("files", {})
+            meta["files"].update({f: recorded[f] for f in BUNDLE_OMITS if f in recorded})
+    if canonical_json(expected) != (out / "release.json").read_bytes():
+        fail("differs from what its partition sidecars and timeline files give (was it edited?)")
+
+
+def verify_hashes(out: Path, bundle: bool | None = None) -> VerifyReport:
+    """Every check of the module docstring on the manifest folder ``out``.
+
+    ``bundle``: ``out`` is an extracted release bundle, which leaves the timeline Parquet
+    files out (default: it is one if it holds a ``CARD.md``). ``checked`` counts partitions.
+    """
+    if bundle is None:
+        bundle = (Path(out) / "CARD.md").is_file()
     release = load_release(out)
     report = VerifyReport()
-    listed = {p["path"]: p for p in release.get("partitions", [])}
+    listed = {p.get("path"): p for p in release.get("partitions", []) if isinstance(p, dict)}
     on_disk = set(list_partitions(out))
     for rel in sorted(on_disk - set(listed)):
         report.failures.append(f"{rel}: partition on disk but not in release.json")
-    for rel, entry in sorted(listed.items()):
+    versions: set[str] = set()
+
+    def failer(prefix: str) -> Callable[[str], None]:
+        return lambda msg: report.failures.append(f"{prefix}: {msg}")
+
+    for path, entry in sorted(listed.items(), key=lambda kv: str(kv[0])):
         report.checked += 1
-        folder = out / rel
-        if rel not in on_disk:
-            report.failures.append(f"{rel}: listed in release.json but missing")
+        if not isinstance(path, str) or path not in on_disk:
+            report.failures.append(f"{path}: listed in release.json but missing")
             continue
-        sidecar_path = folder / "manifest.json"
-        if file_sha256(sidecar_path) != entry["files"].get("manifest.json"):
-            report.failures.append(f"{rel}: manifest.json differs from the sha256 in release.json")
-        try:
-            sidecar = json.loads(sidecar_path.read_text())
-        except json.JSONDecodeError:
-            report.failures.append(f"{rel}: manifest.json is not valid JSON")
-            continue
-        for name in ("manifest.parquet", "dropped.parquet"):
-            path = folder / name
-            if not path.is_file():
-                report.failures.append(f"{rel}: {name} missing")
-                continue
-            digest = file_sha256(path)
-            if digest != sidecar["files"].get(name) or digest != entry["files"].get(name):
-                report.failures.append(f"{rel}: {name} sha256 does not match its sidecar / release.json")
-                continue
-            hash_key = "content_hash" if name == "manifest.parquet" else "dropped_content_hash"
-            try:
-                recomputed = content_hash(pq.read_table(path))
-            except Exception as exc:  # a corrupt file is a verify failure, reported by name
-                report.failures.append(f"{rel}: {name} cannot be read ({exc})")
-                continue
-            if recomputed != sidecar[hash_key] or recomputed != entry[hash_key]:
-                report.failures.append(f"{rel}: {name} content hash does not match")
+        _check_partition(out, path, entry, release, failer(path))
+        with contextlib.suppress(ValueError, AttributeError):
+            version = json.loads((out / path / "manifest.json").read_text()).get("tsfreq_version")
+            if version is not None:
+                versions.add(str(version))
+    for name, meta in sorted(release.get("datasets", {}).items()):
+        _check_timeline(out, name, meta, bundle, failer(f"timeline/dataset={name}"))
+    if versions and release.get("tsfreq_version") not in versions:
+        report.failures.append(f"release.json: tsfreq_version {release.get('tsfreq_version')!r} is not the version "
+                               f"that built any partition ({sorted(map(str, versions))})")
+    _check_release_bytes(out, release, bundle, lambda msg: report.failures.append(f"release.json: {msg}"))
     return report
 
 
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, (int, float)):
+        return repr(value)
+    if isinstance(value, str):
+        return json.dumps(value)
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    raise TypeError(f"cannot write {value!r} as TOML")
+
+
+def contracts_toml(records: list[dict[str, Any]]) -> str:
+    """A contracts file defining exactly the contracts of ``records`` (sidecar contract records)."""
+    lines = []
+    for record in records:
+        lines.append(f"[{json.dumps(record['name'])}]")
+        lines += [f"{k} = {_toml_value(v)}" for k, v in sorted(record.items()) if k != "name" and v is not None]
+        lines.append("")
+    return "\n".join(lines)
+
+
 def verify_rebuild(out: Path, roots: dict[str, Path] | None = None) -> VerifyReport:
-    """Rebuild each dataset from its recorded options and compare with ``out``."""
+    """Rebuild each recorded build from its options and compare with ``out``.
+
+    Partitions are grouped by the build options in their sidecars (a folder can hold
+    several builds of one dataset); each group is rebuilt with the contracts recorded in
+    its sidecars, so a build made with ``--contracts FILE`` rebuilds without the file.
+    """
     release = load_release(out)
     report = VerifyReport()
     roots = roots or {}
-    listed = {p["path"]: p for p in release.get("partitions", [])}
-    for dataset, meta in sorted(release.get("datasets", {}).items()):
-        build = meta.get("build")
-        if not build:
-            report.failures.append(f"dataset={dataset}: no recorded build options; cannot rebuild")
-            continue
+    groups: dict[bytes, list[str]] = {}
+    sidecars: dict[str, dict[str, Any]] = {}
+    for entry in release.get("partitions", []):
+        rel = entry["path"]
+        sidecars[rel] = json.loads((out / rel / "manifest.json").read_text())
+        groups.setdefault(canonical_json(sidecars[rel]["options"]), []).append(rel)
+    for key, rels in sorted(groups.items()):
+        record = json.loads(key)
+        dataset = record["dataset"]
         root = roots.get(dataset)
-        if build["source"] != "bundled-sample" and root is None:
-            raise InputError(f"dataset={dataset} was built from a dataset root: pass --root to rebuild it")
-        idx = build["index"]
-        split_file = idx.get("split_file")
+        if record["source"] != "bundled-sample" and root is None:
+            raise InputError(f"dataset={dataset} was built from a dataset root: pass --root {dataset}=DIR to rebuild it")
+        split_file = record["index"].get("split_file")
         if split_file:
             raise InputError(f"dataset={dataset} used a split file ({split_file}); rebuild it with build-manifest")
-        options = BuildOptions(
-            dataset=dataset,
-            hz=parse_hz(",".join(build["hz"])),
-            out=Path(),
-            root=root if build["source"] != "bundled-sample" else None,
-            models=build["models"],
-            phase_s=build["phase_s"],
-            phases=build["phases"],
-            val_hz=float(build["val_hz"]) if build["val_hz"] else None,
-            tolerance_factor=build["tolerance_factor"],
-            index=IndexOptions(
-                val_fraction=idx["val_fraction"],
-                on_corrupt=idx["on_corrupt"],
-                extra={k: v for k, v in idx.items() if k not in ("val_fraction", "on_corrupt", "split_file")},
-            ),
-        )
         with tempfile.TemporaryDirectory(prefix="tsfreq-rebuild-") as scratch:
-            options.out = Path(scratch)
+            contracts_file = None
+            if record.get("contracts_file"):
+                contracts_file = Path(scratch) / "contracts.toml"
+                unique = {sidecars[r]["contract"]["name"]: sidecars[r]["contract"] for r in rels}
+                contracts_file.write_text(contracts_toml(list(unique.values())))
+            options = BuildOptions.from_record(record, Path(scratch) / "out", root, contracts_file)
             rebuilt = build_manifests(options)
-            for part in rebuilt.partitions:
+            by_path = {p.path: p for p in rebuilt.partitions}
+            for rel in rels:
                 report.checked += 1
-                entry = listed.get(part.path)
-                if entry is None:
-                    report.failures.append(f"{part.path}: rebuilt but absent from {out}")
+                part = by_path.get(rel)
+                entry = next(p for p in release["partitions"] if p["path"] == rel)
+                if part is None:
+                    report.failures.append(f"{rel}: its recorded options do not rebuild it")
                     continue
                 if part.content_hash != entry["content_hash"]:
-                    report.failures.append(f"{part.path}: rebuilt content hash differs")
-                for name in ("manifest.parquet", "dropped.parquet"):
-                    if file_sha256(Path(scratch) / part.path / name) != entry["files"][name]:
-                        report.failures.append(f"{part.path}: rebuilt {name} is not byte-identical")
+                    report.failures.append(f"{rel}: rebuilt content hash differs")
+                for name in PARQUET_FILES:
+                    if file_sha256(options.out / rel / name) != entry["files"][name]:
+                        report.failures.append(f"{rel}: rebuilt {name} is not byte-identical")
     return report

@@ -274,17 +274,48 @@ def contract_from_record(record: dict[str, Any]) -> Contract:
             future_step_s=float(record["future_step_s"]),
             requires_calibration=bool(record["requires_calibration"]),
             recon_offset_s=None if record.get("recon_offset_s") is None else float(record["recon_offset_s"]),
+            **{key: tuple(str(v) for v in record[key])
+               for key in ("history_fields", "future_fields", "ego_fields") if key in record},
         )
     except (KeyError, TypeError, ValueError) as exc:
         raise InputError(f"partition sidecar: contract record is incomplete ({exc})") from exc
 
 
-def open_partition(path: Path | str) -> Partition:
+_VERIFIED: dict[tuple[str, int, int, int], str] = {}
+"""sha256 of partition files already checked in this process, by (path, inode, size, mtime)."""
+
+
+def check_file_hash(manifest: Path, expected: str | None) -> None:
+    """Refuse ``manifest`` if its sha256 differs from the sidecar's (once per file version and process).
+
+    The hash is computed once per (path, inode, size, mtime), so every DataLoader worker
+    and every re-open after the first is free; a file rewritten in place is hashed again.
+    """
+    from tsfreq.errors import VerifyError
+    from tsfreq.io import file_sha256
+
+    if expected is None:
+        raise VerifyError(f"{manifest}: its manifest.json records no sha256; cannot check it (verify=False skips)")
+    stat = manifest.stat()
+    key = (str(manifest.resolve()), stat.st_ino, stat.st_size, stat.st_mtime_ns)
+    digest = _VERIFIED.get(key)
+    if digest is None:
+        digest = file_sha256(manifest)
+        _VERIFIED[key] = digest
+    if digest != expected:
+        raise VerifyError(f"{manifest}: sha256 {digest[:16]}... differs from {expected[:16]}... recorded in its "
+                          "manifest.json: the file changed after it was built. Run `tsfreq verify` on the manifest "
+                          "folder and rebuild (or pass verify=False to read it anyway)")
+
+
+def open_partition(path: Path | str, verify: bool = True) -> Partition:
     """The partition at ``path`` (its folder, or its ``manifest.parquet``).
 
     The contract comes from the ``manifest.json`` sidecar written with the partition, so a
     manifest built with overridden contracts is read with the contract it was built for;
-    without a sidecar the default contract of the rows' model is used.
+    without a sidecar the default contract of the rows' model is used. With ``verify``
+    (default) and a sidecar, the file's sha256 must equal the sidecar's
+    (:func:`check_file_hash`, a :class:`~tsfreq.errors.VerifyError` otherwise).
     """
     path = Path(path)
     manifest = path / "manifest.parquet" if path.is_dir() else path
@@ -301,6 +332,8 @@ def open_partition(path: Path | str) -> Partition:
     dataset = head.column("dataset")[0].as_py() if head is not None and head.num_rows else None
     if sidecar.is_file():
         record = json.loads(sidecar.read_text())
+        if verify:
+            check_file_hash(manifest, record.get("files", {}).get("manifest.parquet"))
         contract = contract_from_record(record["contract"])
         model = model or record["partition"]["model"]
         dataset = dataset or record["partition"]["dataset"]

@@ -61,8 +61,8 @@ class _PartitionSamples:
 
     def __init__(self, partition: Path | str, root: Path | str | None, spec: ImageSpec | None, image_dtype: str,
                  on_error: str, cache_bytes: int | str, decoder: str, builder: str | None,
-                 reuse_buffers: int) -> None:
-        self.partition = open_partition(partition)
+                 reuse_buffers: int, verify: bool = True) -> None:
+        self.partition = open_partition(partition, verify)
         self.root = resolve_root(self.partition, root)
         contract = self.partition.contract
         self.builder = make_builder(contract, builder)
@@ -96,14 +96,16 @@ class ManifestDataset(Dataset[dict[str, Any] | None], _PartitionSamples):
     "simplejpeg" or "opencv"; ``builder`` names the family of a user-defined contract;
     ``reuse_buffers`` is how many batch buffers each process recycles (0: none; a buffer
     is written again only once no batch in it is alive anywhere, see
-    :mod:`tsfreq.training.buffers`).
+    :mod:`tsfreq.training.buffers`); ``verify`` (default True) refuses a manifest.parquet
+    whose sha256 differs from its sidecar's (hashed once per file and process).
     """
 
     def __init__(self, partition: Path | str, root: Path | str | None = None, *, spec: ImageSpec | None = None,
                  image_dtype: str = "float32", on_error: str = "raise", cache_bytes: int | str = "auto",
-                 decoder: str = "auto", builder: str | None = None, reuse_buffers: int = DEFAULT_MAX_SLOTS) -> None:
+                 decoder: str = "auto", builder: str | None = None, reuse_buffers: int = DEFAULT_MAX_SLOTS,
+                 verify: bool = True) -> None:
         _PartitionSamples.__init__(self, partition, root, spec, image_dtype, on_error, cache_bytes, decoder, builder,
-                                   reuse_buffers)
+                                   reuse_buffers, verify)
         self.table = AnchorTable(self.partition.read())
 
     def __len__(self) -> int:
@@ -143,9 +145,9 @@ class IterableManifestDataset(IterableDataset[dict[str, Any] | None], _Partition
                  shuffle_buffer: int = 256, seed: int = 0, rank: int | None = None,
                  world_size: int | None = None, spec: ImageSpec | None = None, image_dtype: str = "float32",
                  on_error: str = "raise", cache_bytes: int | str = "auto", decoder: str = "auto",
-                 builder: str | None = None, reuse_buffers: int = DEFAULT_MAX_SLOTS) -> None:
+                 builder: str | None = None, reuse_buffers: int = DEFAULT_MAX_SLOTS, verify: bool = True) -> None:
         _PartitionSamples.__init__(self, partition, root, spec, image_dtype, on_error, cache_bytes, decoder, builder,
-                                   reuse_buffers)
+                                   reuse_buffers, verify)
         if batch_size < 1:
             raise ValueError(f"batch_size must be at least 1, got {batch_size}")
         self.batch_size = batch_size
