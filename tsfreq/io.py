@@ -163,7 +163,13 @@ def _describe(exc: OSError) -> str:
         errno.ENOTDIR: "a path component is a file, not a folder",
         errno.EEXIST: "a file is in the way",
     }
-    return reasons.get(exc.errno or 0, exc.strerror or type(exc).__name__)
+    if exc.errno in reasons:
+        return reasons[exc.errno]
+    text = str(exc).lower()  # pyarrow's I/O errors carry the reason in the text, not in errno
+    for code, phrase in ((errno.ENOSPC, "no space left"), (errno.EROFS, "read-only"), (errno.EACCES, "permission")):
+        if phrase in text:
+            return reasons[code]
+    return exc.strerror or (str(exc).splitlines() or [type(exc).__name__])[0]
 
 
 @contextlib.contextmanager

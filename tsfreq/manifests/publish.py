@@ -100,8 +100,8 @@ def _check_out(out: Path) -> None:
 def acquire_lock(out: Path, command: str = "build-manifest") -> OutLock:
     """Take the lock of ``out`` (created if needed) or fail naming who holds it."""
     out = Path(out)
-    _check_out(out)
     with output_errors(out, "locking"):
+        _check_out(out)
         out.mkdir(parents=True, exist_ok=True)
         path = out / LOCK_NAME
         holder = {

@@ -243,8 +243,8 @@ def _check_release_bytes(out: Path, release: dict[str, Any], bundle: bool, fail:
     datasets = {p["dataset"] for p in release.get("partitions", []) if isinstance(p, dict) and "dataset" in p}
     try:
         expected = release_record(sources, {d: timeline_dir(out, d) for d in datasets})
-    except (InputError, KeyError, TypeError, OSError) as exc:
-        fail(f"release.json cannot be rebuilt from the sidecars ({exc})")
+    except (InputError, KeyError, TypeError, ValueError, OSError) as exc:
+        fail(f"cannot be rebuilt from the sidecars ({exc})")
         return
     expected["tsfreq_version"] = release.get("tsfreq_version")  # informational; checked against the sidecars
     if bundle:  # a bundle leaves the timeline Parquet files out; their recorded sha256 stands
@@ -263,7 +263,12 @@ def verify_hashes(out: Path, bundle: bool | None = None) -> VerifyReport:
     """
     if bundle is None:
         bundle = (Path(out) / "CARD.md").is_file()
-    release = load_release(out)
+    try:
+        release = load_release(out)
+    except InputError as exc:
+        if (Path(out) / "release.json").is_file():  # there, but broken: a failed check, not bad usage
+            return VerifyReport(failures=[f"release.json: {exc}"])
+        raise
     report = VerifyReport()
     listed = {p.get("path"): p for p in release.get("partitions", []) if isinstance(p, dict)}
     on_disk = set(list_partitions(out))

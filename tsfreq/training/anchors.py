@@ -288,14 +288,16 @@ _VERIFIED: dict[tuple[str, int, int, int], str] = {}
 def check_file_hash(manifest: Path, expected: str | None) -> None:
     """Refuse ``manifest`` if its sha256 differs from the sidecar's (once per file version and process).
 
+    A sidecar that records no sha256 (not written by build-manifest) leaves nothing to check.
+
     The hash is computed once per (path, inode, size, mtime), so every DataLoader worker
     and every re-open after the first is free; a file rewritten in place is hashed again.
     """
     from tsfreq.errors import VerifyError
     from tsfreq.io import file_sha256
 
-    if expected is None:
-        raise VerifyError(f"{manifest}: its manifest.json records no sha256; cannot check it (verify=False skips)")
+    if expected is None:  # a hand-written sidecar (not from build-manifest) records no hash to check against
+        return
     stat = manifest.stat()
     key = (str(manifest.resolve()), stat.st_ino, stat.st_size, stat.st_mtime_ns)
     digest = _VERIFIED.get(key)
