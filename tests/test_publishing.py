@@ -308,3 +308,14 @@ def test_outputs_get_the_umask_modes(tmp_path: Path) -> None:
     for path in [out, *out.rglob("*")]:
         mode = stat.S_IMODE(path.stat().st_mode)
         assert mode == (0o750 if path.is_dir() else 0o640), (path, oct(mode))
+
+
+def test_partitions_from_other_inputs_are_refused_without_clean(first_build: Path, tmp_path: Path) -> None:
+    out = copy_of(first_build, tmp_path)
+    options = BuildOptions("pave", [10.0], out, models=["autovla"])
+    options.index.val_fraction = 0.5  # another split assignment: another timeline
+    with pytest.raises(OptionError, match="was built from other inputs"):
+        build_manifests(options)
+    options.clean = True
+    build_manifests(options)
+    assert all("/model=autovla/" in p for p in list_partitions(out)) and verify_release(out).ok

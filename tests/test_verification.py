@@ -400,3 +400,15 @@ def test_a_low_kept_share_warns_with_the_top_reasons() -> None:
     (warning,) = yield_warnings(parts)
     assert "kept 1 of 96 anchors" in warning and "nonfinite_state=90" in warning
     assert "no_native_frame" not in warning  # Sample_f drops do not count against the data
+
+
+def test_a_build_with_a_contracts_file_rebuilds_from_its_records(tmp_path: Path) -> None:
+    from tsfreq.manifests.verify import verify_rebuild
+
+    contracts = tmp_path / "mine.toml"
+    contracts.write_text('[short]\nextends = "e2edriver"\nfuture_steps = 8\n')
+    out = tmp_path / "m"
+    build_manifests(BuildOptions("pave", [10.0], out, models=["short"], contracts_file=contracts))
+    contracts.unlink()  # the file is gone: the sidecars' contract records are enough
+    report = verify_rebuild(out)
+    assert report.ok and report.checked == 2, report.failures

@@ -266,6 +266,9 @@ def run_query(con: duckdb.DuckDBPyConnection, sql: str) -> pa.Table:
                          f"allowed, got {kind.name}")
     try:
         return con.sql(sql).to_arrow_table()
+    except duckdb.PermissionException as exc:
+        raise QueryError(f"query: {_first_line(exc)} (the query reads only the manifest folder's own files; "
+                         "pass --allow-files to read others)") from None
     except duckdb.Error as exc:
         raise QueryError(f"query: {_first_line(exc)}; relations: {', '.join(view_names(con))}") from None
 
