@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import json
 import math
-import re
 import shutil
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -40,6 +39,18 @@ from tsfreq.io import PartitionWriter, atomic_write_json, file_sha256, output_er
 from tsfreq.manifests.assemble import assemble
 from tsfreq.manifests.contracts import Contract, resolve_contracts
 from tsfreq.manifests.hashing import content_hash_parquet
+from tsfreq.manifests.layout import (
+    DROPPED_FILE,
+    MANIFEST_FILE,
+    RELEASE_FILE,
+    SIDECAR_FILE,
+    dataset_of,
+    list_partitions,
+    parse_partition,
+    partition_path,
+    sort_key,
+    timeline_rel,
+)
 from tsfreq.manifests.publish import PublishPlan, fault_point, locked, new_stage, publish, recover
 from tsfreq.manifests.sampling import (
     DEFAULT_TOLERANCE_FACTOR,
@@ -54,6 +65,8 @@ from tsfreq.schema import DROPPED, MANIFEST, MANIFEST_SCHEMA_VERSION, TIMELINE_S
 from tsfreq.timeline import native_rate_hz, timeline_dir, write_index
 
 TRAIN, VAL = "train", "val"
+__all__ = ["BuildOptions", "BuildReport", "PartitionSummary", "build_manifests", "list_partitions", "parse_hz",
+           "partition_path", "release_record", "write_release"]  # layout names re-exported for callers
 TIMELINE_FILES = ("timeline.parquet", "poses.parquet", "index.json", "build.json")
 """The files of OUT/timeline/dataset=<d>/ whose sha256 release.json records."""
 MAX_FREQUENCIES = 256
@@ -213,10 +226,6 @@ class BuildReport:
     notes: list[str] = field(default_factory=list)  # recovery, lock take-over, partitions removed
 
 
-def partition_path(dataset: str, model: str, split: str, hz: float) -> str:
-    return f"dataset={dataset}/model={model}/split={split}/hz={canonical_hz(hz)}"
-
-
 def _resolve_root(options: BuildOptions) -> Path:
     if options.root is not None:
         return options.root
@@ -268,15 +277,11 @@ def build_manifests(options: BuildOptions, progress: Any = None) -> BuildReport:
                 report = _build_into(stage, out, options, contracts, plan, result, info.camera_roles, progress)
                 report.native_hz, report.notes = native, notes + report.notes
                 fault_point("stage")
-                moves = (timeline_rel(options.dataset), *[p.path for p in report.partitions], "release.json")
+                moves = (timeline_rel(options.dataset), *[p.path for p in report.partitions], RELEASE_FILE)
                 publish(out, stage, PublishPlan(moves, tuple(report.removed)))
             finally:
                 shutil.rmtree(stage, ignore_errors=True)
     return report
-
-
-def timeline_rel(dataset: str) -> str:
-    return timeline_dir(Path(), dataset).as_posix()
 
 
 @dataclass
@@ -305,8 +310,8 @@ def _build_into(
                 for hz in hz_list:
                     rel = partition_path(options.dataset, contract.name, split, hz)
                     writers[rel] = (
-                        PartitionWriter(stage / rel / "manifest.parquet", MANIFEST),
-                        PartitionWriter(stage / rel / "dropped.parquet", DROPPED),
+                        PartitionWriter(stage / rel / MANIFEST_FILE, MANIFEST),
+                        PartitionWriter(stage / rel / DROPPED_FILE, DROPPED),
                     )
                     partitions.append((rel, contract, hz, split))
         splits = pl.from_arrow(timeline.select(["split"]))
@@ -331,9 +336,9 @@ def _build_into(
     removed, notes = _reconcile(out, options, summaries, inputs)
     sources = {rel: out / rel for rel in list_partitions(out) if rel not in removed}
     sources.update({p.path: stage / p.path for p in summaries})
-    timelines = {d: timeline_dir(out, d) for d in {_dataset_of(r) for r in sources}}
+    timelines = {d: timeline_dir(out, d) for d in {dataset_of(r) for r in sources}}
     timelines[options.dataset] = stage / timeline_rel(options.dataset)
-    atomic_write_json(stage / "release.json", release_record(sources, timelines))
+    atomic_write_json(stage / RELEASE_FILE, release_record(sources, timelines))
     return _StagedBuild(out=out, dataset=options.dataset, native_hz=float("nan"), frames=timeline.num_rows,
                         scenes=index_record["scenes"], skipped=dict(result.skipped), partitions=summaries,
                         warnings=warnings, notes=notes, removed=removed)
@@ -364,10 +369,6 @@ def yield_warnings(summaries: list[PartitionSummary]) -> list[str]:
     return warnings
 
 
-def _dataset_of(rel: str) -> str:
-    return rel.split("/", 1)[0].removeprefix("dataset=")
-
-
 def _read_sidecar(path: Path) -> dict[str, Any]:
     try:
         value = json.loads(path.read_text())
@@ -389,15 +390,15 @@ def _reconcile(
     """
     built = {p.path for p in summaries}
     new_val = {p.model: p.hz for p in summaries if p.split == VAL}
-    existing = [r for r in list_partitions(out) if _dataset_of(r) == options.dataset and r not in built]
+    existing = [r for r in list_partitions(out) if dataset_of(r) == options.dataset and r not in built]
     if options.clean:
         return existing, [f"removed {rel} (--clean: not produced by this build)" for rel in existing]
     conflicts = []
     for rel in existing:
-        sidecar = _read_sidecar(out / rel / "manifest.json")
+        sidecar = _read_sidecar(out / rel / SIDECAR_FILE)
         part = sidecar.get("partition", {})
         if part.get("split") == VAL and part.get("model") in new_val:
-            trains = [r for r in existing if f"/model={part['model']}/split={TRAIN}/" in r]
+            trains = [r for r in existing if parse_partition(r).model == part["model"] and parse_partition(r).split == TRAIN]
             conflicts.append(
                 f"{rel} is {part['model']}'s val set and this build's is hz={new_val[part['model']]}; "
                 f"train partitions built against the old one: {', '.join(trains) or 'none'} "
@@ -489,12 +490,12 @@ def _build_chunk(
 def _finish_partition(
     folder: Path, rel: str, options: BuildOptions, contract: Contract, hz: float, split: str, inputs: dict[str, Any],
 ) -> PartitionSummary:
-    dropped = pq.read_table(folder / "dropped.parquet", columns=["reason"])
+    dropped = pq.read_table(folder / DROPPED_FILE, columns=["reason"])
     reasons = pl.from_arrow(dropped)
     assert isinstance(reasons, pl.DataFrame)
     by_reason = {r: int(c) for r, c in reasons.group_by("reason").len().sort("reason").iter_rows()}
-    rows = pq.ParquetFile(folder / "manifest.parquet").metadata.num_rows
-    mhash = content_hash_parquet(folder / "manifest.parquet")
+    rows = pq.ParquetFile(folder / MANIFEST_FILE).metadata.num_rows
+    mhash = content_hash_parquet(folder / MANIFEST_FILE)
     record = {
         "tsfreq_version": __version__,
         "manifest_schema_version": MANIFEST_SCHEMA_VERSION,
@@ -504,41 +505,15 @@ def _finish_partition(
         "dropped_rows": dropped.num_rows,
         "dropped_by_reason": by_reason,
         "content_hash": mhash,
-        "dropped_content_hash": content_hash_parquet(folder / "dropped.parquet"),
-        "files": {
-            "manifest.parquet": file_sha256(folder / "manifest.parquet"),
-            "dropped.parquet": file_sha256(folder / "dropped.parquet"),
-        },
+        "dropped_content_hash": content_hash_parquet(folder / DROPPED_FILE),
+        "files": {name: file_sha256(folder / name) for name in (MANIFEST_FILE, DROPPED_FILE)},
         "options": options.as_record(),
         "contract": contract.as_record(),
         "inputs": inputs,
     }
-    atomic_write_json(folder / "manifest.json", record)
+    atomic_write_json(folder / SIDECAR_FILE, record)
     return PartitionSummary(rel, options.dataset, contract.name, split, canonical_hz(hz), rows,
                             dropped.num_rows, mhash, by_reason)
-
-
-_PARTITION = re.compile(r"^dataset=[^/]+/model=[^/]+/split=[^/]+/hz=[^/]+$")
-
-
-def list_partitions(out: Path) -> list[str]:
-    """Partition folders under ``out`` (relative paths), sorted with frequencies in numeric order."""
-    found = []
-    for sidecar in out.glob("dataset=*/model=*/split=*/hz=*/manifest.json"):
-        rel = sidecar.parent.relative_to(out).as_posix()
-        if _PARTITION.match(rel):
-            found.append(rel)
-
-    return sorted(found, key=_partition_key)
-
-
-def _partition_key(rel: str) -> tuple[str, float]:
-    """Sort key of a partition path: frequencies in numeric order."""
-    head, hz = rel.rsplit("/hz=", 1)
-    try:
-        return head, float(hz)
-    except ValueError:
-        return head, float("inf")
 
 
 def release_record(sources: dict[str, Path], timelines: dict[str, Path]) -> dict[str, Any]:
@@ -550,8 +525,8 @@ def release_record(sources: dict[str, Path], timelines: dict[str, Path]) -> dict
     """
     partitions = []
     datasets: dict[str, Any] = {}
-    for rel in sorted(sources, key=_partition_key):
-        sidecar_path = sources[rel] / "manifest.json"
+    for rel in sorted(sources, key=sort_key):
+        sidecar_path = sources[rel] / SIDECAR_FILE
         sidecar = _read_sidecar(sidecar_path)
         partitions.append(
             {
@@ -561,7 +536,7 @@ def release_record(sources: dict[str, Path], timelines: dict[str, Path]) -> dict
                 "dropped_rows": sidecar["dropped_rows"],
                 "content_hash": sidecar["content_hash"],
                 "dropped_content_hash": sidecar["dropped_content_hash"],
-                "files": {**sidecar["files"], "manifest.json": file_sha256(sidecar_path)},
+                "files": {**sidecar["files"], SIDECAR_FILE: file_sha256(sidecar_path)},
             }
         )
         name = sidecar["partition"]["dataset"]
@@ -590,6 +565,6 @@ def release_record(sources: dict[str, Path], timelines: dict[str, Path]) -> dict
 def write_release(out: Path) -> dict[str, Any]:
     """Rewrite ``out/release.json`` from every partition sidecar and timeline folder present in ``out``."""
     sources = {rel: out / rel for rel in list_partitions(out)}
-    release = release_record(sources, {d: timeline_dir(out, d) for d in {_dataset_of(r) for r in sources}})
-    atomic_write_json(out / "release.json", release)
+    release = release_record(sources, {d: timeline_dir(out, d) for d in {dataset_of(r) for r in sources}})
+    atomic_write_json(out / RELEASE_FILE, release)
     return release

@@ -33,6 +33,7 @@ from typing import Any
 
 from tsfreq.errors import InputError, OptionError, VerifyError
 from tsfreq.io import file_sha256, output_errors, temp_file
+from tsfreq.manifests.layout import PARTITION_FILE_PATTERN, PARTITION_FILES, RELEASE_FILE, timeline_rel
 from tsfreq.manifests.verify import (
     VerifyReport,
     load_release,
@@ -44,9 +45,9 @@ from tsfreq.manifests.verify import (
 CARD_NAME = "CARD.md"
 ARCHIVE_MTIME = 0  # every member's mtime: the bytes must not depend on when files were written
 ARCHIVE_MEMBER = re.compile(
-    r"^(release\.json|CARD\.md"
+    rf"^({re.escape(RELEASE_FILE)}|{re.escape(CARD_NAME)}"
     r"|timeline/dataset=[^/]+/(index|build)\.json"
-    r"|dataset=[^/]+/model=[^/]+/split=[^/]+/hz=[^/]+/(manifest\.parquet|dropped\.parquet|manifest\.json))$"
+    rf"|{PARTITION_FILE_PATTERN})$"
 )
 """The only paths a bundle may contain (no links, folders or anything outside the layout)."""
 MAX_MEMBERS = 200_000
@@ -66,14 +67,14 @@ class BundleSummary:
 
 def bundle_members(out: Path, release: dict[str, Any]) -> list[str]:
     """Relative paths of every file a bundle of ``out`` holds (the card excluded), sorted."""
-    members = ["release.json"]
+    members = [RELEASE_FILE]
     for dataset in sorted(release.get("datasets", {})):
         for name in ("index.json", "build.json"):
-            rel = f"timeline/dataset={dataset}/{name}"
+            rel = f"{timeline_rel(dataset)}/{name}"
             if (out / rel).is_file():
                 members.append(rel)
     for entry in release["partitions"]:
-        members.extend(f"{entry['path']}/{name}" for name in ("manifest.parquet", "dropped.parquet", "manifest.json"))
+        members.extend(f"{entry['path']}/{name}" for name in PARTITION_FILES)
     return sorted(members)
 
 
@@ -94,7 +95,7 @@ def render_card(out: Path, release: dict[str, Any]) -> str:
     ]
     for dataset, meta in sorted(release.get("datasets", {}).items()):
         inputs = meta.get("inputs", {})
-        index_path = out / "timeline" / f"dataset={dataset}" / "index.json"
+        index_path = out / timeline_rel(dataset) / "index.json"
         index = json.loads(index_path.read_text()) if index_path.is_file() else {}
         lines += [f"## Dataset `{dataset}`", ""]
         if index:
@@ -216,7 +217,7 @@ def extract_bundle(archive: Path, dest: Path, max_members: int = MAX_MEMBERS,
                     raise InputError(f"{archive}: members hold more than {max_bytes} bytes in all; refused")
                 seen.add(member.name)
                 members.append(member)
-            if "release.json" not in seen:
+            if RELEASE_FILE not in seen:
                 raise InputError(f"{archive}: no release.json (is this a `tsfreq release` bundle?)")
             for member in members:
                 target = dest / member.name

@@ -35,7 +35,14 @@ import pyarrow as pa
 
 from tsfreq.errors import InputError, OptionError, VerifyError
 from tsfreq.io import file_sha256
-from tsfreq.manifests.builder import list_partitions
+from tsfreq.manifests.layout import (
+    DROPPED_FILE,
+    KEYS,
+    MANIFEST_FILE,
+    PARQUET_FILES,
+    SIDECAR_FILE,
+    list_partitions,
+)
 from tsfreq.manifests.verify import load_release
 from tsfreq.schema import DROPPED, MANIFEST, TIMELINE
 from tsfreq.timeline import timeline_dir
@@ -46,7 +53,7 @@ class QueryError(OptionError):
 
 
 STATS_VIEW = "stats"
-PARTITION_KEYS = ("dataset", "model", "split", "hz")
+PARTITION_KEYS = KEYS
 PARTITION_TYPES = {"dataset": "VARCHAR", "model": "VARCHAR", "split": "VARCHAR", "hz": "DOUBLE"}
 """Types of the partition-path keys: ``hz`` is DOUBLE so that 7.5 Hz and 10 Hz share a column."""
 
@@ -93,7 +100,7 @@ def load_folder(out: Path) -> ManifestFolder:
     if failures:
         shown = "; ".join(failures[:5]) + (f"; and {len(failures) - 5} more" if len(failures) > 5 else "")
         raise VerifyError(f"{out}: {len(failures)} partition file check(s) failed: {shown} (run `tsfreq verify`)")
-    sidecars = {rel: json.loads((out / rel / "manifest.json").read_text()) for rel in listed}
+    sidecars = {rel: json.loads((out / rel / SIDECAR_FILE).read_text()) for rel in listed}
     return ManifestFolder(out, release, sidecars)
 
 
@@ -110,15 +117,15 @@ def check_partition_files(out: Path, release: dict[str, Any]) -> list[str]:
         failures.append(f"{rel}: partition on disk but not in release.json")
     for rel, entry in sorted(listed.items()):
         folder = out / rel
-        sidecar_path = folder / "manifest.json"
+        sidecar_path = folder / SIDECAR_FILE
         if not sidecar_path.is_file():
             failures.append(f"{rel}: listed in release.json but missing")
             continue
-        if file_sha256(sidecar_path) != entry["files"].get("manifest.json"):
+        if file_sha256(sidecar_path) != entry["files"].get(SIDECAR_FILE):
             failures.append(f"{rel}: manifest.json differs from the sha256 in release.json")
             continue
         sidecar = json.loads(sidecar_path.read_text())
-        for name in ("manifest.parquet", "dropped.parquet"):
+        for name in PARQUET_FILES:
             path = folder / name
             if not path.is_file():
                 failures.append(f"{rel}: {name} missing")
@@ -218,8 +225,8 @@ def _create_relations(con: duckdb.DuckDBPyConnection, folder: ManifestFolder) ->
     """The base relations stats.sql builds on: manifests, dropped, timeline, partitions; returns the files read."""
     base = folder.out.resolve()
     rels = sorted(folder.sidecars)
-    con.execute(_parquet_view("manifests", [base / r / "manifest.parquet" for r in rels], MANIFEST.names, PARTITION_KEYS))
-    con.execute(_parquet_view("dropped", [base / r / "dropped.parquet" for r in rels], DROPPED.names, PARTITION_KEYS))
+    con.execute(_parquet_view("manifests", [base / r / MANIFEST_FILE for r in rels], MANIFEST.names, PARTITION_KEYS))
+    con.execute(_parquet_view("dropped", [base / r / DROPPED_FILE for r in rels], DROPPED.names, PARTITION_KEYS))
     timelines = [timeline_dir(base, d) / "timeline.parquet" for d in folder.datasets]
     timelines = [t for t in timelines if t.is_file()]
     if timelines:
@@ -229,7 +236,7 @@ def _create_relations(con: duckdb.DuckDBPyConnection, folder: ManifestFolder) ->
     con.register("_partitions", partitions_table(folder))
     con.execute("CREATE TABLE partitions AS SELECT * FROM _partitions")
     con.unregister("_partitions")
-    return [*(base / r / f for r in rels for f in ("manifest.parquet", "dropped.parquet")), *timelines]
+    return [*(base / r / f for r in rels for f in PARQUET_FILES), *timelines]
 
 
 def view_names(con: duckdb.DuckDBPyConnection) -> list[str]:

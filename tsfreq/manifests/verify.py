@@ -42,11 +42,19 @@ from tsfreq.manifests.builder import (
     release_record,
 )
 from tsfreq.manifests.hashing import content_hash
+from tsfreq.manifests.layout import (
+    DROPPED_FILE,
+    MANIFEST_FILE,
+    PARQUET_FILES,
+    RELEASE_FILE,
+    SIDECAR_FILE,
+    parse_partition,
+    timeline_rel,
+)
 from tsfreq.manifests.publish import JOURNAL_NAME, lock_holder, locked, recover
 from tsfreq.manifests.sampling import canonical_hz
 from tsfreq.timeline import timeline_dir
 
-PARQUET_FILES = ("manifest.parquet", "dropped.parquet")
 BUNDLE_OMITS = ("timeline.parquet", "poses.parquet")
 """Timeline files a release bundle leaves out (their sha256 stays in release.json)."""
 
@@ -65,7 +73,7 @@ class VerifyReport:
 def load_release(out: Path) -> dict[str, Any]:
     if not out.is_dir():
         raise InputError(f"{out}: manifest folder not found")
-    path = out / "release.json"
+    path = out / RELEASE_FILE
     if not path.is_file():
         raise InputError(f"{path}: no release.json (is {out} a tsfreq manifest folder?)")
     try:
@@ -94,10 +102,6 @@ def recover_before_reading(out: Path) -> list[str]:
         return [*lock.notes, *recover(out)]
 
 
-def _keys_of(rel: str) -> dict[str, str]:
-    return dict(part.split("=", 1) for part in rel.split("/"))
-
-
 def _in_file_values(table: pa.Table, column: str) -> list[Any]:
     return pc.unique(table[column]).to_pylist() if column in table.column_names else []
 
@@ -105,8 +109,8 @@ def _in_file_values(table: pa.Table, column: str) -> list[Any]:
 def _check_partition(out: Path, rel: str, entry: dict[str, Any], release: dict[str, Any],
                      fail: Callable[[str], None]) -> None:
     folder = out / rel
-    sidecar_path = folder / "manifest.json"
-    if file_sha256(sidecar_path) != entry.get("files", {}).get("manifest.json"):
+    sidecar_path = folder / SIDECAR_FILE
+    if file_sha256(sidecar_path) != entry.get("files", {}).get(SIDECAR_FILE):
         fail("manifest.json differs from the sha256 in release.json")
     try:
         sidecar = json.loads(sidecar_path.read_text())
@@ -114,7 +118,7 @@ def _check_partition(out: Path, rel: str, entry: dict[str, Any], release: dict[s
     except (ValueError, AssertionError):
         fail("manifest.json is not a JSON object")
         return
-    keys = _keys_of(rel)
+    keys = parse_partition(rel).as_record()
     part = sidecar.get("partition", {})
     if part != keys:
         fail(f"manifest.json names partition {part}, the folder is {keys}")
@@ -137,11 +141,11 @@ def _check_partition(out: Path, rel: str, entry: dict[str, Any], release: dict[s
         except Exception as exc:  # a corrupt file is a verify failure, reported by name
             fail(f"{name} cannot be read ({exc})")
             continue
-        hash_key = "content_hash" if name == "manifest.parquet" else "dropped_content_hash"
+        hash_key = "content_hash" if name == MANIFEST_FILE else "dropped_content_hash"
         if content_hash(tables[name]) != sidecar.get(hash_key):
             fail(f"{name} content hash does not match")
-    if "manifest.parquet" in tables:
-        manifest = tables["manifest.parquet"]
+    if MANIFEST_FILE in tables:
+        manifest = tables[MANIFEST_FILE]
         if manifest.num_rows != sidecar.get("rows"):
             fail(f"manifest.parquet has {manifest.num_rows} rows, manifest.json says {sidecar.get('rows')}")
         for column in ("dataset", "model", "split"):
@@ -151,8 +155,8 @@ def _check_partition(out: Path, rel: str, entry: dict[str, Any], release: dict[s
         hz_values = sorted({canonical_hz(v) for v in _in_file_values(manifest, "hz")})
         if hz_values and hz_values != [keys["hz"]]:
             fail(f"manifest.parquet column hz holds {hz_values}, the partition is {keys['hz']!r}")
-    if "dropped.parquet" in tables:
-        dropped = tables["dropped.parquet"]
+    if DROPPED_FILE in tables:
+        dropped = tables[DROPPED_FILE]
         if dropped.num_rows != sidecar.get("dropped_rows"):
             fail(f"dropped.parquet has {dropped.num_rows} rows, manifest.json says {sidecar.get('dropped_rows')}")
         counts = pc.value_counts(dropped["reason"]).to_pylist() if dropped.num_rows else []
@@ -251,7 +255,7 @@ def _check_release_bytes(out: Path, release: dict[str, Any], bundle: bool, fail:
         for name, meta in expected["datasets"].items():
             recorded = release.get("datasets", {}).get(name, {}).get("files", {})
             meta["files"].update({f: recorded[f] for f in BUNDLE_OMITS if f in recorded})
-    if canonical_json(expected) != (out / "release.json").read_bytes():
+    if canonical_json(expected) != (out / RELEASE_FILE).read_bytes():
         fail("differs from what its partition sidecars and timeline files give (was it edited?)")
 
 
@@ -266,7 +270,7 @@ def verify_hashes(out: Path, bundle: bool | None = None) -> VerifyReport:
     try:
         release = load_release(out)
     except InputError as exc:
-        if (Path(out) / "release.json").is_file():  # there, but broken: a failed check, not bad usage
+        if (Path(out) / RELEASE_FILE).is_file():  # there, but broken: a failed check, not bad usage
             return VerifyReport(failures=[f"release.json: {exc}"])
         raise
     report = VerifyReport()
@@ -286,11 +290,11 @@ def verify_hashes(out: Path, bundle: bool | None = None) -> VerifyReport:
             continue
         _check_partition(out, path, entry, release, failer(path))
         with contextlib.suppress(ValueError, AttributeError):
-            version = json.loads((out / path / "manifest.json").read_text()).get("tsfreq_version")
+            version = json.loads((out / path / SIDECAR_FILE).read_text()).get("tsfreq_version")
             if version is not None:
                 versions.add(str(version))
     for name, meta in sorted(release.get("datasets", {}).items()):
-        _check_timeline(out, name, meta, bundle, failer(f"timeline/dataset={name}"))
+        _check_timeline(out, name, meta, bundle, failer(timeline_rel(name)))
     if versions and release.get("tsfreq_version") not in versions:
         report.failures.append(f"release.json: tsfreq_version {release.get('tsfreq_version')!r} is not the version "
                                f"that built any partition ({sorted(map(str, versions))})")
@@ -334,7 +338,7 @@ def verify_rebuild(out: Path, roots: dict[str, Path] | None = None) -> VerifyRep
     sidecars: dict[str, dict[str, Any]] = {}
     for entry in release.get("partitions", []):
         rel = entry["path"]
-        sidecars[rel] = json.loads((out / rel / "manifest.json").read_text())
+        sidecars[rel] = json.loads((out / rel / SIDECAR_FILE).read_text())
         groups.setdefault(canonical_json(sidecars[rel]["options"]), []).append(rel)
     for key, rels in sorted(groups.items()):
         record = json.loads(key)

@@ -21,6 +21,7 @@ import pyarrow.parquet as pq
 
 from tsfreq.errors import InputError
 from tsfreq.manifests.contracts import Contract, load_contracts
+from tsfreq.manifests.layout import MANIFEST_FILE, SIDECAR_FILE, partition_out, timeline_rel
 from tsfreq.schema import COMMANDS, TRAJECTORY_FIELDS
 
 TRAJECTORY_COLUMNS = {name: i for i, name in enumerate(TRAJECTORY_FIELDS)}
@@ -320,7 +321,7 @@ def open_partition(path: Path | str, verify: bool = True) -> Partition:
     (:func:`check_file_hash`, a :class:`~tsfreq.errors.VerifyError` otherwise).
     """
     path = Path(path)
-    manifest = path / "manifest.parquet" if path.is_dir() else path
+    manifest = path / MANIFEST_FILE if path.is_dir() else path
     if not manifest.is_file():
         raise InputError(f"{path}: no manifest.parquet (expected a partition folder "
                          "OUT/dataset=<d>/model=<m>/split=<s>/hz=<f> or its manifest.parquet)")
@@ -328,14 +329,14 @@ def open_partition(path: Path | str, verify: bool = True) -> Partition:
         meta = pq.ParquetFile(manifest).metadata
     except (OSError, pa.ArrowInvalid) as exc:
         raise InputError(f"{manifest}: not a readable Parquet file ({exc})") from exc
-    sidecar = manifest.parent / "manifest.json"
+    sidecar = manifest.parent / SIDECAR_FILE
     head = pq.ParquetFile(manifest).read_row_group(0, columns=["model", "dataset"]) if meta.num_row_groups else None
     model = head.column("model")[0].as_py() if head is not None and head.num_rows else None
     dataset = head.column("dataset")[0].as_py() if head is not None and head.num_rows else None
     if sidecar.is_file():
         record = json.loads(sidecar.read_text())
         if verify:
-            check_file_hash(manifest, record.get("files", {}).get("manifest.parquet"))
+            check_file_hash(manifest, record.get("files", {}).get(MANIFEST_FILE))
         contract = contract_from_record(record["contract"])
         model = model or record["partition"]["model"]
         dataset = dataset or record["partition"]["dataset"]
@@ -359,10 +360,10 @@ def resolve_root(partition: Partition, root: Path | str | None) -> Path:
     if root is not None:
         return Path(root)
     try:
-        out = partition.manifest.parent.parents[3]
+        out = partition_out(partition.manifest.parent)
     except IndexError:
         out = None
-    build = out / "timeline" / f"dataset={partition.dataset}" / "build.json" if out is not None else None
+    build = out / timeline_rel(partition.dataset) / "build.json" if out is not None else None
     if build is not None and build.is_file() and json.loads(build.read_text()).get("source") == "bundled-sample":
         from tsfreq.sample_data import bundled_root
 

@@ -1,0 +1,115 @@
+"""The layout of a manifest folder, formatted and parsed here and nowhere else.
+
+Owns the partition path ``dataset=<d>/model=<m>/split=<s>/hz=<f>`` (frequencies in
+:func:`~tsfreq.manifests.sampling.canonical_hz` spelling), the names of the files in a
+partition and at the top of ``OUT``, and the listing and ordering of the partitions of a
+folder (the timeline folder ``timeline/dataset=<d>`` is named by the core module
+:mod:`tsfreq.timeline`, which writes it). Every module that builds, reads, verifies or bundles a manifest folder goes
+through these functions, so changing the layout is a change to this module only.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+from tsfreq.manifests.sampling import canonical_hz
+from tsfreq.timeline import timeline_dir
+
+KEYS = ("dataset", "model", "split", "hz")
+"""The partition keys, in path order."""
+MANIFEST_FILE = "manifest.parquet"
+DROPPED_FILE = "dropped.parquet"
+SIDECAR_FILE = "manifest.json"
+PARQUET_FILES = (MANIFEST_FILE, DROPPED_FILE)
+PARTITION_FILES = (MANIFEST_FILE, DROPPED_FILE, SIDECAR_FILE)
+"""Every file a partition folder holds."""
+RELEASE_FILE = "release.json"
+
+PARTITION_PATTERN = re.compile(
+    r"^dataset=(?P<dataset>[^/]+)/model=(?P<model>[^/]+)/split=(?P<split>[^/]+)/hz=(?P<hz>[^/]+)$"
+)
+"""A partition path relative to ``OUT``."""
+PARTITION_FILE_PATTERN = (
+    r"dataset=[^/]+/model=[^/]+/split=[^/]+/hz=[^/]+/(" + "|".join(re.escape(f) for f in PARTITION_FILES) + ")"
+)
+"""A file of a partition, relative to ``OUT`` (a regular-expression fragment, for bundle members)."""
+
+
+@dataclass(frozen=True)
+class PartitionKey:
+    """The four keys of one partition; ``hz`` in its canonical spelling (``"7.5"``)."""
+
+    dataset: str
+    model: str
+    split: str
+    hz: str
+
+    @property
+    def path(self) -> str:
+        """The partition's folder relative to ``OUT``."""
+        return f"dataset={self.dataset}/model={self.model}/split={self.split}/hz={self.hz}"
+
+    @property
+    def hz_value(self) -> float:
+        return float(self.hz)
+
+    def as_record(self) -> dict[str, str]:
+        return {"dataset": self.dataset, "model": self.model, "split": self.split, "hz": self.hz}
+
+
+def partition_key(dataset: str, model: str, split: str, hz: float | str) -> PartitionKey:
+    """The key of a partition; a float ``hz`` is spelled canonically."""
+    return PartitionKey(dataset, model, split, hz if isinstance(hz, str) else canonical_hz(hz))
+
+
+def partition_path(dataset: str, model: str, split: str, hz: float | str) -> str:
+    """``dataset=<d>/model=<m>/split=<s>/hz=<f>``."""
+    return partition_key(dataset, model, split, hz).path
+
+
+def parse_partition(rel: str) -> PartitionKey:
+    """The keys of a partition path (relative to ``OUT``); ValueError if it is not one."""
+    match = PARTITION_PATTERN.match(rel)
+    if match is None:
+        raise ValueError(f"{rel!r} is not a partition path (dataset=<d>/model=<m>/split=<s>/hz=<f>)")
+    return PartitionKey(**match.groupdict())
+
+
+def is_partition_path(rel: str) -> bool:
+    return PARTITION_PATTERN.match(rel) is not None
+
+
+def dataset_of(rel: str) -> str:
+    """The dataset of a partition path."""
+    return parse_partition(rel).dataset
+
+
+def sort_key(rel: str) -> tuple[str, float]:
+    """Partitions sorted by path with frequencies in numeric order (a non-numeric hz last)."""
+    head, _, hz = rel.rpartition("/hz=")
+    try:
+        return head, float(hz)
+    except ValueError:
+        return head, float("inf")
+
+
+def list_partitions(out: Path) -> list[str]:
+    """Partition folders under ``out`` that hold a sidecar (relative paths), in :func:`sort_key` order."""
+    found = []
+    for sidecar in Path(out).glob(f"dataset=*/model=*/split=*/hz=*/{SIDECAR_FILE}"):
+        rel = sidecar.parent.relative_to(out).as_posix()
+        if is_partition_path(rel):
+            found.append(rel)
+    return sorted(found, key=sort_key)
+
+
+def partition_out(folder: Path) -> Path:
+    """The manifest folder ``OUT`` a partition folder sits in (four levels up)."""
+    return Path(folder).parents[3]
+
+
+def timeline_rel(dataset: str) -> str:
+    """``timeline/dataset=<d>``: a dataset's timeline folder relative to ``OUT`` (named by :mod:`tsfreq.timeline`)."""
+    return timeline_dir(Path(), dataset).as_posix()
