@@ -210,22 +210,17 @@ def build_manifest(
 def verify(
     out: Annotated[Path, typer.Argument(help="Manifest folder or release bundle (.tar.gz)")],
     rebuild: Annotated[bool, typer.Option("--rebuild", help="Also rebuild from the inputs and compare")] = False,
-    root: Annotated[list[str] | None, typer.Option("--root", help="DATASET=DIR for rebuilds from a dataset root")] = None,
+    root: Annotated[list[str] | None, typer.Option("--root", help="DATASET=DIR to relocate a dataset root (default: the recorded one)")] = None,
     as_json: JsonOpt = False,
 ) -> None:
     """Re-hash every partition (and with --rebuild, rebuild and compare); exit 1 on any mismatch."""
 
     def work() -> Any:
-        from tsfreq.errors import OptionError
         from tsfreq.manifests.release_bundle import verify_release
+        from tsfreq.manifests.roots import parse_roots
 
-        roots = {}
-        for item in root or []:
-            if "=" not in item:
-                raise OptionError(f"--root {item!r}: use DATASET=DIR")
-            name, path = item.split("=", 1)
-            roots[name] = Path(path)
-        return verify_release(out, rebuild, roots)  # a manifest folder or a `tsfreq release` bundle
+        # a manifest folder or a `tsfreq release` bundle; roots default to the ones the build recorded
+        return verify_release(out, rebuild, parse_roots(root))
 
     report = run_guarded(work)
     for note in report.notes:

@@ -17,7 +17,8 @@ def register(app: typer.Typer) -> None:
         out: Annotated[Path, typer.Argument(help="Manifest folder (or one autovla partition folder)")],
         to: Annotated[Path, typer.Option("--to", help="Folder to write the per-sample JSON files into")],
         template: Annotated[Path | None, typer.Option("--template", help="TOML prompt template")] = None,
-        root: Annotated[Path | None, typer.Option("--root", help="Dataset root (default: the bundled sample)")] = None,
+        root: Annotated[list[str] | None, typer.Option(
+            "--root", help="DATASET=DIR (repeatable) or DIR: relocate dataset roots (default: the recorded ones)")] = None,
         as_json: Annotated[bool, typer.Option("--json", help="Print machine-readable JSON")] = False,
     ) -> None:
         """One JSON per sample in the AutoVLA input contract, plus a chat-message form."""
@@ -38,8 +39,11 @@ def register(app: typer.Typer) -> None:
                     raise InputError(f"{out}: no autovla partitions (build them with --model autovla)")
                 targets = [(out / r, to / r) for r in rels]
             done = []
+            from tsfreq.manifests.roots import parse_roots
+
+            roots = parse_roots(root)
             for partition, target in targets:
-                report = export_autovla(partition, root, target, template)
+                report = export_autovla(partition, roots or None, target, template)
                 done.append({"partition": str(partition), "to": str(target), "samples": report.samples,
                              "images_extracted": report.images_extracted})
             return done

@@ -296,7 +296,7 @@ def _build_into(
     """Write every partition, the timeline and the final release.json into ``stage``."""
     timeline = result.timeline
     index_record = write_index(result, stage / timeline_rel(options.dataset), {"index": options.index.as_record()})
-    atomic_write_json(stage / timeline_rel(options.dataset) / "build.json", options.as_record())
+    atomic_write_json(stage / timeline_rel(options.dataset) / "build.json", build_record(options))
     inputs = {
         "dataset": options.dataset,
         "fingerprint": result.fingerprint,
@@ -342,6 +342,17 @@ def _build_into(
     return _StagedBuild(out=out, dataset=options.dataset, native_hz=float("nan"), frames=timeline.num_rows,
                         scenes=index_record["scenes"], skipped=dict(result.skipped), partitions=summaries,
                         warnings=warnings, notes=notes, removed=removed)
+
+
+def build_record(options: BuildOptions) -> dict[str, Any]:
+    """``build.json``: the options (:meth:`BuildOptions.as_record`) plus the dataset root read.
+
+    The root is an absolute path (None for the bundled sample), so ``export``,
+    ``ManifestDataset`` and ``verify --rebuild`` find the inputs without being told
+    (:mod:`tsfreq.manifests.roots`). It is kept out of the sidecars, whose options stay
+    free of machine-specific paths.
+    """
+    return {**options.as_record(), "root": str(Path(options.root).resolve()) if options.root is not None else None}
 
 
 def yield_warnings(summaries: list[PartitionSummary]) -> list[str]:

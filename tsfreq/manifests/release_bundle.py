@@ -34,6 +34,7 @@ from typing import Any
 from tsfreq.errors import InputError, OptionError, VerifyError
 from tsfreq.io import file_sha256, output_errors, temp_file
 from tsfreq.manifests.layout import PARTITION_FILE_PATTERN, PARTITION_FILES, RELEASE_FILE, timeline_rel
+from tsfreq.manifests.roots import RootsLike
 from tsfreq.manifests.verify import (
     VerifyReport,
     load_release,
@@ -250,7 +251,7 @@ def verify_card(folder: Path) -> list[str]:
     return []
 
 
-def verify_release(path: Path, rebuild: bool = False, roots: dict[str, Path] | None = None) -> VerifyReport:
+def verify_release(path: Path, rebuild: bool = False, roots: RootsLike = None) -> VerifyReport:
     """``tsfreq verify``: every check on a manifest folder or a bundle, and with ``rebuild`` a rebuild.
 
     A folder whose last publish was interrupted is first recovered (reported in the notes).

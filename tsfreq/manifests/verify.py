@@ -52,6 +52,7 @@ from tsfreq.manifests.layout import (
     timeline_rel,
 )
 from tsfreq.manifests.publish import JOURNAL_NAME, lock_holder, locked, recover
+from tsfreq.manifests.roots import RootsLike, dataset_root
 from tsfreq.manifests.sampling import canonical_hz
 from tsfreq.timeline import timeline_dir
 
@@ -324,16 +325,16 @@ def contracts_toml(records: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
-def verify_rebuild(out: Path, roots: dict[str, Path] | None = None) -> VerifyReport:
+def verify_rebuild(out: Path, roots: RootsLike = None) -> VerifyReport:
     """Rebuild each recorded build from its options and compare with ``out``.
 
     Partitions are grouped by the build options in their sidecars (a folder can hold
     several builds of one dataset); each group is rebuilt with the contracts recorded in
-    its sidecars, so a build made with ``--contracts FILE`` rebuilds without the file.
+    its sidecars, so a build made with ``--contracts FILE`` rebuilds without the file. A
+    dataset built from a root is read from ``roots`` or, by default, the recorded root.
     """
     release = load_release(out)
     report = VerifyReport()
-    roots = roots or {}
     groups: dict[bytes, list[str]] = {}
     sidecars: dict[str, dict[str, Any]] = {}
     for entry in release.get("partitions", []):
@@ -343,9 +344,9 @@ def verify_rebuild(out: Path, roots: dict[str, Path] | None = None) -> VerifyRep
     for key, rels in sorted(groups.items()):
         record = json.loads(key)
         dataset = record["dataset"]
-        root = roots.get(dataset)
-        if record["source"] != "bundled-sample" and root is None:
-            raise InputError(f"dataset={dataset} was built from a dataset root: pass --root {dataset}=DIR to rebuild it")
+        root = None
+        if record["source"] != "bundled-sample":
+            root = dataset_root(out, dataset, roots, what="verify --rebuild")
         split_file = record["index"].get("split_file")
         if split_file:
             raise InputError(f"dataset={dataset} used a split file ({split_file}); rebuild it with build-manifest")

@@ -21,7 +21,8 @@ import pyarrow.parquet as pq
 
 from tsfreq.errors import InputError
 from tsfreq.manifests.contracts import Contract, load_contracts
-from tsfreq.manifests.layout import MANIFEST_FILE, SIDECAR_FILE, partition_out, timeline_rel
+from tsfreq.manifests.layout import MANIFEST_FILE, SIDECAR_FILE, partition_out
+from tsfreq.manifests.roots import RootsLike, dataset_root
 from tsfreq.schema import COMMANDS, TRAJECTORY_FIELDS
 
 TRAJECTORY_COLUMNS = {name: i for i, name in enumerate(TRAJECTORY_FIELDS)}
@@ -351,21 +352,15 @@ def open_partition(path: Path | str, verify: bool = True) -> Partition:
     return Partition(manifest, str(model or contract.name), str(dataset or ""), contract, meta.num_rows, rows)
 
 
-def resolve_root(partition: Partition, root: Path | str | None) -> Path:
-    """The dataset root for ``partition``: ``root`` if given, else the bundled sample it was built from.
+def resolve_root(partition: Partition, root: RootsLike) -> Path:
+    """The dataset root for ``partition`` (see :mod:`tsfreq.manifests.roots`).
 
-    A partition at ``OUT/dataset=<d>/model=<m>/split=<s>/hz=<f>`` records in
-    ``OUT/timeline/dataset=<d>/build.json`` whether it was built from the bundled sample.
+    ``root``: a directory, a mapping ``{dataset: directory}``, or None for the root
+    recorded in ``OUT/timeline/dataset=<d>/build.json`` when the partition was built (the
+    bundled sample, or the ``--root`` of the build).
     """
-    if root is not None:
-        return Path(root)
     try:
-        out = partition_out(partition.manifest.parent)
+        out: Path | None = partition_out(partition.manifest.parent)
     except IndexError:
         out = None
-    build = out / timeline_rel(partition.dataset) / "build.json" if out is not None else None
-    if build is not None and build.is_file() and json.loads(build.read_text()).get("source") == "bundled-sample":
-        from tsfreq.sample_data import bundled_root
-
-        return bundled_root(partition.dataset)
-    raise InputError(f"{partition.manifest}: pass the dataset root (root=... / --root); uris are relative to it")
+    return dataset_root(out, partition.dataset, root, what=str(partition.manifest))

@@ -28,6 +28,7 @@ import torch
 from torch.utils.data import Dataset, IterableDataset, get_worker_info
 from torch.utils.data._utils.collate import default_collate
 
+from tsfreq.manifests.roots import RootsLike
 from tsfreq.training.anchors import Anchor, AnchorTable, open_partition, resolve_root
 from tsfreq.training.buffers import DEFAULT_MAX_SLOTS
 from tsfreq.training.cache import DEFAULT_CACHE_BYTES, FrameCache
@@ -59,7 +60,7 @@ def cache_for(contract_offsets: Sequence[float], recon: float | None, cache_byte
 class _PartitionSamples:
     """What both datasets share: the partition, its contract's builder and the frame loader."""
 
-    def __init__(self, partition: Path | str, root: Path | str | None, spec: ImageSpec | None, image_dtype: str,
+    def __init__(self, partition: Path | str, root: RootsLike, spec: ImageSpec | None, image_dtype: str,
                  on_error: str, cache_bytes: int | str, decoder: str, builder: str | None,
                  reuse_buffers: int, verify: bool = True) -> None:
         self.partition = open_partition(partition, verify)
@@ -89,8 +90,8 @@ class ManifestDataset(Dataset[dict[str, Any] | None], _PartitionSamples):
     """Map-style samples of one manifest partition (see the module docstring).
 
     ``partition``: the partition folder (or its manifest.parquet); ``root``: the dataset
-    root the uris are relative to (default: the bundled sample the partition was built
-    from). ``spec`` overrides the contract's :data:`~tsfreq.training.samples.IMAGE_SPECS`
+    root the uris are relative to, a directory or ``{dataset: directory}`` (default: the
+    root recorded by the build, or the bundled sample it was built from). ``spec`` overrides the contract's :data:`~tsfreq.training.samples.IMAGE_SPECS`
     entry; ``image_dtype`` is "float32" (normalised on the CPU) or "uint8" (normalise on
     the GPU); ``cache_bytes`` is "auto", 0 or a size; ``decoder`` is "auto",
     "simplejpeg" or "opencv"; ``builder`` names the family of a user-defined contract;
@@ -100,7 +101,7 @@ class ManifestDataset(Dataset[dict[str, Any] | None], _PartitionSamples):
     whose sha256 differs from its sidecar's (hashed once per file and process).
     """
 
-    def __init__(self, partition: Path | str, root: Path | str | None = None, *, spec: ImageSpec | None = None,
+    def __init__(self, partition: Path | str, root: RootsLike = None, *, spec: ImageSpec | None = None,
                  image_dtype: str = "float32", on_error: str = "raise", cache_bytes: int | str = "auto",
                  decoder: str = "auto", builder: str | None = None, reuse_buffers: int = DEFAULT_MAX_SLOTS,
                  verify: bool = True) -> None:
@@ -141,7 +142,7 @@ class IterableManifestDataset(IterableDataset[dict[str, Any] | None], _Partition
     dataset, so not with ``persistent_workers``) selects the epoch and the step to resume at.
     """
 
-    def __init__(self, partition: Path | str, root: Path | str | None = None, *, batch_size: int = 1,
+    def __init__(self, partition: Path | str, root: RootsLike = None, *, batch_size: int = 1,
                  shuffle_buffer: int = 256, seed: int = 0, rank: int | None = None,
                  world_size: int | None = None, spec: ImageSpec | None = None, image_dtype: str = "float32",
                  on_error: str = "raise", cache_bytes: int | str = "auto", decoder: str = "auto",

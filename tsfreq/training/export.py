@@ -33,6 +33,7 @@ import tomllib
 
 from tsfreq.errors import InputError, OptionError
 from tsfreq.io import atomic_write_bytes, atomic_write_json
+from tsfreq.manifests.roots import RootsLike
 from tsfreq.training.anchors import (
     INSTRUCTIONS,
     TRAJECTORY_COLUMNS,
@@ -209,12 +210,13 @@ def sample_record(anchor: Anchor, image_paths: dict[str, list[str]], template: d
     }
 
 
-def export_autovla(partition: Path | str, root: Path | str | None, to_dir: Path | str,
+def export_autovla(partition: Path | str, root: RootsLike, to_dir: Path | str,
                    template: Path | str | None = None) -> ExportReport:
     """Write ``to_dir/samples/<sample>.json`` for every anchor of an AutoVLA ``partition``, and ``export.json``.
 
-    ``root`` is the dataset root the manifest's uris are relative to (None: the bundled
-    sample the partition was built from). Raises InputError for a partition of another
+    ``root`` is the dataset root the manifest's uris are relative to: a directory, a
+    mapping ``{dataset: directory}``, or None for the root the build recorded (or the
+    bundled sample it was built from). Raises InputError for a partition of another
     contract, a missing image file or an unreadable byte range.
     """
     part = open_partition(partition)

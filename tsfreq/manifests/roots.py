@@ -1,0 +1,82 @@
+"""Dataset roots: where a build's inputs live, recorded once and found the same way everywhere.
+
+A manifest's uris are relative to its dataset's root. ``build-manifest`` records the root
+it read (an absolute path, or none for the bundled sample) in
+``OUT/timeline/dataset=<d>/build.json``; ``export``, ``ManifestDataset`` and ``verify
+--rebuild`` find it there by default. To relocate, each takes the same form: ``--root
+DATASET=DIR`` on the command line (repeatable), ``root={"pave": DIR}`` in Python, or a
+single directory for a folder of one dataset. The order is: an explicit root for the
+dataset, then the recorded root, then the bundled sample the partition was built from.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Mapping
+from pathlib import Path
+
+from tsfreq.errors import InputError, OptionError
+from tsfreq.manifests.layout import timeline_rel
+
+RootsLike = Path | str | Mapping[str, Path | str] | None
+"""A root for every dataset (a path), one per dataset (a mapping), or None (the recorded ones)."""
+ANY_DATASET = "*"
+
+
+def parse_roots(items: list[str] | None) -> dict[str, Path]:
+    """``--root DATASET=DIR`` options (a bare ``DIR`` applies to every dataset) as a mapping."""
+    roots: dict[str, Path] = {}
+    for item in items or []:
+        name, sep, path = item.partition("=")
+        if not sep:
+            name, path = ANY_DATASET, item
+        if not name.strip() or not path.strip():
+            raise OptionError(f"--root {item!r}: use DATASET=DIR (or DIR for a folder of one dataset)")
+        if name in roots:
+            raise OptionError(f"--root: {name} given twice")
+        roots[name.strip()] = Path(path)
+    return roots
+
+
+def explicit_root(dataset: str, root: RootsLike) -> Path | None:
+    """The root ``root`` gives for ``dataset``, if any."""
+    if root is None:
+        return None
+    if isinstance(root, (str, Path)):
+        return Path(root)
+    chosen = root.get(dataset, root.get(ANY_DATASET))
+    return Path(chosen) if chosen is not None else None
+
+
+def recorded_build(out: Path, dataset: str) -> dict[str, object] | None:
+    """The build record of ``dataset`` in the manifest folder ``out`` (None if absent)."""
+    path = Path(out) / timeline_rel(dataset) / "build.json"
+    if not path.is_file():
+        return None
+    try:
+        record = json.loads(path.read_text())
+    except ValueError as exc:
+        raise InputError(f"{path}: unreadable build record ({exc})") from None
+    return record if isinstance(record, dict) else None
+
+
+def dataset_root(out: Path | None, dataset: str, root: RootsLike = None, what: str = "") -> Path:
+    """The root of ``dataset`` for a manifest folder ``out`` (see the module docstring)."""
+    given = explicit_root(dataset, root)
+    if given is not None:
+        return given
+    build = recorded_build(out, dataset) if out is not None else None
+    where = f"{what}: " if what else ""
+    if build is not None:
+        recorded = build.get("root")
+        if isinstance(recorded, str):
+            if not Path(recorded).is_dir():
+                raise InputError(f"{where}dataset {dataset} was built from {recorded}, which is not there now; "
+                                 f"pass --root {dataset}=DIR (root={{{dataset!r}: DIR}} in Python)")
+            return Path(recorded)
+        if build.get("source") == "bundled-sample":
+            from tsfreq.sample_data import bundled_root
+
+            return bundled_root(dataset)
+    raise InputError(f"{where}no recorded root for dataset {dataset}; pass --root {dataset}=DIR "
+                     f"(root={{{dataset!r}: DIR}} in Python); uris are relative to it")
