@@ -24,7 +24,7 @@ def test_build_manifest_then_verify(tmp_path: Path) -> None:
     result = invoke("build-manifest", "--dataset", "pave", "--hz", "4,8", "--model", "e2edriver", "--out", str(out))
     assert result.exit_code == 0, result.output
     assert (out / "dataset=pave/model=e2edriver/split=train/hz=4/manifest.parquet").is_file()
-    assert (out / "dataset=pave/model=e2edriver/split=val/hz=8/manifest.json").is_file()
+    assert (out / "dataset=pave/model=e2edriver/split=val/hz=8/_manifest.json").is_file()
     assert invoke("verify", str(out)).exit_code == 0
     as_json = invoke("verify", str(out), "--json")
     assert json.loads(as_json.stdout)["ok"] is True

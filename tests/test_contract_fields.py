@@ -53,7 +53,7 @@ def test_a_contract_that_reads_future_velocities_drops_them_and_warns(positions_
                                           contracts_file=contracts))
     assert all(p.rows == 0 for p in report.partitions)
     assert any("kept no anchor" in w and "nonfinite_state=" in w for w in report.warnings)
-    dropped = pq.read_table(tmp_path / "m" / "dataset=waymo/model=vel/split=train/hz=10/dropped.parquet")
+    dropped = pq.read_table(tmp_path / "m" / "dataset=waymo/model=vel/split=train/hz=10/_dropped.parquet")
     details = set(dropped.filter(pc.equal(dropped["reason"], "nonfinite_state"))["detail"].to_pylist())
     assert details == {"NaN or infinite future vx"}
 

@@ -30,7 +30,7 @@ HZ = [str(h) for h in range(2, 21, 2)]
 @pytest.mark.parametrize("model", MODELS)
 def test_an_anchor_kept_at_two_frequencies_has_the_same_row(pave_build, model: str) -> None:  # type: ignore[no-untyped-def]
     out = pave_build.out
-    tables = {hz: read(out, model, "train", hz).drop(list(GRID_COLUMNS)) for hz in HZ}
+    tables = {hz: read(out, model, "train", hz).drop(list(GRID_COLUMNS), strict=False) for hz in HZ}
     compared = 0
     for a, b in itertools.combinations(HZ, 2):
         common = tables[a].join(tables[b].select("sample_id"), on="sample_id").sort("sample_id")
@@ -92,13 +92,13 @@ def test_validation_anchors_are_built_once_at_the_highest_frequency(pave_build) 
 def test_missing_frames_become_dropped_anchors_never_duplicates(pave_build) -> None:  # type: ignore[no-untyped-def]
     for hz in HZ:
         manifest = read(pave_build.out, "e2edriver", "train", hz)
-        dropped = read(pave_build.out, "e2edriver", "train", hz, "dropped")
+        dropped = read(pave_build.out, "e2edriver", "train", hz, "_dropped")
         assert manifest["sample_id"].n_unique() == manifest.height
         assert dropped["reason"].null_count() == 0
         kept_frames = set(zip(manifest["scene_id"], manifest["frame"], strict=True))
         dropped_frames = set(zip(dropped["scene_id"], dropped["frame"], strict=True))
         assert not kept_frames & dropped_frames
-    reasons = set(read(pave_build.out, "tiny-ssr", "train", "20", "dropped")["reason"])
+    reasons = set(read(pave_build.out, "tiny-ssr", "train", "20", "_dropped")["reason"])
     assert {"missing_camera", "context_out_of_scene", "recon_out_of_scene"} <= reasons
 
 
@@ -117,7 +117,7 @@ def test_rebuild_is_byte_identical(pave_build, tmp_path: Path) -> None:  # type:
     again = build_manifests(BuildOptions("pave", parse_hz("2,4,...,20"), tmp_path, root=_root(pave_build)))
     for a, b in zip(pave_build.partitions, again.partitions, strict=True):
         assert a.content_hash == b.content_hash
-        for name in ("manifest.parquet", "dropped.parquet", "manifest.json"):
+        for name in ("manifest.parquet", "_dropped.parquet", "_manifest.json"):
             assert (pave_build.out / a.path / name).read_bytes() == (tmp_path / b.path / name).read_bytes()
     assert (pave_build.out / "release.json").read_bytes() == (tmp_path / "release.json").read_bytes()
 
@@ -127,7 +127,7 @@ def test_verify_catches_a_single_changed_byte(pave_build, tmp_path: Path) -> Non
     shutil.copytree(pave_build.out, out)
     assert verify_hashes(out).ok
     rng = np.random.default_rng(0)
-    for name in ("manifest.parquet", "dropped.parquet", "manifest.json"):
+    for name in ("manifest.parquet", "_dropped.parquet", "_manifest.json"):
         victim = out / "dataset=pave/model=autovla/split=train/hz=8" / name
         original = victim.read_bytes()
         data = bytearray(original)
@@ -145,7 +145,7 @@ def test_verify_rebuild_from_recorded_options(pave_build, tmp_path: Path) -> Non
     build_manifests(BuildOptions("pave", [4.0, 8.0], out, models=["autovla"]))
     report = verify_rebuild(out)
     assert report.ok, report.failures
-    sidecar = out / "dataset=pave/model=autovla/split=train/hz=4/manifest.json"
+    sidecar = out / "dataset=pave/model=autovla/split=train/hz=4/_manifest.json"
     record = json.loads(sidecar.read_text())
     assert record["rows"] > 0 and record["options"]["source"] == "bundled-sample"
 

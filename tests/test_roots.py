@@ -34,7 +34,7 @@ def built(own_root: Path, tmp_path: Path) -> Path:
 def test_the_build_records_its_root(built: Path, own_root: Path) -> None:
     record = json.loads((built / "timeline/dataset=pave/build.json").read_text())
     assert record["root"] == str(own_root.resolve()) and record["source"] == "root"
-    sidecar = json.loads((built / PARTITION / "manifest.json").read_text())
+    sidecar = json.loads((built / PARTITION / "_manifest.json").read_text())
     assert "root" not in sidecar["options"]  # sidecars stay free of machine paths
     assert dataset_root(built, "pave") == own_root.resolve()
 

@@ -98,13 +98,13 @@ def write_partition(out: Path, split: str, hz: float, anchors: list[dict[str, An
     manifest = pa.Table.from_pylist(anchors, schema=MANIFEST)
     dropped_table = pa.Table.from_pylist(dropped, schema=DROPPED)
     write_parquet(folder / "manifest.parquet", manifest)
-    write_parquet(folder / "dropped.parquet", dropped_table)
-    atomic_write_json(folder / "manifest.json", {
+    write_parquet(folder / "_dropped.parquet", dropped_table)
+    atomic_write_json(folder / "_manifest.json", {
         "partition": {"dataset": "toy", "model": "toy", "split": split, "hz": rel.rsplit("=", 1)[1]},
         "rows": manifest.num_rows, "dropped_rows": dropped_table.num_rows,
         "dropped_by_reason": dict(Counter(d["reason"] for d in dropped)),
         "content_hash": content_hash(manifest), "dropped_content_hash": content_hash(dropped_table),
-        "files": {name: file_sha256(folder / name) for name in ("manifest.parquet", "dropped.parquet")},
+        "files": {name: file_sha256(folder / name) for name in ("manifest.parquet", "_dropped.parquet")},
         "contract": CONTRACT, "inputs": {"dataset": "toy", "fingerprint": {"toy": "hand-made"}},
     })
 
@@ -292,7 +292,7 @@ def _compare_all(out: Path) -> int:
     release = json.loads((out / "release.json").read_text())
     for entry in release["partitions"]:
         folder = out / entry["path"]
-        expected = numpy_stats(pq.read_table(folder / "manifest.parquet"), pq.read_table(folder / "dropped.parquet"))
+        expected = numpy_stats(pq.read_table(folder / "manifest.parquet"), pq.read_table(folder / "_dropped.parquet"))
         key = (entry["dataset"], entry["model"], entry["split"], float(entry["hz"]))
         if expected["anchors"] == 0:
             expected.pop("future_window_s", None)
@@ -525,14 +525,14 @@ def test_a_tampered_bundle_fails_verify(toy: Path, tmp_path: Path) -> None:
     bundle = write_bundle(toy, tmp_path / "r.tar.gz").path
 
     def flip(info: tarfile.TarInfo, data: bytes) -> tuple[tarfile.TarInfo, bytes]:
-        if info.name.endswith("hz=4/dropped.parquet"):
+        if info.name.endswith("hz=4/_dropped.parquet"):
             data = data[:100] + bytes([data[100] ^ 0xFF]) + data[101:]
         return info, data
 
     _retar(bundle, tmp_path / "bad.tar.gz", flip)
     with opened_release(tmp_path / "bad.tar.gz") as folder:
         report = verify_hashes(folder)
-    assert not report.ok and "hz=4: dropped.parquet" in report.failures[0]
+    assert not report.ok and "hz=4: _dropped.parquet" in report.failures[0]
 
 
 @pytest.mark.parametrize("kind", ["traversal", "symlink", "stray", "no_release", "not_gzip"])
@@ -551,7 +551,7 @@ def test_a_malformed_bundle_is_refused_before_anything_is_written(toy: Path, tmp
                 elif kind == "stray":
                     info.name = "notes/readme.txt"
                 else:
-                    info = tarfile.TarInfo("dataset=toy/model=toy/split=train/hz=4/manifest.json")
+                    info = tarfile.TarInfo("dataset=toy/model=toy/split=train/hz=4/_manifest.json")
                     info.type, info.linkname = tarfile.SYMTYPE, "/etc/passwd"
                     return info, b""
             return info, data

@@ -136,7 +136,7 @@ def write_synthetic(folder: Path, root: Path, anchors: int, byte_ranges: bool, s
         (root / "segment-0.tfrecord").write_bytes(bytes(shard))
     folder.mkdir(parents=True, exist_ok=True)
     pq.write_table(pa.Table.from_pylist(rows, schema=MANIFEST), folder / "manifest.parquet")
-    (folder / "manifest.json").write_text(json.dumps({"contract": contract.as_record(),
+    (folder / "_manifest.json").write_text(json.dumps({"contract": contract.as_record(),
                                                       "partition": {"model": model, "dataset": "synth"}}))
     return blobs
 

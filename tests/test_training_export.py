@@ -130,7 +130,7 @@ def _autovla_shard_partition(folder: Path, root: Path) -> list[bytes]:
     (root / "seg.tfrecord").write_bytes(bytes(shard))
     folder.mkdir(parents=True)
     pq.write_table(pa.Table.from_pylist(rows, schema=MANIFEST), folder / "manifest.parquet")
-    (folder / "manifest.json").write_text(json.dumps({"contract": contract.as_record(),
+    (folder / "_manifest.json").write_text(json.dumps({"contract": contract.as_record(),
                                                       "partition": {"model": "autovla", "dataset": "waymo"}}))
     return blobs
 

@@ -70,14 +70,14 @@ def test_the_build_writes_the_files_the_tamper_tests_cover(built: Path) -> None:
         "release.json",
         *(f"timeline/dataset=nuscenes/{n}" for n in ("build.json", "index.json", "poses.parquet", "timeline.parquet")),
         *(f"dataset=nuscenes/model=e2edriver/split={s}/hz=2/{n}" for s in ("train", "val")
-          for n in ("dropped.parquet", "manifest.json", "manifest.parquet")),
+          for n in ("_dropped.parquet", "_manifest.json", "manifest.parquet")),
     ])
 
 
 @pytest.mark.parametrize("rel", [
     "release.json",
     *(f"timeline/dataset=nuscenes/{n}" for n in ("build.json", "index.json", "poses.parquet", "timeline.parquet")),
-    *(f"{PARTITION}/{n}" for n in ("dropped.parquet", "manifest.json", "manifest.parquet")),
+    *(f"{PARTITION}/{n}" for n in ("_dropped.parquet", "_manifest.json", "manifest.parquet")),
 ])
 def test_any_changed_byte_of_any_written_file_fails_verify(out: Path, rel: str) -> None:
     path = out / rel
@@ -101,12 +101,12 @@ def _rehash_everywhere(out: Path, rel: str) -> None:
     for entry in release["partitions"]:
         if rel.startswith(entry["path"] + "/"):
             entry["files"][name] = digest
-            sidecar_path = out / entry["path"] / "manifest.json"
+            sidecar_path = out / entry["path"] / "_manifest.json"
             sidecar = json.loads(sidecar_path.read_text())
             if name in sidecar["files"]:
                 sidecar["files"][name] = digest
                 atomic_write_json(sidecar_path, sidecar)
-            entry["files"]["manifest.json"] = file_sha256(sidecar_path)
+            entry["files"]["_manifest.json"] = file_sha256(sidecar_path)
     for dataset in release["datasets"].values():
         if rel.startswith("timeline/") and name in dataset["files"]:
             dataset["files"][name] = digest
@@ -141,7 +141,7 @@ def test_rewritten_poses_with_every_sha256_updated_fail_verify(out: Path) -> Non
 
 @pytest.mark.parametrize("edit", ["rows", "dropped_rows", "by_reason", "hz", "inputs", "model"])
 def test_edited_counts_and_keys_in_a_sidecar_fail_verify(out: Path, edit: str) -> None:
-    sidecar_path = out / PARTITION / "manifest.json"
+    sidecar_path = out / PARTITION / "_manifest.json"
     sidecar = json.loads(sidecar_path.read_text())
     if edit == "rows":
         sidecar["rows"] += 1
@@ -159,7 +159,7 @@ def test_edited_counts_and_keys_in_a_sidecar_fail_verify(out: Path, edit: str) -
     release = json.loads((out / "release.json").read_text())
     for entry in release["partitions"]:  # a forger who also fixes the sidecar's sha256 and counts
         if entry["path"] == PARTITION:
-            entry["files"]["manifest.json"] = file_sha256(sidecar_path)
+            entry["files"]["_manifest.json"] = file_sha256(sidecar_path)
             entry["rows"], entry["dropped_rows"] = sidecar["rows"], sidecar["dropped_rows"]
     atomic_write_json(out / "release.json", release)
     assert failures(out)

@@ -1,4 +1,9 @@
-"""Assemble manifest and dropped tables from Sample_f anchors and Valid_m frame results."""
+"""Assemble manifest and dropped tables from Sample_f anchors and Valid_m frame results.
+
+The tables are in their stored schemas (:data:`~tsfreq.manifests.layout.MANIFEST_STORED`,
+:data:`~tsfreq.manifests.layout.DROPPED_STORED`): the partition keys (dataset, model,
+split, hz) are in the partition's path, not in its files.
+"""
 
 from __future__ import annotations
 
@@ -7,8 +12,8 @@ import polars as pl
 import pyarrow as pa
 import pyarrow.compute as pc
 
+from tsfreq.manifests.layout import DROPPED_STORED, MANIFEST_STORED
 from tsfreq.manifests.validity import FrameValidity
-from tsfreq.schema import DROPPED, MANIFEST
 
 _BASE_COLUMNS = (
     "dataset", "split", "scene_id", "frame", "t_us", "source_id", "command", "command_source",
@@ -32,17 +37,14 @@ def assemble(
     sample_id = pc.binary_join_element_wise(
         pa.array([dataset] * len(kept_rows), pa.string()), base["scene_id"], pc.cast(base["t_us"], pa.string()), "/"
     )
-    columns: dict[str, pa.Array | pa.ChunkedArray] = {
-        "sample_id": sample_id,
-        "model": pa.array([model] * len(kept_rows), pa.string()),
-    }
-    for name in ("hz", "replica", "phase_s", "grid_t_us", "snap_error_us"):
+    columns: dict[str, pa.Array | pa.ChunkedArray] = {"sample_id": sample_id}
+    for name in ("replica", "phase_s", "grid_t_us", "snap_error_us"):
         columns[name] = kept[name].to_arrow()
     for name in base.column_names:
         columns[name] = base[name]
     for name in content.column_names:
         columns[name] = content[name]
-    manifest = pa.table({f.name: columns[f.name] for f in MANIFEST}).cast(MANIFEST)
+    manifest = pa.table({f.name: columns[f.name] for f in MANIFEST_STORED}).cast(MANIFEST_STORED)
 
     invalid = anchors.filter(pl.Series(~ok)).with_columns(
         reason=pl.Series(reasons[~ok].tolist(), dtype=pl.String),
@@ -57,14 +59,9 @@ def assemble(
     dropped_df = pl.concat([invalid.select(cols), sampled.select(cols)], how="vertical_relaxed").sort(
         "scene_idx", "grid_t_us", "replica"
     )
-    n = dropped_df.height
     dropped = pa.table(
         {
-            "dataset": pa.array([dataset] * n, pa.string()),
-            "split": pa.array([split] * n, pa.string()),
             "scene_id": dropped_df["scene_id"].to_arrow(),
-            "model": pa.array([model] * n, pa.string()),
-            "hz": dropped_df["hz"].to_arrow(),
             "replica": dropped_df["replica"].to_arrow(),
             "phase_s": dropped_df["phase_s"].to_arrow(),
             "grid_t_us": dropped_df["grid_t_us"].to_arrow(),
@@ -73,5 +70,5 @@ def assemble(
             "reason": dropped_df["reason"].to_arrow(),
             "detail": dropped_df["detail"].to_arrow(),
         }
-    ).cast(DROPPED)
+    ).cast(DROPPED_STORED)
     return manifest, dropped

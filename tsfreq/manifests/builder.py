@@ -41,7 +41,9 @@ from tsfreq.manifests.contracts import Contract, resolve_contracts
 from tsfreq.manifests.hashing import content_hash_parquet
 from tsfreq.manifests.layout import (
     DROPPED_FILE,
+    DROPPED_STORED,
     MANIFEST_FILE,
+    MANIFEST_STORED,
     RELEASE_FILE,
     SIDECAR_FILE,
     dataset_of,
@@ -61,7 +63,7 @@ from tsfreq.manifests.sampling import (
     sample_anchors,
 )
 from tsfreq.manifests.validity import evaluate_frames
-from tsfreq.schema import DROPPED, MANIFEST, MANIFEST_SCHEMA_VERSION, TIMELINE_SCHEMA_VERSION
+from tsfreq.schema import MANIFEST_SCHEMA_VERSION, TIMELINE_SCHEMA_VERSION
 from tsfreq.timeline import native_rate_hz, timeline_dir, write_index
 
 TRAIN, VAL = "train", "val"
@@ -310,8 +312,8 @@ def _build_into(
                 for hz in hz_list:
                     rel = partition_path(options.dataset, contract.name, split, hz)
                     writers[rel] = (
-                        PartitionWriter(stage / rel / MANIFEST_FILE, MANIFEST),
-                        PartitionWriter(stage / rel / DROPPED_FILE, DROPPED),
+                        PartitionWriter(stage / rel / MANIFEST_FILE, MANIFEST_STORED),
+                        PartitionWriter(stage / rel / DROPPED_FILE, DROPPED_STORED),
                     )
                     partitions.append((rel, contract, hz, split))
         splits = pl.from_arrow(timeline.select(["split"]))

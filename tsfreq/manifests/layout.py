@@ -14,14 +14,19 @@ import re
 from dataclasses import dataclass
 from pathlib import Path
 
+import pyarrow as pa
+
 from tsfreq.manifests.sampling import canonical_hz
+from tsfreq.schema import DROPPED, MANIFEST
 from tsfreq.timeline import timeline_dir
 
 KEYS = ("dataset", "model", "split", "hz")
 """The partition keys, in path order."""
 MANIFEST_FILE = "manifest.parquet"
-DROPPED_FILE = "dropped.parquet"
-SIDECAR_FILE = "manifest.json"
+DROPPED_FILE = "_dropped.parquet"
+SIDECAR_FILE = "_manifest.json"
+"""The drops and the sidecar start with ``_`` so that Parquet readers pointed at a folder
+(pyarrow.dataset, pandas) skip them: a folder reads as its manifest rows only."""
 PARQUET_FILES = (MANIFEST_FILE, DROPPED_FILE)
 PARTITION_FILES = (MANIFEST_FILE, DROPPED_FILE, SIDECAR_FILE)
 """Every file a partition folder holds."""
@@ -35,6 +40,41 @@ PARTITION_FILE_PATTERN = (
     r"dataset=[^/]+/model=[^/]+/split=[^/]+/hz=[^/]+/(" + "|".join(re.escape(f) for f in PARTITION_FILES) + ")"
 )
 """A file of a partition, relative to ``OUT`` (a regular-expression fragment, for bundle members)."""
+
+
+def stored_schema(schema: pa.Schema) -> pa.Schema:
+    """``schema`` without the partition keys: the columns a partition's Parquet files hold.
+
+    The keys live in the path only, so every reader that derives them from the path
+    (pyarrow.dataset, pandas, Polars, DuckDB with hive partitioning) sees each key once,
+    with the type it infers, instead of a path key clashing with an in-file copy.
+    """
+    return pa.schema([f for f in schema if f.name not in KEYS], metadata=schema.metadata)
+
+
+MANIFEST_STORED = stored_schema(MANIFEST)
+"""What ``manifest.parquet`` holds: :data:`tsfreq.schema.MANIFEST` less the partition keys."""
+DROPPED_STORED = stored_schema(DROPPED)
+"""What ``_dropped.parquet`` holds: :data:`tsfreq.schema.DROPPED` less the partition keys."""
+
+
+def with_keys(table: pa.Table, key: PartitionKey, schema: pa.Schema) -> pa.Table:
+    """A stored table with its partition keys added back as columns, in ``schema``'s order.
+
+    Columns already in the file (a manifest written before the keys left the files) are kept.
+    """
+    n = table.num_rows
+    values = {"dataset": key.dataset, "model": key.model, "split": key.split}
+    columns = {}
+    for field in schema:
+        if field.name in table.column_names:
+            columns[field.name] = table[field.name]
+        elif field.name == "hz":
+            columns[field.name] = pa.array([key.hz_value] * n, field.type)
+        elif field.name in values:
+            columns[field.name] = pa.array([values[field.name]] * n, field.type)
+    extra = [c for c in table.column_names if c not in columns]
+    return pa.table({**columns, **{c: table[c] for c in extra}})
 
 
 @dataclass(frozen=True)

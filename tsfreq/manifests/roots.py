@@ -78,5 +78,5 @@ def dataset_root(out: Path | None, dataset: str, root: RootsLike = None, what: s
             from tsfreq.sample_data import bundled_root
 
             return bundled_root(dataset)
-    raise InputError(f"{where}no recorded root for dataset {dataset}; pass --root {dataset}=DIR "
+    raise InputError(f"{where}no recorded root for dataset {dataset}; pass the dataset root: --root {dataset}=DIR "
                      f"(root={{{dataset!r}: DIR}} in Python); uris are relative to it")

@@ -112,17 +112,17 @@ def _check_partition(out: Path, rel: str, entry: dict[str, Any], release: dict[s
     folder = out / rel
     sidecar_path = folder / SIDECAR_FILE
     if file_sha256(sidecar_path) != entry.get("files", {}).get(SIDECAR_FILE):
-        fail("manifest.json differs from the sha256 in release.json")
+        fail(f"{SIDECAR_FILE} differs from the sha256 in release.json")
     try:
         sidecar = json.loads(sidecar_path.read_text())
         assert isinstance(sidecar, dict)
     except (ValueError, AssertionError):
-        fail("manifest.json is not a JSON object")
+        fail(f"{SIDECAR_FILE} is not a JSON object")
         return
     keys = parse_partition(rel).as_record()
     part = sidecar.get("partition", {})
     if part != keys:
-        fail(f"manifest.json names partition {part}, the folder is {keys}")
+        fail(f"{SIDECAR_FILE} names partition {part}, the folder is {keys}")
     for key in ("dataset", "model", "split", "hz", "rows", "dropped_rows", "content_hash", "dropped_content_hash"):
         expected = keys[key] if key in keys else sidecar.get(key)
         if entry.get(key) != expected:
@@ -148,7 +148,7 @@ def _check_partition(out: Path, rel: str, entry: dict[str, Any], release: dict[s
     if MANIFEST_FILE in tables:
         manifest = tables[MANIFEST_FILE]
         if manifest.num_rows != sidecar.get("rows"):
-            fail(f"manifest.parquet has {manifest.num_rows} rows, manifest.json says {sidecar.get('rows')}")
+            fail(f"manifest.parquet has {manifest.num_rows} rows, the sidecar says {sidecar.get('rows')}")
         for column in ("dataset", "model", "split"):
             values = _in_file_values(manifest, column)
             if values and values != [keys[column]]:
@@ -159,28 +159,28 @@ def _check_partition(out: Path, rel: str, entry: dict[str, Any], release: dict[s
     if DROPPED_FILE in tables:
         dropped = tables[DROPPED_FILE]
         if dropped.num_rows != sidecar.get("dropped_rows"):
-            fail(f"dropped.parquet has {dropped.num_rows} rows, manifest.json says {sidecar.get('dropped_rows')}")
+            fail(f"dropped.parquet has {dropped.num_rows} rows, the sidecar says {sidecar.get('dropped_rows')}")
         counts = pc.value_counts(dropped["reason"]).to_pylist() if dropped.num_rows else []
         by_reason = {c["values"]: c["counts"] for c in sorted(counts, key=lambda c: c["values"])}
         if by_reason != sidecar.get("dropped_by_reason"):
-            fail(f"dropped_by_reason {sidecar.get('dropped_by_reason')} in manifest.json, the rows give {by_reason}")
+            fail(f"dropped_by_reason {sidecar.get('dropped_by_reason')} in the sidecar, the rows give {by_reason}")
     contract = sidecar.get("contract", {})
     if contract.get("name") != keys["model"]:
-        fail(f"manifest.json contract is {contract.get('name')!r}, the partition's model is {keys['model']!r}")
+        fail(f"the sidecar's contract is {contract.get('name')!r}, the partition's model is {keys['model']!r}")
     options = sidecar.get("options")
     if options is None:  # a sidecar not written by build-manifest records no options to check
         options = {"dataset": keys["dataset"], "hz": [keys["hz"]], "val_hz": keys["hz"], "models": None}
     hz_options = [options.get("val_hz") or max(options.get("hz", ["0"]), key=float)] if keys["split"] == VAL \
         else options.get("hz", [])
     if options.get("dataset") != keys["dataset"] or keys["hz"] not in hz_options:
-        fail(f"manifest.json options (dataset {options.get('dataset')!r}, hz {hz_options}) do not produce this "
+        fail(f"the sidecar's options (dataset {options.get('dataset')!r}, hz {hz_options}) do not produce this "
              "partition")
     models = options.get("models")
     if models is not None and keys["model"] not in models:
-        fail(f"manifest.json options list models {models}, not {keys['model']!r}")
+        fail(f"the sidecar's options list models {models}, not {keys['model']!r}")
     dataset = release.get("datasets", {}).get(keys["dataset"], {})
     if sidecar.get("inputs") != dataset.get("inputs"):
-        fail("manifest.json inputs differ from the dataset's inputs in release.json")
+        fail("the sidecar's inputs differ from the dataset's inputs in release.json")
 
 
 def _check_timeline(out: Path, name: str, meta: dict[str, Any], bundle: bool,

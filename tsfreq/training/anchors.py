@@ -9,6 +9,7 @@ This module needs no torch, so the AutoVLA export can use it on a machine withou
 
 from __future__ import annotations
 
+import contextlib
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,9 +22,16 @@ import pyarrow.parquet as pq
 
 from tsfreq.errors import InputError
 from tsfreq.manifests.contracts import Contract, load_contracts
-from tsfreq.manifests.layout import MANIFEST_FILE, SIDECAR_FILE, partition_out
+from tsfreq.manifests.layout import (
+    MANIFEST_FILE,
+    SIDECAR_FILE,
+    PartitionKey,
+    parse_partition,
+    partition_out,
+    with_keys,
+)
 from tsfreq.manifests.roots import RootsLike, dataset_root
-from tsfreq.schema import COMMANDS, TRAJECTORY_FIELDS
+from tsfreq.schema import COMMANDS, MANIFEST, TRAJECTORY_FIELDS
 
 TRAJECTORY_COLUMNS = {name: i for i, name in enumerate(TRAJECTORY_FIELDS)}
 """Column of each TRAJECTORY_POINT field in the ``[T, 8]`` arrays of :class:`Anchor`."""
@@ -253,12 +261,17 @@ class Partition:
     contract: Contract
     num_rows: int
     row_group_rows: tuple[int, ...]
+    key: PartitionKey | None = None  # the partition keys (from the sidecar or the path), if known
+
+    def _logical(self, table: pa.Table) -> pa.Table:
+        """The stored rows with the partition keys (kept in the path, not the file) added back."""
+        return with_keys(table, self.key, MANIFEST) if self.key is not None else table
 
     def read(self) -> pa.Table:
-        return pq.read_table(self.manifest)
+        return self._logical(pq.read_table(self.manifest))
 
     def read_row_group(self, i: int) -> pa.Table:
-        return pq.ParquetFile(self.manifest).read_row_group(i)
+        return self._logical(pq.ParquetFile(self.manifest).read_row_group(i))
 
 
 def contract_from_record(record: dict[str, Any]) -> Contract:
@@ -308,14 +321,14 @@ def check_file_hash(manifest: Path, expected: str | None) -> None:
         _VERIFIED[key] = digest
     if digest != expected:
         raise VerifyError(f"{manifest}: sha256 {digest[:16]}... differs from {expected[:16]}... recorded in its "
-                          "manifest.json: the file changed after it was built. Run `tsfreq verify` on the manifest "
+                          f"{SIDECAR_FILE}: the file changed after it was built. Run `tsfreq verify` on the manifest "
                           "folder and rebuild (or pass verify=False to read it anyway)")
 
 
 def open_partition(path: Path | str, verify: bool = True) -> Partition:
     """The partition at ``path`` (its folder, or its ``manifest.parquet``).
 
-    The contract comes from the ``manifest.json`` sidecar written with the partition, so a
+    The contract comes from the ``_manifest.json`` sidecar written with the partition, so a
     manifest built with overridden contracts is read with the contract it was built for;
     without a sidecar the default contract of the rows' model is used. With ``verify``
     (default) and a sidecar, the file's sha256 must equal the sidecar's
@@ -331,9 +344,14 @@ def open_partition(path: Path | str, verify: bool = True) -> Partition:
     except (OSError, pa.ArrowInvalid) as exc:
         raise InputError(f"{manifest}: not a readable Parquet file ({exc})") from exc
     sidecar = manifest.parent / SIDECAR_FILE
-    head = pq.ParquetFile(manifest).read_row_group(0, columns=["model", "dataset"]) if meta.num_row_groups else None
-    model = head.column("model")[0].as_py() if head is not None and head.num_rows else None
-    dataset = head.column("dataset")[0].as_py() if head is not None and head.num_rows else None
+    stored = set(meta.schema.to_arrow_schema().names)
+    in_file = [c for c in ("model", "dataset") if c in stored]  # a manifest from before the keys left the files
+    head = pq.ParquetFile(manifest).read_row_group(0, columns=in_file) if meta.num_row_groups and in_file else None
+    model = head.column("model")[0].as_py() if head is not None and head.num_rows and "model" in in_file else None
+    dataset = head.column("dataset")[0].as_py() if head is not None and head.num_rows and "dataset" in in_file else None
+    key = None
+    with contextlib.suppress(ValueError, IndexError):
+        key = parse_partition(manifest.parent.relative_to(partition_out(manifest.parent)).as_posix())
     if sidecar.is_file():
         record = json.loads(sidecar.read_text())
         if verify:
@@ -341,15 +359,21 @@ def open_partition(path: Path | str, verify: bool = True) -> Partition:
         contract = contract_from_record(record["contract"])
         model = model or record["partition"]["model"]
         dataset = dataset or record["partition"]["dataset"]
+        with contextlib.suppress(KeyError, TypeError):
+            key = PartitionKey(**{k: str(record["partition"][k]) for k in ("dataset", "model", "split", "hz")})
     else:
         if model is None:
-            raise InputError(f"{manifest}: empty manifest without a manifest.json sidecar; cannot tell its contract")
+            raise InputError(f"{manifest}: empty manifest without a {SIDECAR_FILE} sidecar; cannot tell its contract")
         known = load_contracts()
         if model not in known:
-            raise InputError(f"{manifest}: model {model!r} has no default contract and there is no manifest.json")
+            raise InputError(f"{manifest}: model {model!r} has no default contract and there is no {SIDECAR_FILE}")
         contract = known[model]
     rows = tuple(meta.row_group(i).num_rows for i in range(meta.num_row_groups))
-    return Partition(manifest, str(model or contract.name), str(dataset or ""), contract, meta.num_rows, rows)
+    if key is None and not {"dataset", "split", "hz"} <= stored:
+        raise InputError(f"{manifest}: the partition keys are in its path, but it is not in a "
+                         "dataset=<d>/model=<m>/split=<s>/hz=<f> folder and has no sidecar")
+    return Partition(manifest, str(model or (key.model if key else contract.name)),
+                     str(dataset or (key.dataset if key else "")), contract, meta.num_rows, rows, key)
 
 
 def resolve_root(partition: Partition, root: RootsLike) -> Path:

@@ -409,7 +409,9 @@ class ManifestRunData:
 
 
 def _sidecar(partition: Path) -> dict[str, Any]:
-    path = Path(partition) / "manifest.json"
+    from tsfreq.manifests.layout import SIDECAR_FILE  # the partition layout has one owner (h/rel)
+
+    path = Path(partition) / SIDECAR_FILE
     try:
         record: dict[str, Any] = json.loads(path.read_text())
     except FileNotFoundError:
