@@ -206,7 +206,7 @@ def test_manifest_dataset_refuses_a_changed_file_unless_verify_is_off(out: Path)
     assert len(ManifestDataset(out / PARTITION)) > 0
     table = pq.read_table(out / PARTITION / "manifest.parquet")
     write_parquet(out / PARTITION / "manifest.parquet", table.slice(1))
-    with pytest.raises(VerifyError, match=r"differs from .* recorded in its manifest\.json"):
+    with pytest.raises(VerifyError, match=r"differs from .* recorded in its _manifest\.json"):
         ManifestDataset(out / PARTITION)
     assert len(ManifestDataset(out / PARTITION, verify=False)) == table.num_rows - 1
 
