@@ -155,6 +155,7 @@ def build_manifest(
     gap_s: GapOpt = None,
     crc: CrcOpt = None,
     option: OptionOpt = None,
+    timeline: Annotated[Path | None, typer.Option("--timeline", help="Build from this stored timeline folder (from `tsfreq index`) instead of the inputs")] = None,
     strict: Annotated[bool, typer.Option("--strict", help="An empty partition or a low kept share is an error")] = False,
     clean: Annotated[bool, typer.Option("--clean", help="Remove this dataset's partitions the build does not produce")] = False,
     as_json: JsonOpt = False,
@@ -176,7 +177,7 @@ def build_manifest(
             dataset=dataset, hz=[float(f) for f in freqs], out=out, root=root, models=models, phase_s=phase,
             phases=phases, val_hz=val_hz, tolerance_factor=tolerance, contracts_file=contracts,
             index=_index_options(split_file, val_fraction, workers, on_corrupt, gap_s, crc, option),
-            strict=strict, clean=clean,
+            strict=strict, clean=clean, timeline=timeline,
         )
         with Progress(console=console, transient=True, disable=as_json) as bar:
             task = bar.add_task(f"building {dataset}", total=None)
@@ -209,7 +210,8 @@ def build_manifest(
 @app.command()
 def verify(
     out: Annotated[Path, typer.Argument(help="Manifest folder or release bundle (.tar.gz)")],
-    rebuild: Annotated[bool, typer.Option("--rebuild", help="Also rebuild from the inputs and compare")] = False,
+    rebuild: Annotated[bool, typer.Option("--rebuild", help="Also rebuild from the recorded timeline and compare")] = False,
+    reindex: Annotated[bool, typer.Option("--reindex", help="With --rebuild: rebuild from the raw inputs instead")] = False,
     root: Annotated[list[str] | None, typer.Option("--root", help="DATASET=DIR to relocate a dataset root (default: the recorded one)")] = None,
     as_json: JsonOpt = False,
 ) -> None:
@@ -220,7 +222,7 @@ def verify(
         from tsfreq.manifests.roots import parse_roots
 
         # a manifest folder or a `tsfreq release` bundle; roots default to the ones the build recorded
-        return verify_release(out, rebuild, parse_roots(root))
+        return verify_release(out, rebuild, parse_roots(root), reindex)
 
     report = run_guarded(work)
     for note in report.notes:

@@ -102,7 +102,10 @@ class PartitionWriter:
     """Streams tables into one Parquet file with :data:`PARQUET_OPTIONS`, in call order.
 
     Used inside a staging folder (the folder, not the file, is published atomically), so
-    a build of any size holds only one chunk of rows in memory at a time.
+    a build of any size holds only one chunk of rows (plus at most one row group) in
+    memory at a time. Rows are written in row groups of exactly ``row_group_size`` (the
+    last one shorter), whatever the sizes of the written tables, so the file's bytes do
+    not depend on how a build was chunked.
     """
 
     def __init__(self, path: Path, schema: pa.Schema) -> None:
@@ -110,15 +113,36 @@ class PartitionWriter:
         options = {k: v for k, v in PARQUET_OPTIONS.items() if k != "row_group_size"}
         self.path = path
         self.rows = 0
+        self._group = int(PARQUET_OPTIONS["row_group_size"])
+        self._pending: list[pa.Table] = []
+        self._pending_rows = 0
         self._writer = pq.ParquetWriter(path, schema, **options)
 
     def write(self, table: pa.Table) -> None:
-        if table.num_rows:
-            self._writer.write_table(table, row_group_size=PARQUET_OPTIONS["row_group_size"])
-            self.rows += table.num_rows
+        if not table.num_rows:
+            return
+        self._pending.append(table)
+        self._pending_rows += table.num_rows
+        self.rows += table.num_rows
+        if self._pending_rows >= self._group:
+            self._flush(final=False)
+
+    def _flush(self, final: bool) -> None:
+        if not self._pending_rows:
+            return
+        buffered = pa.concat_tables(self._pending)
+        full = (buffered.num_rows // self._group) * self._group
+        cut = buffered.num_rows if final else full
+        if cut:
+            self._writer.write_table(buffered.slice(0, cut), row_group_size=self._group)
+        rest = buffered.slice(cut)
+        self._pending, self._pending_rows = ([rest] if rest.num_rows else []), rest.num_rows
 
     def close(self) -> None:
-        self._writer.close()
+        try:
+            self._flush(final=True)
+        finally:
+            self._writer.close()
 
 
 def file_sha256(path: Path) -> str:

@@ -63,7 +63,7 @@ from tsfreq.manifests.sampling import (
     sample_anchors,
 )
 from tsfreq.manifests.validity import evaluate_frames
-from tsfreq.schema import MANIFEST_SCHEMA_VERSION, TIMELINE_SCHEMA_VERSION
+from tsfreq.schema import MANIFEST_SCHEMA_VERSION, POSES, TIMELINE, TIMELINE_SCHEMA_VERSION
 from tsfreq.timeline import native_rate_hz, timeline_dir, write_index
 
 TRAIN, VAL = "train", "val"
@@ -139,6 +139,7 @@ class BuildOptions:
     chunk_frames: int = 50_000  # scenes are processed in chunks of about this many frames
     strict: bool = False  # an empty partition or a low kept share is an error, not a warning
     clean: bool = False  # remove every partition of the dataset this build does not produce
+    timeline: Path | None = None  # a stored timeline folder to build from instead of indexing the inputs
 
     def validate(self) -> None:
         """Refuse options that are not finite or not in range, before any work (OptionError)."""
@@ -266,17 +267,19 @@ def build_manifests(options: BuildOptions, progress: Any = None) -> BuildReport:
     out = Path(options.out)
     with locked(out) as lock:
         notes = [*lock.notes, *recover(out)]
-        root = _resolve_root(options)
-        result = index_dataset(options.dataset, root, options.index)
-        timeline = result.timeline
-        native = native_rate_hz(timeline)
+        if options.timeline is not None:
+            source = TimelineSource.stored(Path(options.timeline), options)
+        else:
+            source = TimelineSource.indexed(index_dataset(options.dataset, _resolve_root(options), options.index),
+                                            options)
+        native = source.native_hz
         for hz in sorted({h for hzs in plan.values() for h in hzs}):
             check_frequency(hz, native, options.dataset)
             phase_offsets(hz, options.phase_s, options.phases)
         with output_errors(out, "building into"):
             stage = new_stage(out)
             try:
-                report = _build_into(stage, out, options, contracts, plan, result, info.camera_roles, progress)
+                report = _build_into(stage, out, options, contracts, plan, source, info.camera_roles, progress)
                 report.native_hz, report.notes = native, notes + report.notes
                 fault_point("stage")
                 moves = (timeline_rel(options.dataset), *[p.path for p in report.partitions], RELEASE_FILE)
@@ -291,17 +294,99 @@ class _StagedBuild(BuildReport):
     removed: list[str] = field(default_factory=list)
 
 
+@dataclass
+class TimelineSource:
+    """What a build reads: a dataset's timeline (as whole-scene chunks), its poses and its index record.
+
+    :meth:`indexed` wraps a fresh adapter result; :meth:`stored` reads a timeline folder
+    written by ``tsfreq index`` or an earlier build (index once, build many), streaming
+    the timeline row group by row group so memory is bounded by a chunk. Both give the
+    same chunks' content, and the partition writers' fixed row groups make the files
+    byte-identical either way.
+    """
+
+    dataset: str
+    index_record: dict[str, Any]
+    poses: pa.Table | None
+    native_hz: float
+    skipped: dict[str, int]
+    _table: pa.Table | None = None  # in memory (indexed) ...
+    _folder: Path | None = None  # ... or on disk (stored)
+    _result: Any = None  # the adapter's result, for writing its timeline folder
+
+    @classmethod
+    def indexed(cls, result: Any, options: BuildOptions) -> TimelineSource:
+        from tsfreq.manifests.hashing import content_hash
+
+        record = {"timeline_content_hash": content_hash(result.timeline), "fingerprint": result.fingerprint,
+                  "frames": result.timeline.num_rows, "scenes": len(pc.unique(result.timeline["scene_id"]))}
+        return cls(options.dataset, record, result.poses, native_rate_hz(result.timeline), dict(result.skipped),
+                   _table=result.timeline, _result=result)
+
+    @classmethod
+    def stored(cls, folder: Path, options: BuildOptions) -> TimelineSource:
+        """A timeline folder, checked: complete, unchanged since indexing, same dataset and index options."""
+        index_path, timeline_path = folder / "index.json", folder / "timeline.parquet"
+        if not index_path.is_file() or not timeline_path.is_file():
+            raise InputError(f"--timeline {folder}: no timeline.parquet and index.json here (run `tsfreq index`)")
+        try:
+            record = json.loads(index_path.read_text())
+        except ValueError as exc:
+            raise InputError(f"{index_path}: not valid JSON ({exc})") from None
+        if record.get("dataset") != options.dataset:
+            raise OptionError(f"--timeline {folder}: a timeline of {record.get('dataset')!r}, not {options.dataset!r}")
+        if record.get("timeline_schema_version") != TIMELINE_SCHEMA_VERSION:
+            raise InputError(f"{index_path}: timeline schema v{record.get('timeline_schema_version')}, this tsfreq "
+                             f"reads v{TIMELINE_SCHEMA_VERSION}; index the inputs again")
+        wanted, recorded = options.index.as_record(), (record.get("options") or {}).get("index") or {}
+        differ = sorted(k for k in set(wanted) | set(recorded) if wanted.get(k) != recorded.get(k))
+        if differ:
+            shown = ", ".join(f"{k}: indexed with {recorded.get(k)!r}, asked {wanted.get(k)!r}" for k in differ)
+            raise OptionError(f"--timeline {folder}: indexed with other options ({shown}); index again or match them")
+        for name, digest in (record.get("files") or {}).items():
+            if not (folder / name).is_file() or file_sha256(folder / name) != digest:
+                raise InputError(f"{folder / name}: changed since it was indexed (sha256 differs from index.json); "
+                                 "index the inputs again")
+        poses_path = folder / "poses.parquet"
+        poses = pq.read_table(poses_path).cast(POSES) if poses_path.is_file() else None
+        return cls(options.dataset, record, poses, float(record["native_rate_hz"]), dict(record.get("skipped", {})),
+                   _folder=folder)
+
+    @property
+    def frames(self) -> int:
+        return int(self.index_record["frames"])
+
+    def chunks(self, max_frames: int) -> Iterator[pa.Table]:
+        """The whole timeline in chunks of whole scenes, in scene order."""
+        if self._table is not None:
+            yield from scene_chunks(self._table, max_frames)
+            return
+        assert self._folder is not None
+        for chunk in iter_scene_chunks_parquet(self._folder / "timeline.parquet", max_frames):
+            yield chunk.cast(TIMELINE)
+
+    def write(self, folder: Path, options: BuildOptions) -> dict[str, Any]:
+        """Put the timeline files into ``folder`` (a build's staged timeline folder); returns index.json."""
+        if self._table is not None:
+            return write_index(self._result, folder, {"index": options.index.as_record()})
+        assert self._folder is not None
+        folder.mkdir(parents=True, exist_ok=True)
+        for name in ("timeline.parquet", "poses.parquet", "index.json"):
+            if (self._folder / name).is_file():
+                shutil.copyfile(self._folder / name, folder / name)
+        return self.index_record
+
+
 def _build_into(
     stage: Path, out: Path, options: BuildOptions, contracts: list[Contract], plan: dict[str, list[float]],
-    result: Any, rig: tuple[str, ...], progress: Any,
+    source: TimelineSource, rig: tuple[str, ...], progress: Any,
 ) -> _StagedBuild:
     """Write every partition, the timeline and the final release.json into ``stage``."""
-    timeline = result.timeline
-    index_record = write_index(result, stage / timeline_rel(options.dataset), {"index": options.index.as_record()})
+    index_record = source.write(stage / timeline_rel(options.dataset), options)
     atomic_write_json(stage / timeline_rel(options.dataset) / "build.json", build_record(options))
     inputs = {
         "dataset": options.dataset,
-        "fingerprint": result.fingerprint,
+        "fingerprint": index_record["fingerprint"],
         "timeline_content_hash": index_record["timeline_content_hash"],
     }
     writers: dict[str, tuple[PartitionWriter, PartitionWriter]] = {}
@@ -316,12 +401,12 @@ def _build_into(
                         PartitionWriter(stage / rel / DROPPED_FILE, DROPPED_STORED),
                     )
                     partitions.append((rel, contract, hz, split))
-        splits = pl.from_arrow(timeline.select(["split"]))
-        assert isinstance(splits, pl.DataFrame)
-        for split, hz_list in plan.items():
-            split_tl = timeline.filter(pa.array((splits["split"] == split).to_numpy()))
-            for chunk in scene_chunks(split_tl, options.chunk_frames):
-                _build_chunk(chunk, split, hz_list, contracts, options, rig, result.poses, writers)
+        for chunk in source.chunks(options.chunk_frames):
+            split_column = chunk["split"]
+            for split, hz_list in plan.items():
+                part = chunk.filter(pc.equal(split_column, split))
+                if part.num_rows:
+                    _build_chunk(part, split, hz_list, contracts, options, rig, source.poses, writers)
     finally:
         for manifest_writer, dropped_writer in writers.values():
             manifest_writer.close()
@@ -341,8 +426,8 @@ def _build_into(
     timelines = {d: timeline_dir(out, d) for d in {dataset_of(r) for r in sources}}
     timelines[options.dataset] = stage / timeline_rel(options.dataset)
     atomic_write_json(stage / RELEASE_FILE, release_record(sources, timelines))
-    return _StagedBuild(out=out, dataset=options.dataset, native_hz=float("nan"), frames=timeline.num_rows,
-                        scenes=index_record["scenes"], skipped=dict(result.skipped), partitions=summaries,
+    return _StagedBuild(out=out, dataset=options.dataset, native_hz=float("nan"), frames=source.frames,
+                        scenes=index_record["scenes"], skipped=source.skipped, partitions=summaries,
                         warnings=warnings, notes=notes, removed=removed)
 
 

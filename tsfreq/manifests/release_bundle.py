@@ -251,7 +251,7 @@ def verify_card(folder: Path) -> list[str]:
     return []
 
 
-def verify_release(path: Path, rebuild: bool = False, roots: RootsLike = None) -> VerifyReport:
+def verify_release(path: Path, rebuild: bool = False, roots: RootsLike = None, reindex: bool = False) -> VerifyReport:
     """``tsfreq verify``: every check on a manifest folder or a bundle, and with ``rebuild`` a rebuild.
 
     A folder whose last publish was interrupted is first recovered (reported in the notes).
@@ -265,7 +265,7 @@ def verify_release(path: Path, rebuild: bool = False, roots: RootsLike = None) -
         if bundle:
             report.failures.extend(verify_card(folder))
         if rebuild:
-            again = verify_rebuild(folder, roots)
+            again = verify_rebuild(folder, roots, reindex)
             report.checked += again.checked
             report.failures.extend(again.failures)
     return report

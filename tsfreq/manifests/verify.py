@@ -325,13 +325,16 @@ def contracts_toml(records: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
-def verify_rebuild(out: Path, roots: RootsLike = None) -> VerifyReport:
+def verify_rebuild(out: Path, roots: RootsLike = None, reindex: bool = False) -> VerifyReport:
     """Rebuild each recorded build from its options and compare with ``out``.
 
     Partitions are grouped by the build options in their sidecars (a folder can hold
     several builds of one dataset); each group is rebuilt with the contracts recorded in
-    its sidecars, so a build made with ``--contracts FILE`` rebuilds without the file. A
-    dataset built from a root is read from ``roots`` or, by default, the recorded root.
+    its sidecars, so a build made with ``--contracts FILE`` rebuilds without the file. By
+    default each group is rebuilt from the timeline recorded in ``out`` (the operators are
+    checked; the timeline itself is checked by :func:`verify_hashes`); with ``reindex``,
+    or where the folder holds no timeline (a release bundle), from the raw inputs, read
+    from ``roots`` or, by default, the recorded root.
     """
     release = load_release(out)
     report = VerifyReport()
@@ -344,8 +347,10 @@ def verify_rebuild(out: Path, roots: RootsLike = None) -> VerifyReport:
     for key, rels in sorted(groups.items()):
         record = json.loads(key)
         dataset = record["dataset"]
+        stored = timeline_dir(out, dataset)
+        from_timeline = not reindex and (stored / "timeline.parquet").is_file()
         root = None
-        if record["source"] != "bundled-sample":
+        if record["source"] != "bundled-sample" and not from_timeline:
             root = dataset_root(out, dataset, roots, what="verify --rebuild")
         split_file = record["index"].get("split_file")
         if split_file:
@@ -357,6 +362,8 @@ def verify_rebuild(out: Path, roots: RootsLike = None) -> VerifyReport:
                 unique = {sidecars[r]["contract"]["name"]: sidecars[r]["contract"] for r in rels}
                 contracts_file.write_text(contracts_toml(list(unique.values())))
             options = BuildOptions.from_record(record, Path(scratch) / "out", root, contracts_file)
+            if from_timeline:
+                options.timeline = stored
             rebuilt = build_manifests(options)
             by_path = {p.path: p for p in rebuilt.partitions}
             for rel in rels:
