@@ -53,7 +53,7 @@ def test_dataset_export_and_rebuild_find_the_recorded_root(built: Path, tmp_path
     ds = ManifestDataset(built / PARTITION, image_dtype="uint8")
     assert len(ds) > 0 and ds[0] is not None
     assert export_autovla(built / PARTITION, None, tmp_path / "x").samples == len(ds)
-    assert verify_rebuild(built).ok
+    assert verify_rebuild(built, reindex=True).ok
 
 
 def test_a_moved_root_is_named_and_relocated_the_same_way_everywhere(built: Path, own_root: Path,
@@ -64,13 +64,14 @@ def test_a_moved_root_is_named_and_relocated_the_same_way_everywhere(built: Path
 
     moved = tmp_path / "elsewhere"
     own_root.rename(moved)
-    for attempt in (lambda: ManifestDataset(built / PARTITION), lambda: verify_rebuild(built),
+    for attempt in (lambda: ManifestDataset(built / PARTITION), lambda: verify_rebuild(built, reindex=True),
                     lambda: export_autovla(built / PARTITION, None, tmp_path / "x")):
         with pytest.raises(InputError, match=r"was built from .*not there now; pass --root pave=DIR"):
             attempt()
     assert len(ManifestDataset(built / PARTITION, {"pave": moved})) > 0
     assert len(ManifestDataset(built / PARTITION, moved)) > 0
-    assert verify_rebuild(built, {"pave": moved}).ok
+    assert verify_rebuild(built, {"pave": moved}, reindex=True).ok
+    assert verify_rebuild(built).ok  # from the recorded timeline: the inputs are not needed
     assert export_autovla(built / PARTITION, {"pave": moved}, tmp_path / "x").samples > 0
 
 
@@ -83,7 +84,7 @@ def test_the_cli_takes_dataset_equals_dir_for_verify_and_export(built: Path, own
     moved = tmp_path / "elsewhere"
     own_root.rename(moved)
     runner = CliRunner()
-    result = runner.invoke(app, ["verify", str(built), "--rebuild", "--root", f"pave={moved}"])
+    result = runner.invoke(app, ["verify", str(built), "--rebuild", "--reindex", "--root", f"pave={moved}"])
     assert result.exit_code == 0, result.output
     result = runner.invoke(app, ["export", "autovla", str(built), "--to", str(tmp_path / "x"), "--root",
                                  f"pave={moved}", "--root", f"nuscenes={tmp_path}"])
