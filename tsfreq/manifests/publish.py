@@ -217,7 +217,11 @@ def publish(out: Path, stage: Path, plan: PublishPlan) -> None:
         "moves": list(plan.moves),
         "removes": list(plan.removes),
     }
-    atomic_write_json(out / JOURNAL_NAME, journal)
+    try:
+        atomic_write_json(out / JOURNAL_NAME, journal)
+    except BaseException:  # nothing moved yet: leave no empty aside folder behind
+        shutil.rmtree(aside, ignore_errors=True)
+        raise
     counter = [0]
     try:
         for rel in (*plan.moves, *plan.removes):
