@@ -319,3 +319,19 @@ def test_partitions_from_other_inputs_are_refused_without_clean(first_build: Pat
     options.clean = True
     build_manifests(options)
     assert all("/model=autovla/" in p for p in list_partitions(out)) and verify_release(out).ok
+
+
+def test_strict_on_the_command_line_exits_2_and_publishes_nothing(first_build: Path, tmp_path: Path) -> None:
+    out = copy_of(first_build, tmp_path)
+    contracts = tmp_path / "long.toml"
+    contracts.write_text('[long]\nextends = "e2edriver"\nfuture_steps = 400\n')
+    before = snapshot(out)
+    args = ("build-manifest", "-d", "pave", "--model", "long", "--hz", "10", "--contracts", str(contracts),
+            "--out", str(out))
+    loud = cli(*args)
+    assert loud.returncode == 0 and "warning:" in loud.stderr and "kept no anchor" in " ".join(loud.stderr.split())
+    shutil.rmtree(out)
+    shutil.copytree(first_build, out)
+    strict = cli(*args, "--strict")
+    assert strict.returncode == 2 and "--strict" in strict.stderr and "Traceback" not in strict.stderr
+    assert snapshot(out) == before and not leftovers(out)
