@@ -83,3 +83,14 @@ def test_the_cli_builds_from_the_output_of_tsfreq_index(tmp_path: Path) -> None:
     hashes = [[p["content_hash"] for p in json.loads(r.stdout[r.stdout.index("{"):])["partitions"]]
               for r in (result, direct)]
     assert hashes[0] == hashes[1]
+
+
+def test_a_build_can_reuse_the_timeline_already_in_its_out(tmp_path: Path) -> None:
+    from tsfreq.manifests.release_bundle import verify_release
+
+    out = tmp_path / "m"
+    build_manifests(BuildOptions("pave", [2.0], out, models=["e2edriver"]))
+    build_manifests(BuildOptions("pave", [2.0], out, models=["autovla"], timeline=out / "timeline/dataset=pave"))
+    assert verify_release(out).ok
+    assert (out / "dataset=pave/model=e2edriver/split=train/hz=2").is_dir()
+    assert (out / "dataset=pave/model=autovla/split=train/hz=2").is_dir()
