@@ -28,6 +28,7 @@ import torch
 from torch.utils.data import Dataset, IterableDataset, get_worker_info
 from torch.utils.data._utils.collate import default_collate
 
+from tsfreq.manifests.roots import RootsLike
 from tsfreq.training.anchors import Anchor, AnchorTable, open_partition, resolve_root
 from tsfreq.training.buffers import DEFAULT_MAX_SLOTS
 from tsfreq.training.cache import DEFAULT_CACHE_BYTES, FrameCache
@@ -59,10 +60,10 @@ def cache_for(contract_offsets: Sequence[float], recon: float | None, cache_byte
 class _PartitionSamples:
     """What both datasets share: the partition, its contract's builder and the frame loader."""
 
-    def __init__(self, partition: Path | str, root: Path | str | None, spec: ImageSpec | None, image_dtype: str,
+    def __init__(self, partition: Path | str, root: RootsLike, spec: ImageSpec | None, image_dtype: str,
                  on_error: str, cache_bytes: int | str, decoder: str, builder: str | None,
-                 reuse_buffers: int) -> None:
-        self.partition = open_partition(partition)
+                 reuse_buffers: int, verify: bool = True) -> None:
+        self.partition = open_partition(partition, verify)
         self.root = resolve_root(self.partition, root)
         contract = self.partition.contract
         self.builder = make_builder(contract, builder)
@@ -89,21 +90,23 @@ class ManifestDataset(Dataset[dict[str, Any] | None], _PartitionSamples):
     """Map-style samples of one manifest partition (see the module docstring).
 
     ``partition``: the partition folder (or its manifest.parquet); ``root``: the dataset
-    root the uris are relative to (default: the bundled sample the partition was built
-    from). ``spec`` overrides the contract's :data:`~tsfreq.training.samples.IMAGE_SPECS`
+    root the uris are relative to, a directory or ``{dataset: directory}`` (default: the
+    root recorded by the build, or the bundled sample it was built from). ``spec`` overrides the contract's :data:`~tsfreq.training.samples.IMAGE_SPECS`
     entry; ``image_dtype`` is "float32" (normalised on the CPU) or "uint8" (normalise on
     the GPU); ``cache_bytes`` is "auto", 0 or a size; ``decoder`` is "auto",
     "simplejpeg" or "opencv"; ``builder`` names the family of a user-defined contract;
     ``reuse_buffers`` is how many batch buffers each process recycles (0: none; a buffer
     is written again only once no batch in it is alive anywhere, see
-    :mod:`tsfreq.training.buffers`).
+    :mod:`tsfreq.training.buffers`); ``verify`` (default True) refuses a manifest.parquet
+    whose sha256 differs from its sidecar's (hashed once per file and process).
     """
 
-    def __init__(self, partition: Path | str, root: Path | str | None = None, *, spec: ImageSpec | None = None,
+    def __init__(self, partition: Path | str, root: RootsLike = None, *, spec: ImageSpec | None = None,
                  image_dtype: str = "float32", on_error: str = "raise", cache_bytes: int | str = "auto",
-                 decoder: str = "auto", builder: str | None = None, reuse_buffers: int = DEFAULT_MAX_SLOTS) -> None:
+                 decoder: str = "auto", builder: str | None = None, reuse_buffers: int = DEFAULT_MAX_SLOTS,
+                 verify: bool = True) -> None:
         _PartitionSamples.__init__(self, partition, root, spec, image_dtype, on_error, cache_bytes, decoder, builder,
-                                   reuse_buffers)
+                                   reuse_buffers, verify)
         self.table = AnchorTable(self.partition.read())
 
     def __len__(self) -> int:
@@ -139,13 +142,13 @@ class IterableManifestDataset(IterableDataset[dict[str, Any] | None], _Partition
     dataset, so not with ``persistent_workers``) selects the epoch and the step to resume at.
     """
 
-    def __init__(self, partition: Path | str, root: Path | str | None = None, *, batch_size: int = 1,
+    def __init__(self, partition: Path | str, root: RootsLike = None, *, batch_size: int = 1,
                  shuffle_buffer: int = 256, seed: int = 0, rank: int | None = None,
                  world_size: int | None = None, spec: ImageSpec | None = None, image_dtype: str = "float32",
                  on_error: str = "raise", cache_bytes: int | str = "auto", decoder: str = "auto",
-                 builder: str | None = None, reuse_buffers: int = DEFAULT_MAX_SLOTS) -> None:
+                 builder: str | None = None, reuse_buffers: int = DEFAULT_MAX_SLOTS, verify: bool = True) -> None:
         _PartitionSamples.__init__(self, partition, root, spec, image_dtype, on_error, cache_bytes, decoder, builder,
-                                   reuse_buffers)
+                                   reuse_buffers, verify)
         if batch_size < 1:
             raise ValueError(f"batch_size must be at least 1, got {batch_size}")
         self.batch_size = batch_size

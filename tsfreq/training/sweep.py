@@ -83,7 +83,9 @@ def _seed_worker(worker_id: int) -> None:
 
 
 def _sidecar(partition: Path) -> dict[str, Any]:
-    path = Path(partition) / "manifest.json"
+    from tsfreq.manifests.layout import SIDECAR_FILE
+
+    path = Path(partition) / SIDECAR_FILE
     try:
         record: dict[str, Any] = json.loads(path.read_text())
     except FileNotFoundError:
@@ -95,9 +97,13 @@ def keyframe_fraction(partition: Path) -> float | None:
     """nuScenes: the share of anchors whose cameras at t are all keyframes (``samples/``); None elsewhere."""
     import polars as pl
 
-    path = Path(partition) / "manifest.parquet"
-    frame = pl.read_parquet(path, columns=["dataset", "context_frames"])
-    if frame.height == 0 or frame["dataset"][0] != "nuscenes":
+    from tsfreq.manifests.layout import MANIFEST_FILE, parse_partition, partition_out
+
+    folder = Path(partition).resolve()
+    if parse_partition(folder.relative_to(partition_out(folder)).as_posix()).dataset != "nuscenes":
+        return None
+    frame = pl.read_parquet(Path(partition) / MANIFEST_FILE, columns=["context_frames"])
+    if frame.height == 0:
         return None
     context = pl.col("context_frames")
     at_t = (frame.with_row_index("row").explode("context_frames")
@@ -281,27 +287,28 @@ def ensure_manifests(entry: DatasetEntry, contracts: list[str], hz: tuple[float,
     A rebuild keeps the contracts and train frequencies already present (build_manifests
     replaces the dataset's whole folder).
     """
-    from tsfreq.manifests.builder import BuildOptions, build_manifests, list_partitions, partition_path
+    from tsfreq.manifests.builder import BuildOptions, build_manifests
+    from tsfreq.manifests.layout import list_partitions, parse_partition, partition_path
 
     out = entry.manifests
     present = list_partitions(out) if out.is_dir() else []
-    prefix = f"dataset={entry.name}/"
+    keys = [k for k in map(parse_partition, present) if k.dataset == entry.name]
     needed = [partition_path(entry.name, c, "train", h) for c in contracts for h in hz]
-    has_val = {c: any(p.startswith(f"{prefix}model={c}/split=val/") for p in present) for c in contracts}
+    has_val = {c: any(k.model == c and k.split == "val" for k in keys) for c in contracts}
     if all(p in present for p in needed) and all(has_val.values()):
         return
-    mine = [p.split("/") for p in present if p.startswith(prefix)]
-    models = sorted({*contracts, *(p[1].removeprefix("model=") for p in mine)})
-    freqs = sorted({*hz, *(float(p[3].removeprefix("hz=")) for p in mine if p[2] == "split=train")})
+    models = sorted({*contracts, *(k.model for k in keys)})
+    freqs = sorted({*hz, *(k.hz_value for k in keys if k.split == "train")})
     build_manifests(BuildOptions(entry.name, freqs, out, root=entry.root, models=models, val_hz=entry.val_hz,
                                  contracts_file=entry.contracts))
 
 
 def val_partition(out: Path, dataset: str, contract: str) -> Path:
     """The one val partition of (dataset, contract): every training frequency is evaluated on it."""
-    from tsfreq.manifests.builder import list_partitions
+    from tsfreq.manifests.layout import list_partitions, parse_partition
 
-    found = [p for p in list_partitions(out) if p.startswith(f"dataset={dataset}/model={contract}/split=val/")]
+    found = [p for p in list_partitions(out)
+             if (k := parse_partition(p)).dataset == dataset and k.model == contract and k.split == "val"]
     if not found:
         raise InputError(f"{out}: no val partition for {dataset}/{contract}")
     if len(found) > 1:
