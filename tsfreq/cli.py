@@ -92,6 +92,9 @@ OptionOpt = Annotated[
 ]
 CrcOpt = Annotated[str | None, typer.Option("--crc", help="Waymo: header (default; never reads JPEGs) or full")]
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print machine-readable JSON")]
+FollowSymlinksOpt = Annotated[
+    bool, typer.Option("--follow-symlinks", help="Allow symbolic links below the root that stay inside it")
+]
 
 
 @app.command()
@@ -106,6 +109,7 @@ def index(
     gap_s: GapOpt = None,
     crc: CrcOpt = None,
     option: OptionOpt = None,
+    follow_symlinks: FollowSymlinksOpt = False,
     as_json: JsonOpt = False,
 ) -> None:
     """Read a native dataset into OUT/timeline/dataset=<d>/ (timeline, poses, index.json)."""
@@ -117,6 +121,7 @@ def index(
         from tsfreq.timeline import timeline_dir, write_index
 
         options = _index_options(split_file, val_fraction, workers, on_corrupt, gap_s, crc, option)
+        options.follow_symlinks = follow_symlinks
         dataset_root = root if root is not None else bundled_root(dataset)
         result = index_dataset(dataset, dataset_root, options)
         with staging_dir(out) as stage:

@@ -21,7 +21,7 @@ from tsfreq import __version__
 from tsfreq.adapters import IndexResult
 from tsfreq.errors import InputError
 from tsfreq.io import atomic_write_json, file_sha256, write_parquet
-from tsfreq.schema import POSES, TIMELINE, TIMELINE_SCHEMA_VERSION
+from tsfreq.schema import POSES, TIMELINE, TIMELINE_SCHEMA_VERSION, TRAJECTORY_FIELDS
 
 
 def finalize_timeline(table: pa.Table, origin: str) -> pa.Table:
@@ -43,9 +43,55 @@ def finalize_timeline(table: pa.Table, origin: str) -> pa.Table:
             f"{origin}: {dupes.height} frames share a timestamp within a scene "
             f"(first: scene {first['scene_id']!r}, t_us {first['t_us']})"
         )
+    if not table.num_rows:
+        raise InputError(f"{origin}: no frames to index (empty input, or every frame skipped)")
+    if numbered["frame"].max() == 0:
+        raise InputError(
+            f"{origin}: {table.num_rows} frame(s), but no scene has two frames, so the native frame "
+            "rate is undefined"
+        )
     columns = {name: table[name] for name in TIMELINE.names if name != "frame"}
     columns["frame"] = numbered["frame"].to_arrow()
-    return pa.table({name: columns[name] for name in TIMELINE.names}).cast(TIMELINE)
+    result = pa.table({name: columns[name] for name in TIMELINE.names}).cast(TIMELINE)
+    return _finite_values(result, origin)
+
+
+_SCALARS = ("speed", "vx", "vy", "ax", "ay", "x", "y", "yaw")
+
+
+def _finite_values(table: pa.Table, origin: str) -> pa.Table:
+    """Refuse infinities anywhere; NaN in ego state / pose columns becomes null ("not known").
+
+    Adapters check their native values and name the record at fault; this is the last line
+    that keeps a non-finite value out of every timeline, whatever the adapter.
+    """
+    for name in _SCALARS:
+        column = table[name]
+        if column.null_count == len(column):
+            continue
+        if pc.any(pc.is_inf(column)).as_py():
+            raise InputError(f"{origin}: column {name!r} holds an infinite value at {_first_row(table, column)}")
+        nan = pc.is_nan(column)
+        if pc.any(nan).as_py():
+            index = table.schema.get_field_index(name)
+            table = table.set_column(index, table.schema.field(name), pc.if_else(nan, None, column))
+    for name, fields in (("past", TRAJECTORY_FIELDS), ("future", TRAJECTORY_FIELDS)):
+        points = pc.list_flatten(table[name])
+        for field in fields:
+            values = pc.struct_field(points, field)
+            if pc.any(pc.invert(pc.is_finite(values))).as_py():
+                raise InputError(f"{origin}: trajectory column {name!r} holds a non-finite {field!r} value")
+    calibrations = pc.list_flatten(table["calibrations"])
+    for field in ("intrinsic", "distortion", "extrinsic"):
+        values = pc.list_flatten(pc.struct_field(calibrations, field))
+        if pc.any(pc.invert(pc.is_finite(values))).as_py():
+            raise InputError(f"{origin}: a camera calibration holds a non-finite {field!r} value")
+    return table
+
+
+def _first_row(table: pa.Table, column: pa.ChunkedArray) -> str:
+    row = int(pc.indices_nonzero(pc.fill_null(pc.is_inf(column), False).combine_chunks()).to_numpy()[0])
+    return f"scene {table['scene_id'][row].as_py()!r}, t_us {table['t_us'][row].as_py()}"
 
 
 def empty_poses() -> pa.Table:

@@ -62,6 +62,7 @@ class IndexOptions:
     workers: int = 1
     on_corrupt: str = "error"  # "error" or "skip"
     extra: dict[str, Any] = field(default_factory=dict)
+    follow_symlinks: bool = False  # allow symbolic links below the root whose targets stay inside it
 
     def as_record(self) -> dict[str, Any]:
         """Options as plain JSON values, for manifest sidecars (no absolute paths)."""
@@ -71,6 +72,8 @@ class IndexOptions:
             "split_file": self.split_file.name if self.split_file else None,
         }
         record.update({k: v for k, v in sorted(self.extra.items())})
+        if self.follow_symlinks:  # recorded only when set, so earlier records keep their bytes
+            record["follow_symlinks"] = True
         return record
 
 

@@ -53,13 +53,13 @@ from __future__ import annotations
 import contextlib
 import ctypes
 import hashlib
-import math
+import os
 import sys
 from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import duckdb
 import numpy as np
@@ -68,8 +68,10 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from tsfreq.adapters import ADAPTERS, IndexOptions, IndexResult
-from tsfreq.errors import InputError, OptionError
+from tsfreq.adapters.options import AdapterOptions, option
+from tsfreq.errors import InputError
 from tsfreq.io import file_sha256
+from tsfreq.paths import Confinement
 from tsfreq.schema import CALIBRATION, CAMERA, COMMANDS, POSES, TIMELINE, TRAJECTORY_POINT
 from tsfreq.splits import assign_splits
 from tsfreq.timeline import finalize_timeline
@@ -136,34 +138,19 @@ _REQUIRED: dict[str, tuple[str, ...]] = {
 
 
 @dataclass(frozen=True)
-class NuScenesOptions:
+class NuScenesOptions(AdapterOptions):
     """The adapter's own options (``IndexOptions.extra``), with their documented defaults."""
 
-    version: str | None = None  # which v1.0-* folder, when the root holds several
-    group_tolerance_s: float = 0.5 * NOMINAL_PERIOD_S
-    command_horizon_s: float = 3.0
-    command_threshold_m: float = 2.0
-    diff_half_window_s: float = 0.25
-
-    @classmethod
-    def from_extra(cls, extra: dict[str, Any]) -> tuple[NuScenesOptions, list[str]]:
-        """Parse ``extra``; returns the options and the keys this adapter does not know."""
-        known = {f.name for f in fields(cls)}
-        values: dict[str, Any] = {}
-        for key, value in extra.items():
-            if key not in known or value is None:
-                continue
-            if key == "version":
-                values[key] = str(value)
-                continue
-            try:
-                number = float(value)
-            except (TypeError, ValueError):
-                raise OptionError(f"{key}: expected a number of seconds or metres, got {value!r}") from None
-            if not math.isfinite(number) or number <= 0:
-                raise OptionError(f"{key}: must be a positive number, got {value!r}")
-            values[key] = number
-        return cls(**values), sorted(k for k in extra if k not in known)
+    dataset: ClassVar[str] = DATASET
+    version: str | None = option(None, "which v1.0-* folder, when the root holds several (e.g. mini)")
+    group_tolerance_s: float = option(
+        0.5 * NOMINAL_PERIOD_S, "max time between CAM_FRONT and a joining camera record (s)", low=0, high=1.0
+    )
+    command_horizon_s: float = option(3.0, "look-ahead of the command rule (s)", low=0, high=60.0)
+    command_threshold_m: float = option(2.0, "lateral offset at the horizon that makes a turn (m)", low=0)
+    diff_half_window_s: float = option(
+        0.25, "half window of the pose-track finite differences (s)", low=0, high=10.0
+    )
 
     @property
     def command_source(self) -> str:
@@ -206,13 +193,13 @@ def _prctl() -> Any:
 
 
 def _index_dataset(root: Path, options: IndexOptions) -> IndexResult:
-    settings, unknown = NuScenesOptions.from_extra(options.extra)
+    settings = NuScenesOptions.from_extra(options.extra)
     folder = _version_folder(root, settings.version)
     try:
-        inputs = _read_inputs(root, folder, hashed=True)
+        inputs = _read_inputs(root, folder, hashed=True, follow_symlinks=options.follow_symlinks)
         records = _resolve_records(inputs)
     except _HashCollision:  # two distinct tokens share a 64-bit hash: join on the strings instead
-        inputs = _read_inputs(root, folder, hashed=False)
+        inputs = _read_inputs(root, folder, hashed=False, follow_symlinks=options.follow_symlinks)
         records = _resolve_records(inputs)
     skipped: dict[str, int] = {}
     pose_skipped: dict[str, int] = {}
@@ -238,8 +225,6 @@ def _index_dataset(root: Path, options: IndexOptions) -> IndexResult:
         f"elsewhere pose-track differences over +-{settings.diff_half_window_s:g} s",
         f"command: {settings.command_source} (lateral offset of the pose track at the horizon)",
     ]
-    if unknown:
-        notes.append(f"ignored options the nuscenes adapter does not use: {', '.join(unknown)}")
     if options.on_corrupt != "error":
         notes.append("on_corrupt has no effect for nuScenes: a malformed table is always an error")
     if splits.unlisted:
@@ -304,12 +289,14 @@ def _version_folder(root: Path, version: str | None) -> Path:
     return found[0]
 
 
-def _read_inputs(root: Path, folder: Path, hashed: bool) -> _Inputs:
+def _read_inputs(root: Path, folder: Path, hashed: bool, follow_symlinks: bool = False) -> _Inputs:
     """All inputs; the two big scans run concurrently with the hashes, small tables and CAN files."""
     paths = {name: folder / f"{name}.json" for name in TABLES_READ}
+    confinement = Confinement(root, follow_symlinks)
     for path in paths.values():
-        if not path.is_file():
+        if not os.path.lexists(path):
             raise InputError(f"{path}: table missing")
+        confinement.path(path)  # a regular file inside the root, or a named error
     sensor = _scan(paths["sensor"], "sensor", hashed)
     calibrated_sensor = _scan(paths["calibrated_sensor"], "calibrated_sensor", hashed)
     scene = _scan(paths["scene"], "scene", hashed)
@@ -327,6 +314,8 @@ def _read_inputs(root: Path, folder: Path, hashed: bool) -> _Inputs:
         for path in (can_dir.glob("scene-*_pose.json") if can_dir.is_dir() else [])
         if path.name.removesuffix("_pose.json") in names
     )
+    for path in can_files:
+        confinement.path(path)
     with ThreadPoolExecutor(max_workers=2) as pool:
         sample_data = pool.submit(
             _scan, paths["sample_data"], "sample_data", hashed, camera_cs["token"].to_arrow()
@@ -384,11 +373,16 @@ def _scan(path: Path, table: str, hashed: bool, camera_cs: pa.Array | None = Non
             f"SELECT {_key('sample_token', hashed, 'sample_key')}, "
             f"{_key('ego_pose_token', hashed, 'ego_pose_key')}, "
             f"{_key('calibrated_sensor_token', hashed, 'calibrated_sensor_key')}, timestamp, "
-            "CASE WHEN camera THEN token END AS token, CASE WHEN camera THEN filename END AS filename, width, height "
+            "CASE WHEN camera THEN token END AS token, CASE WHEN camera THEN filename END AS filename, width, height, "
+            "hash(token) AS token_hash "
             f"FROM (SELECT *, {camera} AS camera FROM {source})"
         )
     elif table == "ego_pose":
-        ok = "len(translation) = 3 AND len(r) = 4"
+        ok = (
+            "len(translation) = 3 AND len(r) = 4 AND isfinite(translation[1]) AND isfinite(translation[2]) "
+            "AND isfinite(translation[3]) AND isfinite(r[1]) AND isfinite(r[2]) AND isfinite(r[3]) "
+            "AND isfinite(r[4]) AND r[1] * r[1] + r[2] * r[2] + r[3] * r[3] + r[4] * r[4] > 1e-12"
+        )
         select = (
             f"SELECT {_key('token', hashed, 'key')}, timestamp, CASE WHEN {ok} THEN translation[1] END AS x, "
             f"CASE WHEN {ok} THEN translation[2] END AS y, CASE WHEN {ok} THEN translation[3] END AS z, "
@@ -407,7 +401,42 @@ def _scan(path: Path, table: str, hashed: bool, camera_cs: pa.Array | None = Non
     finally:
         con.close()
     _require_fields(result, path, table)
+    _check_values(result, path, table)
     return result
+
+
+MAX_TIMESTAMP_US = 4_102_444_800_000_000  # 2100-01-01; nuScenes times are Unix microseconds
+MAX_IMAGE_SIDE = 65_535
+
+
+def _check_values(table: pa.Table, path: Path, name: str) -> None:
+    """Range checks of one scanned table: timestamps, image sizes, unique record tokens."""
+    checks: list[tuple[str, pa.ChunkedArray, str]] = []
+    if name in ("sample_data", "ego_pose"):
+        t = table["timestamp"]
+        checks.append(("timestamp", pc.or_(pc.less(t, 0), pc.greater_equal(t, MAX_TIMESTAMP_US)),
+                       f"outside [0, {MAX_TIMESTAMP_US}) microseconds"))
+    if name == "sample_data":
+        camera = pc.is_valid(table["token"])
+        for column in ("width", "height"):
+            side = table[column]
+            bad = pc.and_(camera, pc.or_(pc.less_equal(side, 0), pc.greater(side, MAX_IMAGE_SIDE)))
+            checks.append((column, pc.fill_null(bad, False), f"outside [1, {MAX_IMAGE_SIDE}] pixels"))
+    for column, bad, problem in checks:
+        if pc.any(bad).as_py():
+            row = int(pc.indices_nonzero(bad.combine_chunks()).to_numpy()[0])
+            record = _record_at(path, name, row)
+            raise InputError(
+                f"{path}: record {record.get('token')!r} has {column} {record.get(column)!r}, {problem}"
+            )
+    if name == "sample_data":  # every record's token, by its 64-bit hash; a shared hash is checked exactly
+        hashes = table["token_hash"].to_numpy()
+        order = np.argsort(hashes, kind="stable")
+        repeated = np.flatnonzero(hashes[order][1:] == hashes[order][:-1])
+        for at in repeated[:16]:
+            first, second = (_record_at(path, name, int(order[at + k])).get("token") for k in (0, 1))
+            if first == second and first is not None:
+                raise InputError(f"{path}: token {first!r} is used by more than one record")
 
 
 def _record_at(path: Path, table: str, row: int) -> dict[str, Any]:
@@ -431,7 +460,7 @@ def _require_fields(table: pa.Table, path: Path, name: str) -> None:
         token = _record_at(path, name, row).get("token")
         record = f"record {token!r}" if token else f"record {row} (which has no token)"
         if column in ("x", "y", "z", "yaw"):
-            problem = "lacks a 3-number 'translation' or a 4-number 'rotation'"
+            problem = "lacks a 3-number 'translation' or a 4-number 'rotation' (finite, rotation non-zero)"
         else:
             problem = f"lacks {column.replace('_key', '_token') if column != 'key' else 'token'!r}"
         raise InputError(f"{path}: {record} {problem} ({nulls} record(s) affected)")
@@ -459,7 +488,8 @@ def _read_can(files: list[Path]) -> pa.Table:
         table = con.sql(
             "SELECT regexp_extract(filename, '(scene-[^/\\\\]*)_pose\\.json$', 1) AS scene, utime, "
             "vel[1] AS vx, vel[2] AS vy, accel[1] AS ax, accel[2] AS ay, "
-            "coalesce(utime IS NOT NULL AND len(vel) >= 2 AND len(accel) >= 2, false) AS ok "
+            "coalesce(utime IS NOT NULL AND len(vel) >= 2 AND len(accel) >= 2 AND isfinite(vel[1]) "
+            "AND isfinite(vel[2]) AND isfinite(accel[1]) AND isfinite(accel[2]), false) AS ok "
             f"FROM read_json([{listing}], format = 'array', filename = true, "
             "columns = {utime: 'BIGINT', vel: 'DOUBLE[]', accel: 'DOUBLE[]'})"
         ).to_arrow_table()
@@ -1128,7 +1158,20 @@ def _calibration_matrices(cs: pa.Table, cs_rows: np.ndarray, path: Path) -> tupl
         values = frame[column].explode()
         values = values.explode() if column == "camera_intrinsic" else values
         arrays[column] = values.cast(pl.Float64).to_numpy().reshape(frame.height, size)
-    w, x, y, z = (arrays["rotation"] / np.linalg.norm(arrays["rotation"], axis=1, keepdims=True)).T
+        finite = np.isfinite(arrays[column]).all(axis=1)
+        if not finite.all():
+            token = frame["token"][int(np.argmin(finite))]
+            raise InputError(f"{path}: camera calibration {token!r} has a non-finite value in {column!r}")
+    norm = np.linalg.norm(arrays["rotation"], axis=1, keepdims=True)
+    k = arrays["camera_intrinsic"]
+    for wrong, problem in (
+        (norm[:, 0] <= 1e-6, "a zero quaternion in 'rotation'"),
+        ((k[:, 0] <= 0) | (k[:, 4] <= 0), "non-positive focal lengths in 'camera_intrinsic'"),
+    ):
+        if wrong.any():
+            token = frame["token"][int(np.argmax(wrong))]
+            raise InputError(f"{path}: camera calibration {token!r} has {problem}")
+    w, x, y, z = (arrays["rotation"] / norm).T
     rotation = np.stack(
         [
             1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
@@ -1141,7 +1184,7 @@ def _calibration_matrices(cs: pa.Table, cs_rows: np.ndarray, path: Path) -> tupl
     extrinsic[:, [0, 1, 2, 4, 5, 6, 8, 9, 10]] = rotation
     extrinsic[:, [3, 7, 11]] = arrays["translation"]
     extrinsic[:, 15] = 1.0
-    return arrays["camera_intrinsic"], extrinsic
+    return k, extrinsic
 
 
 def _camera_columns(sample_data: pa.Table, rows: np.ndarray, path: Path) -> pa.Table:

@@ -23,37 +23,54 @@ What the release gives and how it is read (facts in shared formats.md, PAVE sect
 from __future__ import annotations
 
 import hashlib
+import math
 import os
 import re
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import orjson
 import pyarrow as pa
 
 from tsfreq.adapters import IndexOptions, IndexResult
+from tsfreq.adapters.options import AdapterOptions, option
 from tsfreq.errors import InputError
+from tsfreq.paths import Confinement
 from tsfreq.schema import CALIBRATION, CAMERA, TRAJECTORY_POINT
 from tsfreq.splits import assign_splits
 from tsfreq.timeline import finalize_timeline
 
 DEFAULT_GAP_S = 1.0
 SLOW_SPEED_MPS = 0.5
+MAX_TIMESTAMP_MS = 4_102_444_800_000  # 2100-01-01: later (or negative) Unix-ms times are not PAVE times
 CAMERA_ROLE = {"front_wide": "front", "front_tele": "front_tele", "left_wide": "front_left", "right_wide": "front_right"}
 INTENT_COMMAND = {1: "straight", 2: "left", 3: "right"}
-_NUMBER = re.compile(r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?")
+_NUMBER = re.compile(r"[-+]?(?:nan|inf(?:inity)?|\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?", re.IGNORECASE)
 
 
-def find_data_json(root: Path) -> Path:
-    """``root/data.json``, or the single ``root/PAVE_*/data.json``."""
+@dataclass(frozen=True)
+class PaveOptions(AdapterOptions):
+    """The adapter's own options (``IndexOptions.extra``; ``--gap-s`` is ``gap_s``)."""
+
+    dataset: ClassVar[str] = "pave"
+    gap_s: float = option(DEFAULT_GAP_S, "a new drive starts after a gap longer than this (s)", low=0,
+                          high=86_400.0)
+
+
+def find_data_json(root: Path, confinement: Confinement | None = None) -> Path:
+    """``root/data.json``, or the single ``root/PAVE_*/data.json`` (confined to the root)."""
     if not root.is_dir():
         raise InputError(f"{root}: dataset root not found")
+    confinement = confinement or Confinement(root)
     direct = root / "data.json"
-    if direct.is_file():
+    if os.path.lexists(direct):
+        confinement.file("data.json")
         return direct
-    nested = sorted(root.glob("PAVE_*/data.json"))
+    nested = sorted(p for p in root.glob("PAVE_*/data.json") if os.path.lexists(p))
     if len(nested) == 1:
+        confinement.path(nested[0])
         return nested[0]
     if not nested:
         raise InputError(f"{root}: no data.json here nor in a PAVE_*/ folder")
@@ -88,33 +105,60 @@ def jpeg_size(path: Path) -> tuple[int, int] | None:
     return None
 
 
-def _numbers(value: Any, origin: str) -> list[float] | None:
-    """Flatten a calibration entry given as nested lists, a string or null."""
+def _numbers(value: Any, origin: str, name: str = "calibration") -> list[float] | None:
+    """Flatten a calibration entry given as nested lists, a string or null; every value finite."""
+    flat = _flatten(value, origin, name)
+    if flat is not None and not all(math.isfinite(v) for v in flat):
+        raise InputError(f"{origin}: camera_calibration.{name} has a non-finite value ({flat})")
+    return flat
+
+
+def _flatten(value: Any, origin: str, name: str) -> list[float] | None:
     if value is None:
         return None
     if isinstance(value, str):
         return [float(v) for v in _NUMBER.findall(value)] or None
-    if isinstance(value, (int, float)):
+    if isinstance(value, (int, float)) and not isinstance(value, bool):
         return [float(value)]
     if isinstance(value, list):
         flat: list[float] = []
         for item in value:
-            inner = _numbers(item, origin)
+            inner = _flatten(item, origin, name)
             if inner:
                 flat.extend(inner)
         return flat or None
-    raise InputError(f"{origin}: calibration value of type {type(value).__name__} is not a list or string")
+    raise InputError(
+        f"{origin}: camera_calibration.{name} of type {type(value).__name__} is not a list, number or string"
+    )
 
 
-def _intrinsic_matrix(values: list[float] | None) -> list[float] | None:
+def _number(value: Any, origin: str, name: str, low: float = -math.inf, high: float = math.inf) -> float:
+    """A finite JSON number (or numeric string) within [low, high); a named InputError otherwise."""
+    if isinstance(value, bool) or not isinstance(value, (int, float, str)):
+        raise InputError(f"{origin}: {name} {value!r} is not a number")
+    try:
+        number = float(value)
+    except (ValueError, OverflowError):
+        raise InputError(f"{origin}: {name} {value!r} is not a number") from None
+    if not math.isfinite(number):
+        raise InputError(f"{origin}: {name} {value!r} is not finite")
+    if not low <= number < high:
+        raise InputError(f"{origin}: {name} {value!r} is outside [{low:g}, {high:g})")
+    return number
+
+
+def _intrinsic_matrix(values: list[float] | None, origin: str = "") -> list[float] | None:
     if values is None:
         return None
+    matrix: list[float] | None = None
     if len(values) == 9:
-        return values
-    if len(values) == 4:  # fx, fy, cx, cy
+        matrix = values
+    elif len(values) == 4:  # fx, fy, cx, cy
         fx, fy, cx, cy = values
-        return [fx, 0.0, cx, 0.0, fy, cy, 0.0, 0.0, 1.0]
-    return None
+        matrix = [fx, 0.0, cx, 0.0, fy, cy, 0.0, 0.0, 1.0]
+    if matrix is not None and not (matrix[0] > 0 and matrix[4] > 0):
+        raise InputError(f"{origin}: camera_calibration.intrinsic has focal lengths {matrix[0]}, {matrix[4]}")
+    return matrix
 
 
 def _extrinsic_matrix(values: list[float] | None) -> list[float] | None:
@@ -131,7 +175,7 @@ def _safe_image_uri(name: Any, origin: str, root: Path) -> str:
     if not isinstance(name, str) or not name:
         raise InputError(f"{origin}: image_name must be a non-empty string")
     rel = name if "/" in name else f"images/{name}"
-    if os.path.isabs(name) or ".." in Path(rel).parts or "\\" in name:
+    if os.path.isabs(name) or ".." in Path(rel).parts or "\\" in name or "\0" in name:
         raise InputError(f"{origin}: image_name {name!r} escapes the dataset root {root}")
     return rel
 
@@ -154,8 +198,10 @@ def _derive_heading(dt_s: np.ndarray, x: np.ndarray, y: np.ndarray, starts: np.n
     group = np.repeat(np.arange(len(starts) - 1), np.diff(starts))
     prev = np.arange(n) - 1
     nxt = np.arange(n) + 1
-    prev[starts[:-1]] = starts[:-1]  # one-sided differences at group ends
-    nxt[starts[1:] - 1] = starts[1:] - 1
+    filled = np.diff(starts) > 0  # groups without points have no ends (and may sit at offset n)
+    first, last = starts[:-1][filled], starts[1:][filled] - 1
+    prev[first] = first  # one-sided differences at group ends
+    nxt[last] = last
     nxt = np.minimum(nxt, n - 1)
     dx, dy = x[nxt] - x[prev], y[nxt] - y[prev]
     span = dt_s[nxt] - dt_s[prev]
@@ -201,24 +247,33 @@ def _interp_at_zero(dt_s: np.ndarray, values: np.ndarray, starts: np.ndarray) ->
 
 
 def index_dataset(root: Path, options: IndexOptions) -> IndexResult:
-    data_path = find_data_json(Path(root))
+    root = Path(root)
+    confinement = Confinement(root, options.follow_symlinks)
+    data_path = find_data_json(root, confinement)
     base = data_path.parent
-    gap_s = float(options.extra.get("gap_s", DEFAULT_GAP_S))
-    if gap_s <= 0:
-        raise InputError(f"--gap-s: {gap_s} must be positive")
-    raw = data_path.read_bytes()
+    gap_s = PaveOptions.from_extra(options.extra).gap_s
+    raw = confinement.path(data_path).read_bytes()
     try:
         groups = orjson.loads(raw)
     except orjson.JSONDecodeError as exc:
         raise InputError(f"{data_path}: not valid JSON ({exc})") from exc
     if not isinstance(groups, list):
         raise InputError(f"{data_path}: expected a top-level array of frame groups, got {type(groups).__name__}")
+    if not groups:
+        raise InputError(f"{data_path}: the array of frame groups is empty")
 
-    images_on_disk = set()
+    images_on_disk: set[str] = set()
+    linked_images: set[str] = set()
     image_dir = base / "images"
-    if image_dir.is_dir():
-        with os.scandir(image_dir) as entries:
-            images_on_disk = {f"images/{e.name}" for e in entries if e.is_file()}
+    image_rel = Path(os.path.relpath(image_dir, root)).as_posix()
+    if os.path.lexists(image_dir):
+        real_dir = confinement.folder(image_rel)
+        with os.scandir(real_dir) as entries:
+            for e in entries:
+                if e.is_file(follow_symlinks=False):
+                    images_on_disk.add(f"images/{e.name}")
+                elif e.is_symlink() or not e.is_dir(follow_symlinks=False):
+                    linked_images.add(f"images/{e.name}")  # judged (and refused) only if referenced
     skipped: dict[str, int] = {}
 
     def skip(reason: str, count: int = 1) -> None:
@@ -226,6 +281,7 @@ def index_dataset(root: Path, options: IndexOptions) -> IndexResult:
 
     stamps: list[int] = []
     source_ids: list[str] = []
+    first_record: dict[str, int] = {}
     commands: list[str] = []
     cameras: list[list[dict[str, Any]]] = []
     calibrations: list[list[dict[str, Any]]] = []
@@ -237,14 +293,26 @@ def index_dataset(root: Path, options: IndexOptions) -> IndexResult:
         if not isinstance(group, dict):
             raise InputError(f"{origin}: frame group is a {type(group).__name__}, not an object")
         fgid = _field(group, ("framegroup_id",), origin)
+        if isinstance(fgid, bool) or not isinstance(fgid, (str, int)) or fgid == "":
+            raise InputError(f"{origin}: framegroup_id {fgid!r} is not a non-empty string or integer")
+        fgid = str(fgid)
+        if fgid in first_record:
+            raise InputError(
+                f"{origin}: framegroup_id {fgid!r} is used again (first by record {first_record[fgid]}); "
+                "frame group ids name scenes and frames, so they must be unique"
+            )
+        first_record[fgid] = i
         origin = f"{data_path} record {i} (framegroup_id={fgid})"
-        stamp = _field(group, ("timestamp",), origin)
-        if isinstance(stamp, bool) or not isinstance(stamp, (int, float)) or not np.isfinite(stamp):
-            raise InputError(f"{origin}: timestamp {stamp!r} is not a number of milliseconds")
-        stamps.append(int(round(stamp)))
-        source_ids.append(str(fgid))
+        raw_stamp = _field(group, ("timestamp",), origin)
+        if isinstance(raw_stamp, str):
+            raise InputError(f"{origin}: timestamp {raw_stamp!r} is not a number of milliseconds")
+        stamp_ms = _number(raw_stamp, origin, "timestamp (ms)", 0, MAX_TIMESTAMP_MS)
+        stamp = int(round(stamp_ms))
+        stamps.append(stamp)
+        source_ids.append(fgid)
         intent = _field(group, ("driver_intent", "drive_intent"), origin, required=False)
-        commands.append(INTENT_COMMAND.get(intent, "unknown") if isinstance(intent, int) else "unknown")
+        known_intent = isinstance(intent, int) and not isinstance(intent, bool)
+        commands.append(INTENT_COMMAND.get(intent, "unknown") if known_intent else "unknown")
         frames = _field(group, ("frames",), origin)
         if not isinstance(frames, list):
             raise InputError(f"{origin}: 'frames' must be a list")
@@ -255,11 +323,17 @@ def index_dataset(root: Path, options: IndexOptions) -> IndexResult:
             if not isinstance(frame, dict):
                 raise InputError(f"{f_origin}: not an object")
             camera = _field(frame, ("camera_type",), f_origin)
+            if not isinstance(camera, str):
+                raise InputError(f"{f_origin}: camera_type {camera!r} is not a string")
             role = CAMERA_ROLE.get(camera)
             if role is None:
                 skip(f"unknown_camera_type:{camera}")
                 continue
             uri = _safe_image_uri(_field(frame, ("image_name",), f_origin), f_origin, base)
+            if uri in linked_images:
+                confinement.file(f"{image_rel}/{uri.removeprefix('images/')}", f_origin)  # refuses, or allows
+                images_on_disk.add(uri)
+                linked_images.discard(uri)
             if uri not in images_on_disk:
                 skip("image_file_missing")
                 continue
@@ -270,18 +344,19 @@ def index_dataset(root: Path, options: IndexOptions) -> IndexResult:
                 skip("image_not_jpeg")
                 continue
             group_cams.append(
-                {"name": camera, "role": role, "uri": uri, "t_us": int(round(stamp)) * 1000,
+                {"name": camera, "role": role, "uri": uri, "t_us": stamp * 1000,
                  "width": size[0], "height": size[1], "byte_offset": None, "byte_length": None}
             )
             calib = frame.get("camera_calibration") or {}
             if not isinstance(calib, dict):
                 raise InputError(f"{f_origin}: camera_calibration must be an object or null")
-            k = _intrinsic_matrix(_numbers(calib.get("intrinsic"), f_origin))
-            ext = _extrinsic_matrix(_numbers(calib.get("extrinsic"), f_origin))
+            k = _intrinsic_matrix(_numbers(calib.get("intrinsic"), f_origin, "intrinsic"), f_origin)
+            ext = _extrinsic_matrix(_numbers(calib.get("extrinsic"), f_origin, "extrinsic"))
             if k is not None and ext is not None:
                 group_calib.append(
                     {"name": camera, "role": role, "width": size[0], "height": size[1], "intrinsic": k,
-                     "distortion": _numbers(calib.get("distortion"), f_origin) or [], "extrinsic": ext}
+                     "distortion": _numbers(calib.get("distortion"), f_origin, "distortion") or [],
+                     "extrinsic": ext}
                 )
             else:
                 skip("calibration_missing")
@@ -290,14 +365,7 @@ def index_dataset(root: Path, options: IndexOptions) -> IndexResult:
         trajectory = _field(group, ("trajectory",), origin, required=False) or []
         if not isinstance(trajectory, list):
             raise InputError(f"{origin}: 'trajectory' must be a list")
-        try:
-            points = sorted(
-                (float(p["timestamp"]), float(p["x_m"]), float(p["y_m"]), float(p["vx_mps"]), float(p["vy_mps"]),
-                 float(p["ax_mps2"]), float(p["ay_mps2"]))
-                for p in trajectory
-            )
-        except (KeyError, TypeError, ValueError) as exc:
-            raise InputError(f"{origin}: malformed trajectory point ({exc!r})") from exc
+        points = sorted(_trajectory_point(p, f"{origin} trajectory[{j}]", stamp) for j, p in enumerate(trajectory))
         for point in points:
             for key, value in zip(("t", "x", "y", "vx", "vy", "ax", "ay"), point, strict=True):
                 traj_cols[key].append(value)
@@ -381,6 +449,27 @@ def index_dataset(root: Path, options: IndexOptions) -> IndexResult:
     }
     notes = [f"drives split where consecutive frame groups are more than {gap_s:g} s apart"]
     return IndexResult("pave", timeline, None, fingerprint, skipped, notes)
+
+
+_POINT_KEYS = ("timestamp", "x_m", "y_m", "vx_mps", "vy_mps", "ax_mps2", "ay_mps2")
+MAX_TRAJECTORY_OFFSET_MS = 600_000  # a point ten minutes from its frame is not part of a 6 s + 5 s window
+
+
+def _trajectory_point(point: Any, origin: str, stamp_ms: int) -> tuple[float, ...]:
+    """(t_ms, x, y, vx, vy, ax, ay) of one trajectory point; every value a finite number."""
+    if not isinstance(point, dict):
+        raise InputError(f"{origin}: trajectory point is a {type(point).__name__}, not an object")
+    values = []
+    for key in _POINT_KEYS:
+        if key not in point:
+            raise InputError(f"{origin}: trajectory point lacks {key!r}")
+        values.append(_number(point[key], origin, key))
+    if abs(values[0] - stamp_ms) > MAX_TRAJECTORY_OFFSET_MS:
+        raise InputError(
+            f"{origin}: trajectory timestamp {point['timestamp']!r} is more than "
+            f"{MAX_TRAJECTORY_OFFSET_MS / 1000:g} s from the frame time {stamp_ms}"
+        )
+    return tuple(values)
 
 
 def _listing_fingerprint(base: Path, uris: list[str]) -> dict[str, Any]:

@@ -39,6 +39,7 @@ import crc32c
 import numpy as np
 
 from tsfreq.errors import InputError
+from tsfreq.paths import open_regular
 
 HEADER_BYTES = 12  # uint64 length + uint32 masked CRC of the length
 FOOTER_BYTES = 4  # uint32 masked CRC of the data
@@ -79,8 +80,12 @@ def encode_record(data: bytes) -> bytes:
 # --------------------------------------------------------------------------- errors
 
 
-class WireFormatError(ValueError):
-    """A protobuf message does not parse; ``position`` is the absolute byte position at fault."""
+class WireFormatError(InputError, ValueError):
+    """A protobuf message does not parse; ``position`` is the absolute byte position at fault.
+
+    An :class:`InputError` (the project's error type), and a ``ValueError`` for callers that
+    treat it as a bad value.
+    """
 
     def __init__(self, position: int, reason: str) -> None:
         super().__init__(f"byte {position}: {reason}")
@@ -143,7 +148,10 @@ class ShardFile:
     def __init__(self, path: Path, readahead: int = DEFAULT_READAHEAD) -> None:
         self.path = Path(path)
         self.readahead = readahead
-        self._fd = os.open(self.path, os.O_RDONLY)
+        try:
+            self._fd = open_regular(os.fspath(self.path))  # never blocks on a FIFO
+        except ValueError as exc:
+            raise InputError(f"{self.path}: {exc}") from None
         self.size = os.fstat(self._fd).st_size
         self.bytes_read = 0
         self.reads = 0

@@ -42,18 +42,20 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import json
+import math
 import multiprocessing
 from collections.abc import Iterator
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
 from tsfreq.adapters import IndexOptions, IndexResult
+from tsfreq.adapters.options import AdapterOptions, option
 from tsfreq.adapters.tfrecord import (
     CRC_MODES,
     DEFAULT_READAHEAD,
@@ -75,6 +77,7 @@ from tsfreq.adapters.tfrecord import (
     walk_fields,
 )
 from tsfreq.errors import InputError, OptionError
+from tsfreq.paths import Confinement
 from tsfreq.schema import CALIBRATION, CAMERA, TRAJECTORY_POINT
 from tsfreq.splits import assign_splits
 
@@ -110,6 +113,9 @@ TRANSFORM_MATRIX = 1
 STATE_ARRAYS = (1, 2, 3, 4, 5, 6, 7)  # pos_x, pos_y, pos_z, vel_x, vel_y, accel_x, accel_y
 
 SHARD_GLOB = "*.tfrecord*"
+MAX_IMAGE_SIDE = 65_535
+MAX_FRAME_INDEX = 10**12 - 1  # 10**12 frames at 10 Hz: ~3,000 years; keeps t_us far inside int64
+MAX_POSE_TIMESTAMP_S = 4_102_444_800.0  # 2100-01-01
 _COMPRESSED_SUFFIXES = (".gz", ".zlib", ".zz", ".zst", ".bz2", ".snappy")
 
 
@@ -175,12 +181,16 @@ OPTICAL_TO_WAYMO_CAMERA = np.array(
 def decode_calibration(buf: bytes | memoryview) -> Calibration:
     """A CameraCalibration message: K from f_u, f_v, c_u, c_v; distortion k1..k3; extrinsic 4x4."""
     groups = group_fields(buf)
-    number = groups[CAL_NAME][-1].value if CAL_NAME in groups else 0
+    number = _varint(groups, CAL_NAME, "camera name")
     raw = repeated_floats(buf, groups.get(CAL_INTRINSIC, ()), "d")
     if raw.size < 4:
         raise WireFormatError(
             0, f"camera {number}: intrinsic has {raw.size} values, needs f_u, f_v, c_u, c_v"
         )
+    if not np.isfinite(raw).all():
+        raise WireFormatError(0, f"camera {number}: intrinsic has a non-finite value ({raw.tolist()})")
+    if not (raw[0] > 0 and raw[1] > 0):
+        raise WireFormatError(0, f"camera {number}: focal lengths f_u={raw[0]}, f_v={raw[1]} are not positive")
     f_u, f_v, c_u, c_v = (float(v) for v in raw[:4])
     extrinsic: tuple[float, ...] = ()
     for transform in groups.get(CAL_EXTRINSIC, ()):
@@ -192,12 +202,17 @@ def decode_calibration(buf: bytes | memoryview) -> Calibration:
             raise WireFormatError(
                 transform.offset, f"camera {number}: extrinsic has {matrix.size} values, not 16"
             )
+        if not np.isfinite(matrix).all():
+            raise WireFormatError(transform.offset, f"camera {number}: extrinsic has a non-finite value")
         # Waymo's camera frame is x forward, y left, z up; the timeline's convention is the
         # optical frame (x right, y down, z along the optical axis), so that K projects
         # points taken through the inverse extrinsic directly.
         extrinsic = tuple(float(v) for v in (matrix.reshape(4, 4) @ OPTICAL_TO_WAYMO_CAMERA).ravel())
-    width = groups[CAL_WIDTH][-1].value if CAL_WIDTH in groups else None
-    height = groups[CAL_HEIGHT][-1].value if CAL_HEIGHT in groups else None
+    width = _varint(groups, CAL_WIDTH, "width", None)
+    height = _varint(groups, CAL_HEIGHT, "height", None)
+    for side, value in (("width", width), ("height", height)):
+        if value is not None and not 0 < value <= MAX_IMAGE_SIDE:
+            raise WireFormatError(0, f"camera {number}: {side} {value} is outside [1, {MAX_IMAGE_SIDE}]")
     return Calibration(
         number=number,
         width=width,
@@ -206,6 +221,15 @@ def decode_calibration(buf: bytes | memoryview) -> Calibration:
         distortion=tuple(float(v) for v in raw[4:9]),
         extrinsic=extrinsic,
     )
+
+
+def _varint(groups: dict[int, list[WireField]], number: int, what: str, default: int | None = 0) -> Any:
+    """The last occurrence of a varint field (protobuf's rule for repeated scalars), type-checked."""
+    if number not in groups:
+        return default
+    last = groups[number][-1]
+    _expect(last, WIRE_VARINT, what)
+    return last.value
 
 
 def decode_states(buf: bytes | memoryview) -> States:
@@ -223,6 +247,9 @@ def decode_states(buf: bytes | memoryview) -> States:
             present[i] = True
         elif row.size:
             raise WireFormatError(0, f"trajectory array {STATE_ARRAYS[i]} has {row.size} values, not {n}")
+    if not np.isfinite(values[present]).all():
+        bad = int(np.flatnonzero(~np.isfinite(values).all(axis=1) & present)[0])
+        raise WireFormatError(0, f"trajectory array {STATE_ARRAYS[bad]} has a non-finite value")
     return States(values, present)
 
 
@@ -303,6 +330,8 @@ class _Decoder:
             elif f.number == IMAGE_POSE_TIMESTAMP:
                 _expect(f, WIRE_FIXED64, "pose_timestamp")
                 pose_ts = as_double(f.value)
+                if not math.isfinite(pose_ts) or abs(pose_ts) > MAX_POSE_TIMESTAMP_S:
+                    raise WireFormatError(f.offset, f"pose_timestamp {pose_ts} is not a finite time in seconds")
         if payload is None:
             out.images_without_payload += 1
             return
@@ -314,6 +343,8 @@ def parse_frame_name(name: str) -> tuple[str, int]:
     sequence, dash, index = name.rpartition("-")
     if not dash or not sequence or not (index.isascii() and index.isdigit()):
         raise ValueError(f"frame.context.name {name!r} is not '<sequence id>-<frame index>'")
+    if len(index) > 12:
+        raise ValueError(f"frame.context.name {name!r}: frame index above {MAX_FRAME_INDEX}")
     return sequence, int(index)
 
 
@@ -631,18 +662,26 @@ def index_shard(task: ShardTask) -> ShardIndex:
 # --------------------------------------------------------------------------- the dataset
 
 
-def find_shards(root: Path) -> list[Path]:
-    """Every ``*.tfrecord*`` file under ``root`` (hidden paths ignored), by relative path."""
+def find_shards(root: Path, follow_symlinks: bool = False) -> list[Path]:
+    """Every ``*.tfrecord*`` file under ``root`` (hidden paths ignored), by relative path.
+
+    Each must be a regular file inside the root (symbolic links only with ``follow_symlinks``
+    and only to targets inside the root); anything else at a shard name is a named error.
+    """
     if not root.is_dir():
         raise InputError(f"{root}: not a directory (expected WOD-E2E *.tfrecord* shards)")
+    confinement = Confinement(root, follow_symlinks)
     shards = sorted(
         (
             p
             for p in root.rglob(SHARD_GLOB)
-            if p.is_file() and not any(part.startswith(".") for part in p.relative_to(root).parts)
+            if not any(part.startswith(".") for part in p.relative_to(root).parts)
+            and not (p.is_dir() and not p.is_symlink())
         ),
         key=lambda p: p.relative_to(root).as_posix(),
     )
+    for shard in shards:
+        confinement.path(shard, "a WOD-E2E shard")
     if not shards:
         raise InputError(f"{root}: no {SHARD_GLOB} shards found")
     for shard in shards:
@@ -651,18 +690,24 @@ def find_shards(root: Path) -> list[Path]:
     return shards
 
 
+@dataclass(frozen=True)
+class WaymoOptions(AdapterOptions):
+    """The adapter's own options (``IndexOptions.extra``; ``--crc`` is ``crc``)."""
+
+    dataset: ClassVar[str] = DATASET
+    crc: str = option("header", "header: length CRCs only, JPEGs never read; full: every payload CRC",
+                      choices=CRC_MODES)
+    readahead: int = option(DEFAULT_READAHEAD, "positional-read window (bytes)", low=16, high=1 << 26,
+                            low_inclusive=True)
+
+
 def _check_options(options: IndexOptions) -> tuple[str, int]:
     if options.workers < 1:
         raise OptionError(f"--workers: {options.workers} is below 1")
     if options.on_corrupt not in ("error", "skip"):
         raise OptionError(f"--on-corrupt: {options.on_corrupt!r} is not 'error' or 'skip'")
-    crc = str(options.extra.get("crc", "header"))
-    if crc not in CRC_MODES:
-        raise OptionError(f"crc: {crc!r} is not one of {', '.join(CRC_MODES)}")
-    readahead = int(options.extra.get("readahead", DEFAULT_READAHEAD))
-    if readahead < 16:
-        raise OptionError(f"readahead: {readahead} bytes is below 16")
-    return crc, readahead
+    settings = WaymoOptions.from_extra(options.extra)
+    return settings.crc, settings.readahead
 
 
 def _pool_context() -> multiprocessing.context.BaseContext:
@@ -781,7 +826,7 @@ def index_dataset(root: Path, options: IndexOptions) -> IndexResult:
     crc, readahead = _check_options(options)
     tasks = [
         ShardTask(str(path), path.relative_to(root).as_posix(), crc, readahead, options.on_corrupt)
-        for path in find_shards(root)
+        for path in find_shards(root, options.follow_symlinks)
     ]
     shards = index_shards(tasks, options.workers)
     frames = pa.concat_tables([s.table for s in shards])

@@ -30,6 +30,7 @@ import cv2
 import numpy as np
 
 from tsfreq.errors import InputError
+from tsfreq.paths import Confinement, open_regular
 from tsfreq.training.anchors import CameraRef
 from tsfreq.training.cache import FrameCache
 
@@ -292,10 +293,12 @@ class FrameSource:
     opens its own, and a pickled source (spawned workers) carries none.
     """
 
-    def __init__(self, root: Path | str, max_open: int = 64) -> None:
+    def __init__(self, root: Path | str, max_open: int = 64, follow_symlinks: bool = False) -> None:
         self.root = Path(root)
         self._root = os.fspath(self.root)
         self.max_open = max_open
+        self.follow_symlinks = follow_symlinks
+        self._confinement: Confinement | None = None
         self._fds: OrderedDict[str, int] = OrderedDict()
         self._pid = os.getpid()
         self.bytes_read = 0
@@ -307,10 +310,21 @@ class FrameSource:
         return state
 
     def path(self, uri: str) -> str:
-        """``uri`` under the root; uris that are absolute or climb out of the root are refused."""
+        """``uri`` under the root, resolved: a regular file inside the root after following links.
+
+        Absolute uris, ``..`` components, links out of the root (or any link without
+        ``follow_symlinks``) and non-regular files (a FIFO would hang a worker) are refused
+        with a ValueError naming the reason. Folders are resolved once per process
+        (:class:`tsfreq.paths.Confinement`), so a check costs one ``lstat``.
+        """
         if not uri or uri[0] == "/" or (".." in uri and ".." in uri.split("/")):
             raise ValueError(f"uri {uri!r} is not a path inside the dataset root")
-        return f"{self._root}/{uri}"
+        if self._confinement is None:
+            self._confinement = Confinement(self.root, self.follow_symlinks)
+        try:
+            return os.fspath(self._confinement.file(uri))
+        except InputError as exc:
+            raise ValueError(str(exc)) from None
 
     def read(self, camera: CameraRef) -> bytes:
         """The JPEG bytes of ``camera``; OSError/ValueError with the reason otherwise."""
@@ -335,7 +349,7 @@ class FrameSource:
         if fd is not None:
             self._fds.move_to_end(uri)
             return fd
-        fd = os.open(self.path(uri), os.O_RDONLY)
+        fd = open_regular(self.path(uri))
         self._fds[uri] = fd
         while len(self._fds) > self.max_open:
             _, old = self._fds.popitem(last=False)
@@ -366,8 +380,8 @@ class FrameLoader:
     """
 
     def __init__(self, root: Path | str, decoder: JpegDecoder | str = "auto", cache: FrameCache | None = None,
-                 check_size: bool = True) -> None:
-        self.source = FrameSource(root)
+                 check_size: bool = True, follow_symlinks: bool = False) -> None:
+        self.source = FrameSource(root, follow_symlinks=follow_symlinks)
         self.decoder = decoder if isinstance(decoder, JpegDecoder) else JpegDecoder(decoder)
         self.cache = cache
         self.check_size = check_size
@@ -439,7 +453,7 @@ class FrameLoader:
 
 def _read_file(path: str) -> bytes:
     """A whole file with plain system calls (no buffered file object: a fraction of the cost for small files)."""
-    fd = os.open(path, os.O_RDONLY)
+    fd = open_regular(path)  # O_NONBLOCK, regular files only: a FIFO cannot hang the loader
     try:
         size = os.fstat(fd).st_size
         data = os.read(fd, size)
