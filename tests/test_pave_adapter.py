@@ -141,6 +141,6 @@ def test_split_file_assigns_and_counts_unlisted(pave_root: Path, tmp_path: Path)
     split_file = tmp_path / "splits.json"
     split_file.write_text(json.dumps({"train": scenes[:3], "val": scenes[3:4]}))
     result = index_dataset("pave", pave_root, IndexOptions(split_file=split_file))
-    assert result.skipped["scene_not_in_split_file"] == len(scenes) - 4
+    assert result.skipped["scenes_not_in_split_file"] == len(scenes) - 4
     got = dict(zip(result.timeline["scene_id"].to_pylist(), result.timeline["split"].to_pylist(), strict=True))
     assert {got[s] for s in scenes[:3]} == {"train"} and got[scenes[3]] == "val"

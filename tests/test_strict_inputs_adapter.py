@@ -349,7 +349,7 @@ def test_nuscenes_options_are_strict(nu_root: Path, extra: dict[str, Any], messa
     [
         ("pave", {"comand_horizon_s": 1}, r"not an option to the pave adapter; valid option keys: gap_s"),
         ("pave", {"crc": "full"}, r"--crc does not apply to the pave adapter"),
-        ("waymo", {"comand_horizon_s": 1}, r"not an option to the waymo adapter; valid option keys: crc, readahead"),
+        ("waymo", {"comand_horizon_s": 1}, r"not an option to the waymo adapter; valid option keys: crc, split, readahead"),
         ("waymo", {"gap_s": 1.0}, r"--gap-s does not apply to the waymo adapter"),
         ("waymo", {"readahead": float("nan")}, r"--option readahead: must be a finite number"),
         ("waymo", {"readahead": 2.5}, r"--option readahead: expected a whole number"),

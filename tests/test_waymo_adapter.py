@@ -190,7 +190,7 @@ def test_split_file_assigns_listed_sequences_and_counts_the_rest(dataset: Path, 
         zip(result.timeline["scene_id"].to_pylist(), result.timeline["split"].to_pylist(), strict=True)
     )
     assert splits == {first: "train", second: "val"}
-    assert result.skipped["frame_not_in_split_file"] == len(waymo_fixture.default_sequences()[2].indices)
+    assert result.skipped["frames_not_in_split_file"] == len(waymo_fixture.default_sequences()[2].indices)
     assert third not in splits
 
 

@@ -9,6 +9,7 @@ rule would leave ``val`` empty (tiny datasets) does the scene with the smallest 
 
 from __future__ import annotations
 
+import difflib
 import hashlib
 import json
 import sys
@@ -21,6 +22,9 @@ else:  # pragma: no cover - Python 3.10
     import tomli as tomllib
 
 from tsfreq.errors import InputError, OptionError
+
+SPLITS = ("train", "val")
+"""The split names the operators build (a split file may use only these)."""
 
 
 def scene_hash_fraction(scene_id: str) -> float:
@@ -52,6 +56,10 @@ def read_split_file(path: Path) -> dict[str, str]:
         raise InputError(f"{path}: expected a mapping of split name to a list of scene names")
     membership: dict[str, str] = {}
     for split, scenes in raw.items():
+        if split not in SPLITS:
+            close = difflib.get_close_matches(str(split), SPLITS, n=1)
+            hint = f" (did you mean {close[0]!r}?)" if close else ""
+            raise InputError(f"{path}: unknown split {split!r}{hint}; split names are {', '.join(SPLITS)}")
         if not isinstance(scenes, list) or not all(isinstance(s, str) for s in scenes):
             raise InputError(f"{path}: split {split!r} must be a list of scene names")
         for scene in scenes:
@@ -75,3 +83,29 @@ def assign_splits(
     listed = read_split_file(split_file)
     assigned = {s: listed[s] for s in scenes if s in listed}
     return assigned, [s for s in scenes if s not in listed]
+
+
+def check_split_assignment(path: Path, scenes: list[str], membership: dict[str, str]) -> list[str]:
+    """Refuse a split file that leaves train or val empty for these scenes; warn about unknown scenes.
+
+    Returns notes (warnings with counts) for scenes the file lists that the dataset lacks.
+    """
+    listed = read_split_file(path)
+    present = set(scenes)
+    missing = sorted(s for s in listed if s not in present)
+    if listed and len(missing) == len(listed):
+        raise InputError(
+            f"{path}: none of its {len(listed)} scenes is in this dataset (first: {missing[:3]}); "
+            f"the dataset's scenes look like {sorted(present)[:3]}"
+        )
+    for split in SPLITS:
+        if split not in membership.values():
+            named = sum(1 for s in listed.values() if s == split)
+            raise InputError(
+                f"{path}: split {split!r} is empty for this dataset "
+                f"(the file lists {named} scene(s) for it, none of them present)"
+            )
+    if missing:
+        return [f"split file {path.name}: {len(missing)} listed scene(s) are not in this dataset "
+                f"(first: {missing[:3]})"]
+    return []

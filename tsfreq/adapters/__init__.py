@@ -2,6 +2,8 @@
 
 Each dataset lives in its own module, ``tsfreq.adapters.<name>``, exposing
 
+* ``ADAPTER``, an instance of a :class:`tsfreq.adapters.base.Adapter` subclass (the hooks and
+  the typed options class; the shared tail lives in the base),
 * ``index_dataset(root: Path, options: IndexOptions) -> IndexResult`` and
 * a fixture generator module ``tsfreq.adapters.<name>_fixture`` with
   ``generate(out: Path) -> Path`` that writes a small dataset in the *native* layout
@@ -64,6 +66,12 @@ class IndexOptions:
     extra: dict[str, Any] = field(default_factory=dict)
     follow_symlinks: bool = False  # allow symbolic links below the root whose targets stay inside it
 
+    def __post_init__(self) -> None:
+        # a record read back (verify --rebuild) puts every non-shared key into ``extra``
+        if "follow_symlinks" in self.extra:
+            self.extra = dict(self.extra)
+            self.follow_symlinks = bool(self.extra.pop("follow_symlinks"))
+
     def as_record(self) -> dict[str, Any]:
         """Options as plain JSON values, for manifest sidecars (no absolute paths)."""
         record: dict[str, Any] = {
@@ -115,3 +123,14 @@ def index_dataset(name: str, root: Path, options: IndexOptions | None = None) ->
     module = adapter_module(name)
     result: IndexResult = module.index_dataset(Path(root), options or IndexOptions())
     return result
+
+
+def input_fingerprint(name: str, root: Path, options: IndexOptions | None = None) -> dict[str, Any]:
+    """The input fingerprint ``index_dataset`` would store in ``index.json``, without reading frames.
+
+    Cheap next to indexing (PAVE: data.json hash and an image listing; nuScenes: table and
+    CAN-file hashes; WOD-E2E: each record's 16 framing bytes), so a builder can tell a stale
+    stored timeline from a current one.
+    """
+    fingerprint: dict[str, Any] = adapter_module(name).ADAPTER.input_fingerprint(Path(root), options or IndexOptions())
+    return fingerprint

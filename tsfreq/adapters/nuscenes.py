@@ -68,12 +68,13 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from tsfreq.adapters import ADAPTERS, IndexOptions, IndexResult
-from tsfreq.adapters.options import AdapterOptions, option
+from tsfreq.adapters.base import Adapter, Frames, Skips
+from tsfreq.adapters.nuscenes_splits import official_splits
+from tsfreq.adapters.options import SPLIT_MODES, AdapterOptions, option
 from tsfreq.errors import InputError
 from tsfreq.io import file_sha256
 from tsfreq.paths import Confinement
 from tsfreq.schema import CALIBRATION, CAMERA, COMMANDS, POSES, TIMELINE, TRAJECTORY_POINT
-from tsfreq.splits import assign_splits
 from tsfreq.timeline import finalize_timeline
 
 DATASET = "nuscenes"
@@ -151,16 +152,75 @@ class NuScenesOptions(AdapterOptions):
     diff_half_window_s: float = option(
         0.25, "half window of the pose-track finite differences (s)", low=0, high=10.0
     )
+    split: str = option("hash", "hash (default) or official: the devkit's scene lists", choices=SPLIT_MODES)
 
     @property
     def command_source(self) -> str:
         return f"future_lateral_{self.command_threshold_m:g}m_{self.command_horizon_s:g}s"
 
 
+@dataclass
+class _Found:
+    """The files one index reads, found and confined by :meth:`NuScenesAdapter.discover`."""
+
+    root: Path
+    folder: Path  # the v1.0-* folder
+    paths: dict[str, Path]  # table name -> file
+    can_files: list[Path]  # this version's CAN-bus pose files
+
+
+class NuScenesAdapter(Adapter):
+    """nuScenes: the ``v1.0-*`` JSON tables and ``can_bus/`` (see the module docstring)."""
+
+    name = DATASET
+    options_class = NuScenesOptions
+
+    def index(self, root: Path, options: IndexOptions) -> IndexResult:
+        with _without_transparent_huge_pages():
+            return super().index(root, options)
+
+    def discover(self, root: Path, options: IndexOptions, settings: Any) -> _Found:
+        folder = _version_folder(root, settings.version)
+        paths = {name: folder / f"{name}.json" for name in TABLES_READ}
+        confinement = Confinement(root, options.follow_symlinks)
+        for path in paths.values():
+            if not os.path.lexists(path):
+                raise InputError(f"{path}: table missing")
+            confinement.path(path)  # a regular file inside the root, or a named error
+        # the CAN expansion ships every scene of the release; read (and fingerprint) only this version's
+        names = set(_scan(paths["scene"], "scene", hashed=False)["name"].to_pylist())
+        can_dir = root / "can_bus"
+        can_files = sorted(
+            path
+            for path in (can_dir.glob("scene-*_pose.json") if can_dir.is_dir() else [])
+            if path.name.removesuffix("_pose.json") in names
+        )
+        for path in can_files:
+            confinement.path(path)
+        return _Found(root, folder, paths, can_files)
+
+    def read(self, inputs: _Found, options: IndexOptions, settings: Any, skip: Skips) -> Frames:
+        return _read(inputs, options, settings, skip)
+
+    def fingerprint(self, inputs: _Found, options: IndexOptions, settings: Any, frames: Frames | None) -> dict[str, Any]:
+        if frames is not None:
+            return dict(frames.state)
+        files = [*inputs.paths.values(), *inputs.can_files]
+        with ThreadPoolExecutor(max_workers=2) as pool:
+            digests = dict(zip(files, pool.map(file_sha256, files), strict=True))
+        return _fingerprint(inputs.root, inputs.folder, inputs.paths, inputs.can_files, digests)
+
+    def finalize(self, table: pa.Table, origin: str) -> pa.Table:
+        columns = {name: _single_chunk(table[name]) for name in table.column_names}
+        return _finalize(columns, ("cameras", "calibrations"), origin)
+
+
+ADAPTER = NuScenesAdapter()
+
+
 def index_dataset(root: Path, options: IndexOptions) -> IndexResult:
     """Read the nuScenes tables under ``root`` into a timeline and a dense pose table."""
-    with _without_transparent_huge_pages():
-        return _index_dataset(Path(root), options)
+    return ADAPTER.index(Path(root), options)
 
 
 @contextlib.contextmanager
@@ -192,31 +252,27 @@ def _prctl() -> Any:
         return None
 
 
-def _index_dataset(root: Path, options: IndexOptions) -> IndexResult:
-    settings = NuScenesOptions.from_extra(options.extra)
-    folder = _version_folder(root, settings.version)
+def _read(found: _Found, options: IndexOptions, settings: NuScenesOptions, skip: Skips) -> Frames:
     try:
-        inputs = _read_inputs(root, folder, hashed=True, follow_symlinks=options.follow_symlinks)
+        inputs = _read_inputs(found, hashed=True)
         records = _resolve_records(inputs)
     except _HashCollision:  # two distinct tokens share a 64-bit hash: join on the strings instead
-        inputs = _read_inputs(root, folder, hashed=False, follow_symlinks=options.follow_symlinks)
+        inputs = _read_inputs(found, hashed=False)
         records = _resolve_records(inputs)
     skipped: dict[str, int] = {}
     pose_skipped: dict[str, int] = {}
-    splits = _Splits.assign(records.scene_names, options)
     cameras = _camera_records(records, inputs, skipped)
     # the dense pose track (with its ego state) and the frames' camera lists are independent:
     # build them side by side (NumPy, Arrow and Polars release the GIL)
     with ThreadPoolExecutor(max_workers=1) as pool:
-        track = pool.submit(_pose_pipeline, records, inputs, splits, settings, pose_skipped)
-        frames = splits.keep_frames(
-            _group_frames(cameras, settings.group_tolerance_s, skipped), cameras, skipped
-        )
+        track = pool.submit(_pose_pipeline, records, inputs, settings, pose_skipped)
+        frames = _group_frames(cameras, settings.group_tolerance_s, skipped)
         lists = _camera_lists(inputs, cameras, frames)
         poses, pose_state, can = track.result()
     skipped.update(pose_skipped)
+    skip.update(skipped)
     inputs.release_big_tables()
-    timeline = _timeline(inputs, records, cameras, frames, lists, poses, pose_state, splits, settings)
+    table = _timeline(inputs, records, cameras, frames, lists, poses, pose_state, settings)
 
     notes = [
         f"frames: one per {ANCHOR_CHANNEL} record; the other cameras join one-to-one (mutually nearest "
@@ -227,17 +283,13 @@ def _index_dataset(root: Path, options: IndexOptions) -> IndexResult:
     ]
     if options.on_corrupt != "error":
         notes.append("on_corrupt has no effect for nuScenes: a malformed table is always an error")
-    if splits.unlisted:
-        notes.append(
-            f"{len(splits.unlisted)} scene(s) not in the split file were left out: {splits.unlisted[:3]}"
-        )
-    return IndexResult(
-        dataset=DATASET,
-        timeline=timeline,
+    return Frames(
+        table=table,
         poses=_pose_table(poses, pose_state, records.scene_names),
-        fingerprint=inputs.fingerprint,
-        skipped=dict(sorted((k, v) for k, v in skipped.items() if v)),
+        origin=str(inputs.paths["sample_data"].parent),
         notes=notes,
+        state=inputs.fingerprint,
+        official_splits=official_splits(found.folder.name, records.scene_names),
     )
 
 
@@ -289,14 +341,9 @@ def _version_folder(root: Path, version: str | None) -> Path:
     return found[0]
 
 
-def _read_inputs(root: Path, folder: Path, hashed: bool, follow_symlinks: bool = False) -> _Inputs:
+def _read_inputs(found: _Found, hashed: bool) -> _Inputs:
     """All inputs; the two big scans run concurrently with the hashes, small tables and CAN files."""
-    paths = {name: folder / f"{name}.json" for name in TABLES_READ}
-    confinement = Confinement(root, follow_symlinks)
-    for path in paths.values():
-        if not os.path.lexists(path):
-            raise InputError(f"{path}: table missing")
-        confinement.path(path)  # a regular file inside the root, or a named error
+    root, folder, paths, can_files = found.root, found.folder, found.paths, found.can_files
     sensor = _scan(paths["sensor"], "sensor", hashed)
     calibrated_sensor = _scan(paths["calibrated_sensor"], "calibrated_sensor", hashed)
     scene = _scan(paths["scene"], "scene", hashed)
@@ -306,16 +353,6 @@ def _read_inputs(root: Path, folder: Path, hashed: bool, follow_symlinks: bool =
     camera_cs = pl.DataFrame(pl.from_arrow(calibrated_sensor.select(["token", "sensor_token"]))).filter(
         pl.col("sensor_token").is_in(cameras["token"].implode())
     )
-    # the CAN expansion ships every scene of the release; read (and fingerprint) only this version's
-    names = set(scene["name"].to_pylist())
-    can_dir = root / "can_bus"
-    can_files = sorted(
-        path
-        for path in (can_dir.glob("scene-*_pose.json") if can_dir.is_dir() else [])
-        if path.name.removesuffix("_pose.json") in names
-    )
-    for path in can_files:
-        confinement.path(path)
     with ThreadPoolExecutor(max_workers=2) as pool:
         sample_data = pool.submit(
             _scan, paths["sample_data"], "sample_data", hashed, camera_cs["token"].to_arrow()
@@ -718,11 +755,14 @@ class _PoseTrack:
 
 
 def _pose_pipeline(
-    records: _Records, inputs: _Inputs, splits: _Splits, settings: NuScenesOptions, skipped: dict[str, int]
+    records: _Records, inputs: _Inputs, settings: NuScenesOptions, skipped: dict[str, int]
 ) -> tuple[_PoseTrack, dict[str, np.ndarray], _CanTrack]:
-    """The dense pose track of the listed scenes, its CAN track and the ego state at every pose."""
+    """The dense pose track of every scene, its CAN track and the ego state at every pose.
+
+    Ego state at a pose uses poses of its own scene only, so leaving scenes out afterwards
+    (the split tail) gives the same values as leaving them out first.
+    """
     poses = _pose_track(records, inputs.ego_pose, skipped)
-    poses = poses.subset(splits.code[poses.scene] >= 0)
     can = _can_track(inputs.can, records, skipped)
     return poses, _pose_ego_state(poses, can, round(settings.diff_half_window_s * 1e6)), can
 
@@ -1021,33 +1061,6 @@ def _group_frames(cameras: _Cameras, tolerance_s: float, skipped: dict[str, int]
 # --------------------------------------------------------------------------- splits and output tables
 
 
-@dataclass
-class _Splits:
-    """Split of every scene (a code into ``names``; -1 for scenes a split file does not list)."""
-
-    names: list[str]
-    code: np.ndarray
-    unlisted: list[str]
-
-    @classmethod
-    def assign(cls, scene_names: list[str], options: IndexOptions) -> _Splits:
-        membership, unlisted = assign_splits(scene_names, options.split_file, options.val_fraction)
-        names = sorted(set(membership.values()))
-        index = {name: i for i, name in enumerate(names)}
-        code = np.array(
-            [index[membership[s]] if s in membership else -1 for s in scene_names], dtype=np.int64
-        )
-        return cls(names, code, unlisted)
-
-    def keep_frames(self, frames: _Frames, cameras: _Cameras, skipped: dict[str, int]) -> _Frames:
-        """Leave out the frames of unlisted scenes, counting them."""
-        frame_keep = self.code[cameras.scene[frames.anchor]] >= 0
-        if self.unlisted:
-            skipped["scenes_not_in_split_file"] = len(self.unlisted)
-            skipped["frames_not_in_split_file"] = int((~frame_keep).sum())
-        return frames.subset(frame_keep)
-
-
 def _timeline(
     inputs: _Inputs,
     records: _Records,
@@ -1056,7 +1069,6 @@ def _timeline(
     lists: tuple[pa.ListArray, pa.ListArray],
     poses: _PoseTrack,
     pose_state: dict[str, np.ndarray],
-    splits: _Splits,
     settings: NuScenesOptions,
 ) -> pa.Table:
     """The TIMELINE table: one row per frame, with its cameras, ego state, pose and command."""
@@ -1073,7 +1085,6 @@ def _timeline(
     trajectory = pa.list_(TRAJECTORY_POINT)
     columns: dict[str, Any] = {
         "dataset": _labels(np.zeros(n, np.int32), [DATASET]),
-        "split": _labels(splits.code[scene], splits.names),
         "scene_id": _labels(scene, records.scene_names),
         "t_us": pa.array(t, pa.int64()),
         "source_id": _single_chunk(inputs.sample_data["token"].take(pa.array(cameras.row[anchor]))),
@@ -1089,7 +1100,7 @@ def _timeline(
         "calibrations": calibration_list,
     }
     inputs.sample_data = inputs.sample_data.schema.empty_table()
-    return _finalize(columns, ("cameras", "calibrations"), str(inputs.paths["sample_data"].parent))
+    return pa.table(columns)
 
 
 def _finalize(columns: dict[str, Any], heavy: tuple[str, ...], origin: str) -> pa.Table:

@@ -22,6 +22,9 @@ from tsfreq.errors import OptionError
 
 T = TypeVar("T", bound="AdapterOptions")
 
+SPLIT_MODES = ("hash", "official")
+"""``--option split=``: the hash split (default; or a split file), or the dataset's official split."""
+
 CLI_FLAGS = {"gap_s": "--gap-s", "crc": "--crc"}
 """Options that have their own command-line flag (named so in messages)."""
 

@@ -22,6 +22,7 @@ What the release gives and how it is read (facts in shared formats.md, PAVE sect
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import math
 import os
@@ -35,12 +36,11 @@ import orjson
 import pyarrow as pa
 
 from tsfreq.adapters import IndexOptions, IndexResult
+from tsfreq.adapters.base import Adapter, Frames, Skips
 from tsfreq.adapters.options import AdapterOptions, option
 from tsfreq.errors import InputError
 from tsfreq.paths import Confinement
 from tsfreq.schema import CALIBRATION, CAMERA, TRAJECTORY_POINT
-from tsfreq.splits import assign_splits
-from tsfreq.timeline import finalize_timeline
 
 DEFAULT_GAP_S = 1.0
 SLOW_SPEED_MPS = 0.5
@@ -246,12 +246,73 @@ def _interp_at_zero(dt_s: np.ndarray, values: np.ndarray, starts: np.ndarray) ->
     return out
 
 
+@dataclass
+class PaveInputs:
+    """The files of one PAVE release, found and confined by :meth:`PaveAdapter.discover`."""
+
+    data_path: Path
+    base: Path  # the folder holding data.json and images/
+    confinement: Confinement
+    image_rel: str  # images/ relative to the dataset root
+    images: set[str]  # "images/<name>" of every readable image (regular file, or an allowed link)
+    refused: set[str]  # entries that are not: refused (with the reason) only if data.json names one
+
+
+class PaveAdapter(Adapter):
+    """PAVE: ``data.json`` + ``images/`` (see the module docstring)."""
+
+    name = "pave"
+    options_class = PaveOptions
+
+    def discover(self, root: Path, options: IndexOptions, settings: Any) -> PaveInputs:
+        confinement = Confinement(root, options.follow_symlinks)
+        data_path = find_data_json(root, confinement)
+        base = data_path.parent
+        images: set[str] = set()
+        refused: set[str] = set()
+        image_dir = base / "images"
+        image_rel = Path(os.path.relpath(image_dir, root)).as_posix()
+        if os.path.lexists(image_dir):
+            with os.scandir(confinement.folder(image_rel)) as entries:
+                for e in entries:
+                    if e.is_file(follow_symlinks=False):
+                        images.add(f"images/{e.name}")
+                    elif e.is_symlink() or not e.is_dir(follow_symlinks=False):
+                        refused.add(f"images/{e.name}")
+        if options.follow_symlinks:
+            for uri in sorted(refused):
+                with contextlib.suppress(InputError):
+                    confinement.file(f"{image_rel}/{uri.removeprefix('images/')}")
+                    images.add(uri)
+            refused -= images
+        return PaveInputs(data_path, base, confinement, image_rel, images, refused)
+
+    def fingerprint(
+        self, inputs: PaveInputs, options: IndexOptions, settings: Any, frames: Frames | None
+    ) -> dict[str, Any]:
+        digest = frames.state if frames is not None else _file_digest(inputs.confinement.path(inputs.data_path))
+        return {"data.json": digest, "images": _listing_fingerprint(inputs.base, sorted(inputs.images))}
+
+    def read(self, inputs: PaveInputs, options: IndexOptions, settings: Any, skip: Skips) -> Frames:
+        return _read(inputs, settings.gap_s, skip)
+
+
+def _file_digest(path: Path) -> dict[str, Any]:
+    raw = path.read_bytes()
+    return {"bytes": len(raw), "sha256": hashlib.sha256(raw).hexdigest()}
+
+
+ADAPTER = PaveAdapter()
+
+
 def index_dataset(root: Path, options: IndexOptions) -> IndexResult:
-    root = Path(root)
-    confinement = Confinement(root, options.follow_symlinks)
-    data_path = find_data_json(root, confinement)
-    base = data_path.parent
-    gap_s = PaveOptions.from_extra(options.extra).gap_s
+    """Read the PAVE release under ``root`` into a timeline."""
+    return ADAPTER.index(Path(root), options)
+
+
+def _read(inputs: PaveInputs, gap_s: float, skip: Skips) -> Frames:
+    data_path, base, confinement, image_rel = inputs.data_path, inputs.base, inputs.confinement, inputs.image_rel
+    images_on_disk, linked_images = inputs.images, inputs.refused
     raw = confinement.path(data_path).read_bytes()
     try:
         groups = orjson.loads(raw)
@@ -261,23 +322,6 @@ def index_dataset(root: Path, options: IndexOptions) -> IndexResult:
         raise InputError(f"{data_path}: expected a top-level array of frame groups, got {type(groups).__name__}")
     if not groups:
         raise InputError(f"{data_path}: the array of frame groups is empty")
-
-    images_on_disk: set[str] = set()
-    linked_images: set[str] = set()
-    image_dir = base / "images"
-    image_rel = Path(os.path.relpath(image_dir, root)).as_posix()
-    if os.path.lexists(image_dir):
-        real_dir = confinement.folder(image_rel)
-        with os.scandir(real_dir) as entries:
-            for e in entries:
-                if e.is_file(follow_symlinks=False):
-                    images_on_disk.add(f"images/{e.name}")
-                elif e.is_symlink() or not e.is_dir(follow_symlinks=False):
-                    linked_images.add(f"images/{e.name}")  # judged (and refused) only if referenced
-    skipped: dict[str, int] = {}
-
-    def skip(reason: str, count: int = 1) -> None:
-        skipped[reason] = skipped.get(reason, 0) + count
 
     stamps: list[int] = []
     source_ids: list[str] = []
@@ -331,9 +375,7 @@ def index_dataset(root: Path, options: IndexOptions) -> IndexResult:
                 continue
             uri = _safe_image_uri(_field(frame, ("image_name",), f_origin), f_origin, base)
             if uri in linked_images:
-                confinement.file(f"{image_rel}/{uri.removeprefix('images/')}", f_origin)  # refuses, or allows
-                images_on_disk.add(uri)
-                linked_images.discard(uri)
+                confinement.file(f"{image_rel}/{uri.removeprefix('images/')}", f_origin)  # refuses, naming why
             if uri not in images_on_disk:
                 skip("image_file_missing")
                 continue
@@ -397,11 +439,6 @@ def index_dataset(root: Path, options: IndexOptions) -> IndexResult:
     keep = np.ones(n, bool)
     keep[order[duplicate]] = False
 
-    membership, unlisted = assign_splits(set(scene_ids.tolist()), options.split_file, options.val_fraction)
-    if unlisted:
-        skip("scene_not_in_split_file", len(unlisted))
-    keep &= np.array([s in membership for s in scene_ids], dtype=bool) if n else keep
-
     point_struct = pa.StructArray.from_arrays(
         [pa.array(dt_s), pa.array(cols["x"]), pa.array(cols["y"]), pa.array(heading), pa.array(cols["vx"]),
          pa.array(cols["vy"]), pa.array(cols["ax"]), pa.array(cols["ay"])],
@@ -422,7 +459,6 @@ def index_dataset(root: Path, options: IndexOptions) -> IndexResult:
     table = pa.table(
         {
             "dataset": pa.array(["pave"] * n, pa.string()),
-            "split": pa.array([membership.get(s, "") for s in scene_ids], pa.string()),
             "scene_id": pa.array(scene_ids.tolist(), pa.string()),
             "t_us": pa.array(stamp_arr * 1000, pa.int64()),
             "source_id": pa.array(source_ids, pa.string()),
@@ -442,13 +478,9 @@ def index_dataset(root: Path, options: IndexOptions) -> IndexResult:
             "calibrations": pa.array(calibrations, pa.list_(CALIBRATION)),
         }
     ).filter(pa.array(keep))
-    timeline = finalize_timeline(table, str(data_path))
-    fingerprint = {
-        "data.json": {"bytes": len(raw), "sha256": hashlib.sha256(raw).hexdigest()},
-        "images": _listing_fingerprint(base, sorted(images_on_disk)),
-    }
     notes = [f"drives split where consecutive frame groups are more than {gap_s:g} s apart"]
-    return IndexResult("pave", timeline, None, fingerprint, skipped, notes)
+    digest = {"bytes": len(raw), "sha256": hashlib.sha256(raw).hexdigest()}
+    return Frames(table, None, str(data_path), notes, state=digest)
 
 
 _POINT_KEYS = ("timestamp", "x_m", "y_m", "vx_mps", "vy_mps", "ax_mps2", "ay_mps2")

@@ -55,7 +55,8 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from tsfreq.adapters import IndexOptions, IndexResult
-from tsfreq.adapters.options import AdapterOptions, option
+from tsfreq.adapters.base import Adapter, Frames, Skips
+from tsfreq.adapters.options import SPLIT_MODES, AdapterOptions, option
 from tsfreq.adapters.tfrecord import (
     CRC_MODES,
     DEFAULT_READAHEAD,
@@ -76,10 +77,9 @@ from tsfreq.adapters.tfrecord import (
     repeated_floats,
     walk_fields,
 )
-from tsfreq.errors import InputError, OptionError
+from tsfreq.errors import InputError
 from tsfreq.paths import Confinement
 from tsfreq.schema import CALIBRATION, CAMERA, TRAJECTORY_POINT
-from tsfreq.splits import assign_splits
 
 DATASET = "waymo"
 FRAME_PERIOD_US = 100_000  # 10 Hz camera frames
@@ -697,17 +697,9 @@ class WaymoOptions(AdapterOptions):
     dataset: ClassVar[str] = DATASET
     crc: str = option("header", "header: length CRCs only, JPEGs never read; full: every payload CRC",
                       choices=CRC_MODES)
+    split: str = option("hash", "hash (default) or official: training*/validation* shards", choices=SPLIT_MODES)
     readahead: int = option(DEFAULT_READAHEAD, "positional-read window (bytes)", low=16, high=1 << 26,
                             low_inclusive=True)
-
-
-def _check_options(options: IndexOptions) -> tuple[str, int]:
-    if options.workers < 1:
-        raise OptionError(f"--workers: {options.workers} is below 1")
-    if options.on_corrupt not in ("error", "skip"):
-        raise OptionError(f"--on-corrupt: {options.on_corrupt!r} is not 'error' or 'skip'")
-    settings = WaymoOptions.from_extra(options.extra)
-    return settings.crc, settings.readahead
 
 
 def _pool_context() -> multiprocessing.context.BaseContext:
@@ -816,60 +808,89 @@ def _notes(frames: pa.Table, shards: list[ShardIndex], counts: dict[str, int], c
     return notes
 
 
+class WaymoAdapter(Adapter):
+    """WOD-E2E: every ``*.tfrecord*`` shard under the root (see the module docstring)."""
+
+    name = DATASET
+    options_class = WaymoOptions
+
+    def discover(self, root: Path, options: IndexOptions, settings: Any) -> tuple[Path, list[ShardTask]]:
+        return root, [
+            ShardTask(str(path), path.relative_to(root).as_posix(), settings.crc, settings.readahead,
+                      options.on_corrupt)
+            for path in find_shards(root, options.follow_symlinks)
+        ]
+
+    def read(
+        self, inputs: tuple[Path, list[ShardTask]], options: IndexOptions, settings: Any, skip: Skips
+    ) -> Frames:
+        root, tasks = inputs
+        shards = index_shards(tasks, options.workers)
+        frames = pa.concat_tables([s.table for s in shards])
+        _check_duplicates(frames, root)
+        counts: dict[str, int] = {}
+        for s in shards:
+            for key, value in s.counts.items():
+                counts[key] = counts.get(key, 0) + value
+        errors = [error for s in shards for error in s.corrupt]
+        skip("corrupt_record", sum(error.resumable for error in errors))  # one record lost each
+        skip("corrupt_shard_tail", sum(not error.resumable for error in errors))  # the rest of a shard each
+        for key in ("unknown_camera_image", "unknown_camera_calibration", "camera_without_image"):
+            skip(key, counts[key])
+        rows = frames.num_rows
+        table = frames.append_column("dataset", pa.repeat(pa.scalar(DATASET, pa.string()), rows))
+        for name in ("x", "y", "yaw"):
+            table = table.append_column(name, pa.nulls(rows, pa.float64()))
+        table = table.append_column("command_source", pa.repeat(pa.scalar(COMMAND_SOURCE, pa.string()), rows))
+        return Frames(table, None, str(root), _notes(frames, shards, counts, settings.crc), state=shards,
+                      official_splits=_official_splits(frames))
+
+    def fingerprint(
+        self, inputs: tuple[Path, list[ShardTask]], options: IndexOptions, settings: Any, frames: Frames | None
+    ) -> dict[str, Any]:
+        shards = frames.state if frames is not None else [_framing(task) for task in inputs[1]]
+        return fingerprint(shards)
+
+    def finalize(self, table: pa.Table, origin: str) -> pa.Table:
+        # Imported here, not at the top, so that pool workers (which run index_shard only)
+        # never import Polars: lighter to start, and nothing of Polars' threads near a fork.
+        from tsfreq.timeline import finalize_timeline
+
+        return finalize_timeline(table, origin)
+
+
+def _framing(task: ShardTask) -> ShardIndex:
+    """A shard's framing digest and record count only (what the fingerprint needs; nothing decoded)."""
+    with ShardFile(Path(task.path), task.readahead) as shard:
+        reader = TFRecordReader(shard, task.uri, crc=task.crc, on_corrupt=task.on_corrupt)
+        for _ in reader:
+            pass
+        return ShardIndex(task.uri, shard.size, pa.table({}), reader.records, reader.framing_digest,
+                          shard.bytes_read, shard.reads, reader.corrupt, {})
+
+
+def _official_splits(frames: pa.Table) -> dict[str, str] | None:
+    """WOD-E2E's own split: scenes of ``training*`` shards -> train, ``validation*`` -> val.
+
+    None when any shard name says neither (then the hash split is the only one), or when a
+    sequence has records in both kinds of shard (it has no single official split).
+    """
+    if not frames.num_rows:
+        return None
+    kinds: dict[str, str] = {}
+    for scene, shard in set(zip(frames["scene_id"].to_pylist(), frames["shard"].to_pylist(), strict=True)):
+        name = shard.rsplit("/", 1)[-1]
+        kind = "train" if name.startswith("training") else "val" if name.startswith("validation") else None
+        if kind is None:
+            return None
+        if kinds.setdefault(scene, kind) != kind:
+            raise InputError(f"sequence {scene!r} has records in both training and validation shards")
+    return kinds
+
+
+ADAPTER = WaymoAdapter()
+
+
 def index_dataset(root: Path, options: IndexOptions) -> IndexResult:
     """Index every WOD-E2E shard under ``root`` into a timeline (see the module docstring)."""
-    # Imported here, not at the top, so that pool workers (which run index_shard only)
-    # never import Polars: lighter to start, and nothing of Polars' threads near a fork.
-    from tsfreq.timeline import finalize_timeline
-
-    root = Path(root)
-    crc, readahead = _check_options(options)
-    tasks = [
-        ShardTask(str(path), path.relative_to(root).as_posix(), crc, readahead, options.on_corrupt)
-        for path in find_shards(root, options.follow_symlinks)
-    ]
-    shards = index_shards(tasks, options.workers)
-    frames = pa.concat_tables([s.table for s in shards])
-    _check_duplicates(frames, root)
-
-    counts: dict[str, int] = {}
-    for s in shards:
-        for key, value in s.counts.items():
-            counts[key] = counts.get(key, 0) + value
-    errors = [error for s in shards for error in s.corrupt]
-    skipped = {
-        "corrupt_record": sum(error.resumable for error in errors),  # one record lost each
-        "corrupt_shard_tail": sum(not error.resumable for error in errors),  # the rest of a shard lost each
-    }
-    for key in ("unknown_camera_image", "unknown_camera_calibration", "camera_without_image"):
-        skipped[key] = counts[key]
-    notes = _notes(frames, shards, counts, crc)
-
-    membership, unlisted = assign_splits(
-        pc.unique(frames["scene_id"]).to_pylist(), options.split_file, options.val_fraction
-    )
-    scenes = pa.array(sorted(membership), pa.string())
-    position = pc.index_in(frames["scene_id"], value_set=scenes)
-    if unlisted:
-        keep = pc.is_valid(position)
-        skipped["frame_not_in_split_file"] = frames.num_rows - int(np.count_nonzero(keep.to_numpy()))
-        notes.append(f"{len(unlisted)} sequences are not in the split file and were left out")
-        frames, position = frames.filter(keep), position.filter(keep)
-    rows = frames.num_rows
-    null_f64 = pa.nulls(rows, pa.float64())
-    timeline = frames.append_column("dataset", pa.repeat(pa.scalar(DATASET, pa.string()), rows))
-    split_names = pa.array([membership[s] for s in scenes.to_pylist()], pa.string())
-    timeline = timeline.append_column("split", split_names.take(position))
-    for name in ("x", "y", "yaw"):
-        timeline = timeline.append_column(name, null_f64)
-    timeline = timeline.append_column(
-        "command_source", pa.repeat(pa.scalar(COMMAND_SOURCE, pa.string()), rows)
-    )
-    return IndexResult(
-        dataset=DATASET,
-        timeline=finalize_timeline(timeline, str(root)),
-        poses=None,
-        fingerprint=fingerprint(shards),
-        skipped={k: v for k, v in sorted(skipped.items()) if v},
-        notes=notes,
-    )
+    return ADAPTER.index(Path(root), options)

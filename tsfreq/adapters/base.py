@@ -1,0 +1,175 @@
+"""The adapter base: a few explicit hooks per dataset, one shared tail for all of them.
+
+An adapter says how to *find* its inputs (:meth:`Adapter.discover`), how to *read* them into
+frames, poses and calibrations (:meth:`Adapter.read`) and how to *fingerprint* them
+(:meth:`Adapter.fingerprint`); it declares its typed options class
+(:class:`tsfreq.adapters.options.AdapterOptions`). Everything else is shared and written once
+in :meth:`Adapter.index`:
+
+* options: the shared ones checked, the adapter's own parsed strictly (unknown key = error);
+* split assignment (:func:`tsfreq.splits.assign_splits`: split file or hash split, or the
+  dataset's official split where it defines one), leaving out and counting scenes a split
+  file does not list, and naming split-file mistakes;
+* skip counting (:class:`Skips`): every reason counted, zero counts dropped, sorted;
+* finalising the timeline columns (:func:`tsfreq.timeline.finalize_timeline`: cast, sort,
+  number frames, refuse empty / single-frame / non-finite timelines);
+* the input fingerprint, the same dict from :meth:`Adapter.index` (stored in ``index.json``)
+  and from the cheap :meth:`Adapter.input_fingerprint`, which reads no frames.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, ClassVar
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+
+from tsfreq.adapters import IndexOptions, IndexResult
+from tsfreq.adapters.options import AdapterOptions
+from tsfreq.errors import OptionError
+from tsfreq.splits import assign_splits, check_split_assignment
+
+
+class Skips:
+    """Counts of skipped inputs by reason: counted, never silent (zero counts are not reported)."""
+
+    def __init__(self) -> None:
+        self.counts: dict[str, int] = {}
+
+    def __call__(self, reason: str, count: int = 1) -> None:
+        self.counts[reason] = self.counts.get(reason, 0) + int(count)
+
+    def update(self, counts: dict[str, int]) -> None:
+        for reason, count in counts.items():
+            self(reason, count)
+
+    def report(self) -> dict[str, int]:
+        return {k: v for k, v in sorted(self.counts.items()) if v}
+
+
+@dataclass
+class Frames:
+    """What :meth:`Adapter.read` hands the tail.
+
+    ``table`` holds every TIMELINE column except ``split`` and ``frame`` (the tail adds
+    them); ``poses`` the POSES table or None; ``state`` anything the adapter's own
+    :meth:`Adapter.fingerprint` wants from the read (e.g. per-shard digests).
+    """
+
+    table: pa.Table
+    poses: pa.Table | None
+    origin: str  # names the input in the tail's error messages
+    notes: list[str] = field(default_factory=list)
+    state: Any = None
+    official_splits: dict[str, str] | None = None  # scene -> split, where the dataset defines one
+
+
+class Adapter(ABC):
+    """Base of every dataset adapter (see the module docstring for what is shared)."""
+
+    name: ClassVar[str]
+    options_class: ClassVar[type[AdapterOptions]]
+
+    # ----------------------------------------------------------------- hooks
+
+    @abstractmethod
+    def discover(self, root: Path, options: IndexOptions, settings: Any) -> Any:
+        """Find (and confine) the input files; raise InputError when the root is not this dataset."""
+
+    @abstractmethod
+    def read(self, inputs: Any, options: IndexOptions, settings: Any, skip: Skips) -> Frames:
+        """Read frames, poses and calibrations; count every skipped record with ``skip``."""
+
+    @abstractmethod
+    def fingerprint(self, inputs: Any, options: IndexOptions, settings: Any, frames: Frames | None) -> dict[str, Any]:
+        """The content fingerprint of the inputs (no absolute paths); ``frames`` is None when not read."""
+
+    def finalize(self, table: pa.Table, origin: str) -> pa.Table:
+        """Cast, sort, number and check the timeline (override only to do the same work cheaper)."""
+        from tsfreq.timeline import finalize_timeline
+
+        return finalize_timeline(table, origin)
+
+    # ----------------------------------------------------------------- the shared tail
+
+    def settings(self, options: IndexOptions) -> Any:
+        """The shared options checked, and the adapter's own parsed from ``options.extra``."""
+        if isinstance(options.workers, bool) or not isinstance(options.workers, int) or options.workers < 1:
+            raise OptionError(f"--workers: {options.workers} is below 1")
+        if options.on_corrupt not in ("error", "skip"):
+            raise OptionError(f"--on-corrupt: {options.on_corrupt!r} is not 'error' or 'skip'")
+        return self.options_class.from_extra(options.extra)
+
+    def index(self, root: Path, options: IndexOptions) -> IndexResult:
+        """Native files under ``root`` -> IndexResult (timeline, poses, fingerprint, skips, notes)."""
+        settings = self.settings(options)
+        inputs = self.discover(Path(root), options, settings)
+        skip = Skips()
+        frames = self.read(inputs, options, settings, skip)
+        table, poses, notes = assign_split_column(frames, options, settings, skip)
+        timeline = self.finalize(table, frames.origin)
+        return IndexResult(
+            dataset=self.name,
+            timeline=timeline,
+            poses=poses,
+            fingerprint=self.fingerprint(inputs, options, settings, frames),
+            skipped=skip.report(),
+            notes=notes,
+        )
+
+    def input_fingerprint(self, root: Path, options: IndexOptions) -> dict[str, Any]:
+        """The fingerprint :meth:`index` would record, computed without reading any frame."""
+        settings = self.settings(options)
+        return self.fingerprint(self.discover(Path(root), options, settings), options, settings, None)
+
+
+def assign_split_column(
+    frames: Frames, options: IndexOptions, settings: Any, skip: Skips
+) -> tuple[pa.Table, pa.Table | None, list[str]]:
+    """Add the ``split`` column; leave out (and count) scenes a split file does not list.
+
+    Vectorised: one dictionary lookup per scene, not per frame.
+    """
+    table, poses, notes = frames.table, frames.poses, list(frames.notes)
+    scenes = sorted(pc.unique(table["scene_id"]).to_pylist()) if table.num_rows else []
+    official = getattr(settings, "split", "hash") == "official"
+    if official:
+        if frames.official_splits is None:
+            raise OptionError(f"--option split=official: the {getattr(settings, 'dataset', '')} adapter found "
+                              "no official split for these inputs")
+        if options.split_file is not None:
+            raise OptionError("--option split=official and --split-file exclude each other")
+        membership = {s: frames.official_splits[s] for s in scenes if s in frames.official_splits}
+        unlisted = [s for s in scenes if s not in frames.official_splits]
+        if not membership:
+            raise OptionError(
+                f"--option split=official: none of the {len(scenes)} scenes (first: {scenes[:3]}) is in the "
+                "dataset's official split"
+            )
+        for split in ("train", "val"):
+            if split not in membership.values():
+                raise OptionError(f"--option split=official: the official split leaves {split!r} empty here")
+        notes.append(f"splits: the dataset's official split ({len(membership)} scenes)")
+    else:
+        membership, unlisted = assign_splits(scenes, options.split_file, options.val_fraction)
+    if options.split_file is not None:
+        notes.extend(check_split_assignment(options.split_file, scenes, membership))
+    listed = pa.array(sorted(membership), pa.string())
+    position = pc.index_in(table["scene_id"], value_set=listed)
+    if unlisted:
+        keep = pc.is_valid(position)
+        kept = int(np.count_nonzero(keep.to_numpy(zero_copy_only=False)))
+        skip("scenes_not_in_split_file", len(unlisted))
+        skip("frames_not_in_split_file", table.num_rows - kept)
+        where = "the official split" if official else "the split file"
+        notes.append(f"{len(unlisted)} scene(s) not in {where} were left out (first: {unlisted[:3]})")
+        table, position = table.filter(keep), position.filter(keep)
+        if poses is not None:
+            poses = poses.filter(pc.is_in(poses["scene_id"], value_set=listed))
+    names = pa.array([membership[s] for s in listed.to_pylist()], pa.string())
+    table = table.append_column("split", names.take(position))
+    return table, poses, notes
