@@ -62,7 +62,7 @@ def waymo_jpeg_ranges(record: Path) -> list[tuple[int, int]]:
 
     Read with the project's own TFRecord framing and protobuf wire reader.
     """
-    from tsfreq.adapters.tfrecord import WIRE_LEN, ShardFile, TFRecordReader, iter_fields
+    from tsfreq.tfrecord import WIRE_LEN, ShardFile, TFRecordReader, iter_fields
 
     data = record.read_bytes()
     ranges = []

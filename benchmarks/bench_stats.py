@@ -136,11 +136,11 @@ def build_folder(out: Path, scenes: int, chunk_scenes: int) -> dict[str, Any]:
 
     from tsfreq import __version__
     from tsfreq.adapters import ADAPTERS
+    from tsfreq.hashing import content_hash_parquet
     from tsfreq.io import PartitionWriter, atomic_write_json, file_sha256
     from tsfreq.manifests.assemble import assemble
     from tsfreq.manifests.builder import partition_path, write_release
     from tsfreq.manifests.contracts import resolve_contracts
-    from tsfreq.manifests.hashing import content_hash_parquet
     from tsfreq.manifests.sampling import build_frame_index, canonical_hz, sample_anchors
     from tsfreq.manifests.validity import evaluate_frames
     from tsfreq.schema import DROPPED, MANIFEST, MANIFEST_SCHEMA_VERSION, TIMELINE_SCHEMA_VERSION

@@ -38,7 +38,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import emit, median
 
 from tsfreq.adapters import IndexOptions, IndexResult, waymo, waymo_fixture
-from tsfreq.adapters.tfrecord import masked_crc32c
+from tsfreq.tfrecord import masked_crc32c
 
 TARGET_READ_FRACTION = 0.02
 

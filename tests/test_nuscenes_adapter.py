@@ -23,7 +23,7 @@ from hypothesis import strategies as st
 
 from tsfreq.adapters import IndexOptions, IndexResult, nuscenes, nuscenes_fixture
 from tsfreq.errors import InputError, OptionError
-from tsfreq.manifests.hashing import content_hash
+from tsfreq.hashing import content_hash
 from tsfreq.schema import POSES, TIMELINE
 from tsfreq.splits import default_splits
 

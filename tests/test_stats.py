@@ -30,9 +30,9 @@ from typer.testing import CliRunner
 
 from tsfreq.cli import app
 from tsfreq.errors import InputError, OptionError, VerifyError
+from tsfreq.hashing import content_hash
 from tsfreq.io import atomic_write_json, file_sha256, write_parquet
 from tsfreq.manifests.builder import BuildOptions, build_manifests, partition_path, write_release
-from tsfreq.manifests.hashing import content_hash
 from tsfreq.manifests.release_bundle import extract_bundle, opened_release, write_bundle
 from tsfreq.manifests.stats import QueryError, compute_stats, open_stats, plan_iterations, run_query
 from tsfreq.manifests.verify import verify_hashes

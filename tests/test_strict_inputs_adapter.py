@@ -19,9 +19,9 @@ import pyarrow as pa
 import pytest
 
 from tsfreq.adapters import IndexOptions, index_dataset, nuscenes_fixture, waymo, waymo_fixture
-from tsfreq.adapters.tfrecord import encode_record, field_bytes, field_double, field_string, field_varint
 from tsfreq.errors import InputError, OptionError
 from tsfreq.schema import TIMELINE
+from tsfreq.tfrecord import encode_record, field_bytes, field_double, field_string, field_varint
 from tsfreq.timeline import finalize_timeline
 
 # --------------------------------------------------------------------------- PAVE

@@ -22,7 +22,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from tsfreq.adapters import IndexOptions, IndexResult, waymo, waymo_fixture
-from tsfreq.adapters.tfrecord import (
+from tsfreq.errors import InputError, OptionError
+from tsfreq.tfrecord import (
     BufferSource,
     ShardFile,
     TFRecordReader,
@@ -40,7 +41,6 @@ from tsfreq.adapters.tfrecord import (
     repeated_floats,
     walk_fields,
 )
-from tsfreq.errors import InputError, OptionError
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 REAL_FRAME = SHARED / "data" / "waymo" / "pvps_data_one_frame.tfrecord"

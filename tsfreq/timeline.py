@@ -8,6 +8,7 @@ invariants every operator relies on (one frame per timestamp per scene, no null 
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -18,10 +19,27 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from tsfreq import __version__
-from tsfreq.adapters import IndexResult
 from tsfreq.errors import InputError
+from tsfreq.hashing import content_hash
 from tsfreq.io import atomic_write_json, file_sha256, write_parquet
 from tsfreq.schema import POSES, TIMELINE, TIMELINE_SCHEMA_VERSION, TRAJECTORY_FIELDS
+
+
+@dataclass
+class IndexResult:
+    """What an adapter hands to the operators: the timeline, its poses, and how it was made.
+
+    Defined with the timeline (the core), not with the adapters, so that everything
+    downstream depends on the timeline's module only.
+    """
+
+    dataset: str
+    timeline: pa.Table  # tsfreq.schema.TIMELINE, sorted by (scene_id, frame)
+    poses: pa.Table | None  # tsfreq.schema.POSES, sorted by (scene_id, t_us), or None
+    fingerprint: dict[str, Any]  # content fingerprint of the native inputs (no absolute paths)
+    skipped: dict[str, int] = field(default_factory=dict)  # counted, never silent
+    notes: list[str] = field(default_factory=list)
+    camera_roles: tuple[str, ...] | None = None  # the rig, where the dataset's registry entry cannot say
 
 
 def finalize_timeline(table: pa.Table, origin: str) -> pa.Table:
@@ -77,15 +95,15 @@ def _finite_values(table: pa.Table, origin: str) -> pa.Table:
             table = table.set_column(index, table.schema.field(name), pc.if_else(nan, None, column))
     for name, fields in (("past", TRAJECTORY_FIELDS), ("future", TRAJECTORY_FIELDS)):
         points = pc.list_flatten(table[name])
-        for field in fields:
-            values = pc.struct_field(points, field)
+        for point_field in fields:
+            values = pc.struct_field(points, point_field)
             if pc.any(pc.invert(pc.is_finite(values))).as_py():
-                raise InputError(f"{origin}: trajectory column {name!r} holds a non-finite {field!r} value")
+                raise InputError(f"{origin}: trajectory column {name!r} holds a non-finite {point_field!r} value")
     calibrations = pc.list_flatten(table["calibrations"])
-    for field in ("intrinsic", "distortion", "extrinsic"):
-        values = pc.list_flatten(pc.struct_field(calibrations, field))
+    for matrix in ("intrinsic", "distortion", "extrinsic"):
+        values = pc.list_flatten(pc.struct_field(calibrations, matrix))
         if pc.any(pc.invert(pc.is_finite(values))).as_py():
-            raise InputError(f"{origin}: a camera calibration holds a non-finite {field!r} value")
+            raise InputError(f"{origin}: a camera calibration holds a non-finite {matrix!r} value")
     return table
 
 
@@ -130,7 +148,6 @@ def timeline_dir(out: Path, dataset: str) -> Path:
 
 def write_index(result: IndexResult, folder: Path, options: dict[str, Any]) -> dict[str, Any]:
     """Write timeline.parquet, poses.parquet (if any) and index.json into ``folder``."""
-    from tsfreq.manifests.hashing import content_hash  # hashing has no upward imports
 
     folder.mkdir(parents=True, exist_ok=True)
     write_parquet(folder / "timeline.parquet", result.timeline)

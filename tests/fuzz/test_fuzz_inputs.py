@@ -26,7 +26,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from tsfreq.adapters import IndexOptions, index_dataset, nuscenes_fixture, waymo_fixture
-from tsfreq.adapters.tfrecord import (
+from tsfreq.errors import TsfreqError
+from tsfreq.tfrecord import (
     BufferSource,
     ShardFile,
     TFRecordReader,
@@ -42,7 +43,6 @@ from tsfreq.adapters.tfrecord import (
     repeated_floats,
     walk_fields,
 )
-from tsfreq.errors import TsfreqError
 
 _BASE = settings(
     derandomize=True,
@@ -103,7 +103,7 @@ def damaged_shards(draw: st.DrawFn) -> bytes:
         at = draw(st.integers(0, len(data)))
         data[at:at] = draw(st.binary(min_size=1, max_size=20))
     else:  # a huge or off-by-some length with a *valid* length CRC
-        from tsfreq.adapters.tfrecord import masked_crc32c
+        from tsfreq.tfrecord import masked_crc32c
 
         length = draw(st.one_of(st.integers(0, 100), st.integers(2**32, 2**64 - 1)))
         header = length.to_bytes(8, "little")

@@ -16,14 +16,18 @@ place and a missing optional dependency of one adapter does not break the others
 from __future__ import annotations
 
 import importlib
+import importlib.util
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import ModuleType
 from typing import Any
 
-import pyarrow as pa
-
 from tsfreq.errors import OptionError
+from tsfreq.schema import CAMERA_ROLES
+from tsfreq.timeline import IndexResult
+
+__all__ = ["ADAPTERS", "DatasetInfo", "IndexOptions", "IndexResult", "dataset_info", "index_dataset",
+           "input_fingerprint"]
 
 
 @dataclass(frozen=True)
@@ -52,6 +56,8 @@ ADAPTERS: dict[str, DatasetInfo] = {
         (2, 4, 6, 8, 10),
         ("front", "front_left", "front_right", "side_left", "side_right", "rear_left", "rear", "rear_right"),
     ),
+    # a user-written timeline (tsfreq.adapters.timeline); its rig comes from the file (IndexResult.camera_roles)
+    "timeline": DatasetInfo("timeline", 10.0, (2, 4, 6, 8, 10), CAMERA_ROLES),
 }
 
 
@@ -85,18 +91,6 @@ class IndexOptions:
         return record
 
 
-@dataclass
-class IndexResult:
-    """What an adapter hands to the operators."""
-
-    dataset: str
-    timeline: pa.Table  # tsfreq.schema.TIMELINE, sorted by (scene_id, frame)
-    poses: pa.Table | None  # tsfreq.schema.POSES, sorted by (scene_id, t_us), or None
-    fingerprint: dict[str, Any]  # content fingerprint of the native inputs (no absolute paths)
-    skipped: dict[str, int] = field(default_factory=dict)  # counted, never silent
-    notes: list[str] = field(default_factory=list)
-
-
 def dataset_info(name: str) -> DatasetInfo:
     """The registered dataset called ``name``, or a clear error listing the known ones."""
     try:
@@ -115,6 +109,8 @@ def adapter_module(name: str) -> ModuleType:
 def fixture_module(name: str) -> ModuleType:
     """Import ``tsfreq.adapters.<name>_fixture`` (the native-layout generator)."""
     dataset_info(name)
+    if importlib.util.find_spec(f"tsfreq.adapters.{name}_fixture") is None:
+        raise OptionError(f"--dataset {name} has no bundled sample: give its --root")
     return importlib.import_module(f"tsfreq.adapters.{name}_fixture")
 
 

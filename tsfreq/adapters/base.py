@@ -136,7 +136,10 @@ def assign_split_column(
     """
     table, poses, notes = frames.table, frames.poses, list(frames.notes)
     scenes = sorted(pc.unique(table["scene_id"]).to_pylist()) if table.num_rows else []
-    official = getattr(settings, "split", "hash") == "official"
+    mode = getattr(settings, "split", "hash")
+    if mode == "auto":  # the dataset's own split where the inputs carry one, unless a split file is given
+        mode = "official" if frames.official_splits is not None and options.split_file is None else "hash"
+    official = mode == "official"
     if official:
         if frames.official_splits is None:
             raise OptionError(f"--option split=official: the {getattr(settings, 'dataset', '')} adapter found "

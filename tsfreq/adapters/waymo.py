@@ -9,7 +9,7 @@ sequence are shuffled across shards and ``timestamp_micros`` is zero in this rel
   ``t_us = frame index * 100_000``. A gap in the index stays a gap in time; indices need
   not start at 0. A nonzero ``timestamp_micros`` is counted in the notes, never used for
   order, so one clock rules the whole dataset.
-* JPEG payloads are never read: the walker in :mod:`tsfreq.adapters.tfrecord` jumps over
+* JPEG payloads are never read: the walker in :mod:`tsfreq.tfrecord` jumps over
   them and each camera keeps its payload's absolute byte range inside its shard.
 
 Derived values (documented because they are not in the data):
@@ -33,7 +33,7 @@ notes but not kept: the timeline has no column for them.
 
 Options: ``workers`` and ``on_corrupt`` as for every adapter; ``extra["crc"]`` is
 ``"header"`` (default: length CRCs checked, payloads never read) or ``"full"`` (every
-payload CRC verified, every byte read; see :mod:`tsfreq.adapters.tfrecord`), and
+payload CRC verified, every byte read; see :mod:`tsfreq.tfrecord`), and
 ``extra["readahead"]`` the positional-read window in bytes (default 1024).
 """
 
@@ -57,7 +57,10 @@ import pyarrow.compute as pc
 from tsfreq.adapters import IndexOptions, IndexResult
 from tsfreq.adapters.base import Adapter, Frames, Skips
 from tsfreq.adapters.options import SPLIT_MODES, AdapterOptions, option
-from tsfreq.adapters.tfrecord import (
+from tsfreq.errors import InputError
+from tsfreq.paths import Confinement
+from tsfreq.schema import CALIBRATION, CAMERA, TRAJECTORY_POINT
+from tsfreq.tfrecord import (
     CRC_MODES,
     DEFAULT_READAHEAD,
     WIRE_FIXED64,
@@ -77,9 +80,6 @@ from tsfreq.adapters.tfrecord import (
     repeated_floats,
     walk_fields,
 )
-from tsfreq.errors import InputError
-from tsfreq.paths import Confinement
-from tsfreq.schema import CALIBRATION, CAMERA, TRAJECTORY_POINT
 
 DATASET = "waymo"
 FRAME_PERIOD_US = 100_000  # 10 Hz camera frames

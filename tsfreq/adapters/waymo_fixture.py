@@ -29,7 +29,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from tsfreq.adapters.tfrecord import (
+from tsfreq.adapters.waymo import CAMERA_NAMES, FRAME_PERIOD_US, STATE_STEP_S
+from tsfreq.tfrecord import (
     encode_record,
     field_bytes,
     field_double,
@@ -38,7 +39,6 @@ from tsfreq.adapters.tfrecord import (
     field_string,
     field_varint,
 )
-from tsfreq.adapters.waymo import CAMERA_NAMES, FRAME_PERIOD_US, STATE_STEP_S
 
 GENERATOR_VERSION = 1
 SAMPLE_FOLDER = "WOD_E2E_sample"

@@ -23,10 +23,10 @@ import pyarrow.parquet as pq
 from tsfreq import __version__
 from tsfreq.adapters import IndexOptions, dataset_info, index_dataset
 from tsfreq.errors import OptionError
+from tsfreq.hashing import content_hash_parquet
 from tsfreq.io import PartitionWriter, atomic_write_json, file_sha256, replace_dir, staging_dir
 from tsfreq.manifests.assemble import assemble
 from tsfreq.manifests.contracts import Contract, resolve_contracts
-from tsfreq.manifests.hashing import content_hash_parquet
 from tsfreq.manifests.sampling import (
     DEFAULT_TOLERANCE_FACTOR,
     build_frame_index,

@@ -19,9 +19,9 @@ import pyarrow.parquet as pq
 
 from tsfreq.adapters import IndexOptions
 from tsfreq.errors import InputError
+from tsfreq.hashing import content_hash
 from tsfreq.io import file_sha256
 from tsfreq.manifests.builder import BuildOptions, build_manifests, list_partitions, parse_hz
-from tsfreq.manifests.hashing import content_hash
 
 
 @dataclass

@@ -16,7 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from tsfreq.adapters.tfrecord import (
+from tsfreq.errors import InputError
+from tsfreq.tfrecord import (
     WIRE_FIXED32,
     WIRE_FIXED64,
     WIRE_LEN,
@@ -38,7 +39,6 @@ from tsfreq.adapters.tfrecord import (
     read_string,
     repeated_floats,
 )
-from tsfreq.errors import InputError
 
 # Scenario
 F_TIMESTAMPS, F_TRACKS, F_SCENARIO_ID, F_SDC, F_MAP, F_CURRENT = 1, 2, 5, 6, 8, 10
