@@ -79,7 +79,7 @@ def _index_options(split_file: Path | None, val_fraction: float, workers: int, o
                         extra={k: v for k, v in extra.items() if v is not None})
 
 
-DatasetOpt = Annotated[str, typer.Option("--dataset", "-d", help="pave, nuscenes or waymo")]
+DatasetOpt = Annotated[str, typer.Option("--dataset", "-d", help="pave, nuscenes, waymo, or timeline (a user-written timeline)")]
 RootOpt = Annotated[Path | None, typer.Option("--root", help="Dataset root (default: the bundled sample)")]
 SplitFileOpt = Annotated[Path | None, typer.Option("--split-file", help="JSON/TOML {split: [scene, ...]}")]
 ValFractionOpt = Annotated[float, typer.Option("--val-fraction", help="Default split: share of scenes in val")]

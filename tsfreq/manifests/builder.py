@@ -189,7 +189,7 @@ def build_manifests(options: BuildOptions, progress: Any = None) -> BuildReport:
             for split, hz_list in plan.items():
                 split_tl = timeline.filter(pa.array((splits["split"] == split).to_numpy()))
                 for chunk in scene_chunks(split_tl, options.chunk_frames):
-                    _build_chunk(chunk, split, hz_list, contracts, options, info.camera_roles, result.poses, writers)
+                    _build_chunk(chunk, split, hz_list, contracts, options, result.camera_roles or info.camera_roles, result.poses, writers)
         finally:
             for manifest_writer, dropped_writer in writers.values():
                 manifest_writer.close()
@@ -276,7 +276,7 @@ def _build_chunk(
         validity = evaluate_frames(chunk, index, contract, rig, poses)
         for hz in hz_list:
             anchors, dropped_grid = sampled[hz]
-            manifest, dropped = assemble(chunk, anchors, dropped_grid, validity, contract.name, split, options.dataset)
+            manifest, dropped = assemble(chunk, anchors, dropped_grid, validity, contract.name, split, chunk["dataset"][0].as_py() if chunk.num_rows else options.dataset)
             manifest_writer, dropped_writer = writers[partition_path(options.dataset, contract.name, split, hz)]
             manifest_writer.write(manifest)
             dropped_writer.write(dropped)
