@@ -64,7 +64,7 @@ def parse_adapter_options(items: list[str] | None) -> dict[str, Any]:
     return options
 
 
-def _index_options(split_file: Path | None, val_fraction: float, workers: int, on_corrupt: str,
+def _index_options(split_file: Path | None, val_fraction: float, workers: int | str, on_corrupt: str,
                    gap_s: float | None, crc: str | None, option: list[str] | None) -> Any:
     """IndexOptions from the shared indexing flags; adapter-specific ones go to ``extra``."""
     from tsfreq.adapters import IndexOptions
@@ -72,8 +72,15 @@ def _index_options(split_file: Path | None, val_fraction: float, workers: int, o
 
     if on_corrupt not in ("error", "skip"):
         raise OptionError(f"--on-corrupt: {on_corrupt!r} must be 'error' or 'skip'")
-    if workers < 1:
-        raise OptionError(f"--workers: {workers} must be at least 1")
+    if str(workers).strip().lower() == "auto":
+        workers = "auto"
+    else:
+        try:
+            workers = int(workers)
+        except ValueError:
+            raise OptionError(f"--workers: {workers!r} is not a count or auto") from None
+        if workers < 1:
+            raise OptionError(f"--workers: {workers} must be at least 1")
     extra = {"gap_s": gap_s, "crc": crc, **parse_adapter_options(option)}
     return IndexOptions(split_file=split_file, val_fraction=val_fraction, workers=workers, on_corrupt=on_corrupt,
                         extra={k: v for k, v in extra.items() if v is not None})
@@ -83,7 +90,7 @@ DatasetOpt = Annotated[str, typer.Option("--dataset", "-d", help="pave, nuscenes
 RootOpt = Annotated[Path | None, typer.Option("--root", help="Dataset root (default: the bundled sample)")]
 SplitFileOpt = Annotated[Path | None, typer.Option("--split-file", help="JSON/TOML {split: [scene, ...]}")]
 ValFractionOpt = Annotated[float, typer.Option("--val-fraction", help="Default split: share of scenes in val")]
-WorkersOpt = Annotated[int, typer.Option("--workers", help="Parallel workers for indexing")]
+WorkersOpt = Annotated[str, typer.Option("--workers", help="Parallel workers for indexing: N, or auto")]
 OnCorruptOpt = Annotated[str, typer.Option("--on-corrupt", help="error (default) or skip and count")]
 GapOpt = Annotated[float | None, typer.Option("--gap-s", help="PAVE: new drive after a gap longer than this (s)")]
 OptionOpt = Annotated[
@@ -104,7 +111,7 @@ def index(
     root: RootOpt = None,
     split_file: SplitFileOpt = None,
     val_fraction: ValFractionOpt = 0.2,
-    workers: WorkersOpt = 1,
+    workers: WorkersOpt = "1",
     on_corrupt: OnCorruptOpt = "error",
     gap_s: GapOpt = None,
     crc: CrcOpt = None,
@@ -155,7 +162,7 @@ def build_manifest(
     contracts: Annotated[Path | None, typer.Option("--contracts", help="TOML file overriding contracts")] = None,
     split_file: SplitFileOpt = None,
     val_fraction: ValFractionOpt = 0.2,
-    workers: WorkersOpt = 1,
+    workers: WorkersOpt = "1",
     on_corrupt: OnCorruptOpt = "error",
     gap_s: GapOpt = None,
     crc: CrcOpt = None,

@@ -67,7 +67,7 @@ class IndexOptions:
 
     split_file: Path | None = None
     val_fraction: float = 0.2
-    workers: int = 1
+    workers: int | str = 1  # a count, or "auto" (the adapter decides; WOD-E2E: only where a pool pays)
     on_corrupt: str = "error"  # "error" or "skip"
     extra: dict[str, Any] = field(default_factory=dict)
     follow_symlinks: bool = False  # allow symbolic links below the root whose targets stay inside it

@@ -98,8 +98,9 @@ class Adapter(ABC):
 
     def settings(self, options: IndexOptions) -> Any:
         """The shared options checked, and the adapter's own parsed from ``options.extra``."""
-        if isinstance(options.workers, bool) or not isinstance(options.workers, int) or options.workers < 1:
-            raise OptionError(f"--workers: {options.workers} is below 1")
+        workers = options.workers
+        if workers != "auto" and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
+            raise OptionError(f"--workers: {workers!r} is below 1 (a count, or auto)")
         if options.on_corrupt not in ("error", "skip"):
             raise OptionError(f"--on-corrupt: {options.on_corrupt!r} is not 'error' or 'skip'")
         return self.options_class.from_extra(options.extra)

@@ -34,7 +34,11 @@ notes but not kept: the timeline has no column for them.
 Options: ``workers`` and ``on_corrupt`` as for every adapter; ``extra["crc"]`` is
 ``"header"`` (default: length CRCs checked, payloads never read) or ``"full"`` (every
 payload CRC verified, every byte read; see :mod:`tsfreq.tfrecord`), and
-``extra["readahead"]`` the positional-read window in bytes (default 1024).
+``extra["readahead"]`` the positional-read window in bytes (default 1024), ``extra["split"]``
+``"hash"`` or ``"official"`` (training*/validation* shards). ``workers="auto"`` starts a
+process pool only when the estimated serial time clearly exceeds the pool's start-up cost
+(:func:`auto_workers`; on the development VM a pool cost ~1.2 s, so a few thousand records
+stay serial).
 """
 
 from __future__ import annotations
@@ -44,6 +48,7 @@ import hashlib
 import json
 import math
 import multiprocessing
+import os
 from collections.abc import Iterator
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
@@ -58,7 +63,7 @@ from tsfreq.adapters import IndexOptions, IndexResult
 from tsfreq.adapters.base import Adapter, Frames, Skips
 from tsfreq.adapters.options import SPLIT_MODES, AdapterOptions, option
 from tsfreq.errors import InputError
-from tsfreq.paths import Confinement
+from tsfreq.paths import Confinement, open_regular
 from tsfreq.schema import CALIBRATION, CAMERA, TRAJECTORY_POINT
 from tsfreq.tfrecord import (
     CRC_MODES,
@@ -717,6 +722,50 @@ def _pool_context() -> multiprocessing.context.BaseContext:
     return multiprocessing.get_context("spawn")
 
 
+POOL_START_S = 1.5
+"""Cost of starting the worker pool (forkserver, this module preloaded), rounded up from ~1.2 s
+measured on the loaded 2-core development VM; results also travel back pickled."""
+RECORD_S = 2.5e-4
+"""Serial indexing time per record (header CRCs), rounded down from the 0.5-1 ms measured on the
+same VM: underestimating the serial time makes ``auto`` choose a pool only when it clearly pays."""
+
+
+def auto_workers(tasks: list[ShardTask], cpus: int | None = None) -> tuple[int, int]:
+    """(workers, estimated records) for ``--workers auto``: a pool only where it is clearly faster.
+
+    The record count of each shard is estimated from its size and its first record's length
+    (one 12-byte read per shard). Shards are indexed whole, so with w workers the slowest one
+    gets ceil(shards / w) of them: w is the count that minimises
+    ``POOL_START_S + serial x ceil(shards / w) / shards``, and 1 unless that beats the serial time.
+    """
+    cpus = cpus if cpus is not None else len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (
+        os.cpu_count() or 1)
+    records = sum(_estimated_records(task) for task in tasks)
+    serial = records * RECORD_S
+    best, best_time = 1, serial
+    for workers in range(2, min(cpus, len(tasks)) + 1):
+        estimate = POOL_START_S + serial * math.ceil(len(tasks) / workers) / len(tasks)
+        if estimate < best_time:
+            best, best_time = workers, estimate
+    return best, records
+
+
+def _estimated_records(task: ShardTask) -> int:
+    try:
+        fd = open_regular(task.path)
+    except (OSError, ValueError):
+        return 0
+    try:
+        size = os.fstat(fd).st_size
+        header = os.pread(fd, 8, 0)
+    finally:
+        os.close(fd)
+    if len(header) < 8:
+        return 0
+    length = int.from_bytes(header, "little")
+    return max(1, size // max(length + 16, 16)) if length < size else 1
+
+
 def index_shards(tasks: list[ShardTask], workers: int) -> list[ShardIndex]:
     """Index shards serially (one worker) or in a process pool, results in task order."""
     if workers == 1 or len(tasks) == 1:
@@ -825,7 +874,12 @@ class WaymoAdapter(Adapter):
         self, inputs: tuple[Path, list[ShardTask]], options: IndexOptions, settings: Any, skip: Skips
     ) -> Frames:
         root, tasks = inputs
-        shards = index_shards(tasks, options.workers)
+        workers = options.workers
+        chosen = ""
+        if workers == "auto":
+            workers, estimate = auto_workers(tasks)
+            chosen = f"workers=auto: {workers} for {len(tasks)} shard(s), about {estimate} records"
+        shards = index_shards(tasks, int(workers))
         frames = pa.concat_tables([s.table for s in shards])
         _check_duplicates(frames, root)
         counts: dict[str, int] = {}
@@ -842,7 +896,8 @@ class WaymoAdapter(Adapter):
         for name in ("x", "y", "yaw"):
             table = table.append_column(name, pa.nulls(rows, pa.float64()))
         table = table.append_column("command_source", pa.repeat(pa.scalar(COMMAND_SOURCE, pa.string()), rows))
-        return Frames(table, None, str(root), _notes(frames, shards, counts, settings.crc), state=shards,
+        notes = _notes(frames, shards, counts, settings.crc) + ([chosen] if chosen else [])
+        return Frames(table, None, str(root), notes, state=shards,
                       official_splits=_official_splits(frames))
 
     def fingerprint(
