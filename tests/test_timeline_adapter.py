@@ -79,6 +79,10 @@ CASES = {
     "inf_vx": (lambda t: _set(t, "vx", [*t["vx"].to_pylist()[:5], float("inf"), *t["vx"].to_pylist()[6:]]), r"'vx' is not finite at row 5"),
     "bad_frame": (lambda t: _set(t, "frame", [*t["frame"].to_pylist()[:3], 99, *t["frame"].to_pylist()[4:]]), r"column 'frame' is not 0, 1, \.\.\. per scene at row 3"),
     "bad_split": (lambda t: _set(t, "split", ["trian"] * t.num_rows), r"split must be one of train, val"),
+    "scene_in_two_splits": (
+        lambda t: _set(t, "split", [{"train": "val", "val": "train"}[t["split"][0].as_py()], *t["split"].to_pylist()[1:]]),
+        r"a scene has rows in more than one split",
+    ),
     "two_datasets": (lambda t: _set(t, "dataset", ["a", *(["b"] * (t.num_rows - 1))]), r"one dataset per timeline"),
     "empty": (lambda t: t.slice(0, 0), r"the timeline has no rows"),
 }

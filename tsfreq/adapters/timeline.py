@@ -85,9 +85,10 @@ class TimelineAdapter(Adapter):
         split_column = "split" in table.column_names
         official = None
         if split_column and settings.split == "auto":
-            pairs = set(zip(table["scene_id"].to_pylist(), table["split"].to_pylist(), strict=True))
-            official = dict(pairs)
-            if len(official) != len(pairs):
+            unique = table.select(["scene_id", "split"]).group_by(["scene_id", "split"], use_threads=False)
+            pairs = unique.aggregate([])
+            official = dict(zip(pairs["scene_id"].to_pylist(), pairs["split"].to_pylist(), strict=True))
+            if len(official) != pairs.num_rows:
                 raise InputError(f"{inputs.timeline}: a scene has rows in more than one split")
         if split_column:
             table = table.drop_columns(["split"])

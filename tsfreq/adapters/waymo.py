@@ -898,7 +898,7 @@ class WaymoAdapter(Adapter):
         table = table.append_column("command_source", pa.repeat(pa.scalar(COMMAND_SOURCE, pa.string()), rows))
         notes = _notes(frames, shards, counts, settings.crc) + ([chosen] if chosen else [])
         return Frames(table, None, str(root), notes, state=shards,
-                      official_splits=_official_splits(frames))
+                      official_splits=_official_splits(frames) if settings.split == "official" else None)
 
     def fingerprint(
         self, inputs: tuple[Path, list[ShardTask]], options: IndexOptions, settings: Any, frames: Frames | None
@@ -933,7 +933,8 @@ def _official_splits(frames: pa.Table) -> dict[str, str] | None:
     if not frames.num_rows:
         return None
     kinds: dict[str, str] = {}
-    for scene, shard in set(zip(frames["scene_id"].to_pylist(), frames["shard"].to_pylist(), strict=True)):
+    pairs = frames.select(["scene_id", "shard"]).group_by(["scene_id", "shard"], use_threads=False).aggregate([])
+    for scene, shard in sorted(zip(pairs["scene_id"].to_pylist(), pairs["shard"].to_pylist(), strict=True)):
         name = shard.rsplit("/", 1)[-1]
         kind = "train" if name.startswith("training") else "val" if name.startswith("validation") else None
         if kind is None:
