@@ -448,3 +448,15 @@ def test_timeline_tail_refuses_empty_and_single_frame_inputs() -> None:
         finalize_timeline(_timeline_rows().slice(0, 0), "origin")
     with pytest.raises(InputError, match="no scene has two frames"):
         finalize_timeline(_timeline_rows(scene_id=["a", "b"]), "origin")
+
+
+def test_nan_ego_values_are_counted(pave: Path) -> None:
+    """A frame whose trajectory does not reach dt = 0 has no ego state: null, and counted."""
+    data = json.loads((pave / "data.json").read_text())
+    group = data[7]
+    group["trajectory"] = [p for p in group["trajectory"] if p["timestamp"] > group["timestamp"]]
+    (pave / "data.json").write_text(json.dumps(data))
+    result = index_dataset("pave", pave)
+    assert result.skipped["ego_values_nan_as_null"] == 5  # speed, vx, vy, ax, ay
+    row = result.timeline["source_id"].to_pylist().index(str(group["framegroup_id"]))
+    assert result.timeline["vx"][row].as_py() is None

@@ -112,6 +112,7 @@ class Adapter(ABC):
         skip = Skips()
         frames = self.read(inputs, options, settings, skip)
         table, poses, notes = assign_split_column(frames, options, settings, skip)
+        skip("ego_values_nan_as_null", _nan_count(table))  # the timeline tail stores them as null
         timeline = self.finalize(table, frames.origin)
         return IndexResult(
             dataset=self.name,
@@ -126,6 +127,18 @@ class Adapter(ABC):
         """The fingerprint :meth:`index` would record, computed without reading any frame."""
         settings = self.settings(options)
         return self.fingerprint(self.discover(Path(root), options, settings), options, settings, None)
+
+
+_EGO_COLUMNS = ("speed", "vx", "vy", "ax", "ay", "x", "y", "yaw")
+
+
+def _nan_count(table: pa.Table) -> int:
+    """NaN values in the ego-state and pose columns (finalize_timeline turns them into nulls)."""
+    total = 0
+    for name in _EGO_COLUMNS:
+        if name in table.column_names and table[name].null_count < len(table[name]):
+            total += int(pc.sum(pc.is_nan(table[name])).as_py() or 0)
+    return total
 
 
 def assign_split_column(
