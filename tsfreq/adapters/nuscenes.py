@@ -63,6 +63,7 @@ from typing import Any, ClassVar
 
 import duckdb
 import numpy as np
+import orjson
 import polars as pl
 import pyarrow as pa
 import pyarrow.compute as pc
@@ -188,7 +189,7 @@ class NuScenesAdapter(Adapter):
                 raise InputError(f"{path}: table missing")
             confinement.path(path)  # a regular file inside the root, or a named error
         # the CAN expansion ships every scene of the release; read (and fingerprint) only this version's
-        names = set(_scan(paths["scene"], "scene", hashed=False)["name"].to_pylist())
+        names = _scene_names(paths["scene"])
         can_dir = root / "can_bus"
         can_files = sorted(
             path
@@ -213,6 +214,20 @@ class NuScenesAdapter(Adapter):
     def finalize(self, table: pa.Table, origin: str) -> pa.Table:
         columns = {name: _single_chunk(table[name]) for name in table.column_names}
         return _finalize(columns, ("cameras", "calibrations"), origin)
+
+
+def _scene_names(path: Path) -> set[str]:
+    """The scene names of scene.json (a small table), to pick this version's CAN files.
+
+    A malformed file gives no names here; the typed scan of the read reports it, naming the record.
+    """
+    try:
+        records = orjson.loads(path.read_bytes())
+    except (OSError, orjson.JSONDecodeError):
+        return set()
+    if not isinstance(records, list):
+        return set()
+    return {r["name"] for r in records if isinstance(r, dict) and isinstance(r.get("name"), str)}
 
 
 ADAPTER = NuScenesAdapter()
@@ -467,13 +482,17 @@ def _check_values(table: pa.Table, path: Path, name: str) -> None:
                 f"{path}: record {record.get('token')!r} has {column} {record.get(column)!r}, {problem}"
             )
     if name == "sample_data":  # every record's token, by its 64-bit hash; a shared hash is checked exactly
-        hashes = table["token_hash"].to_numpy()
-        order = np.argsort(hashes, kind="stable")
-        repeated = np.flatnonzero(hashes[order][1:] == hashes[order][:-1])
-        for at in repeated[:16]:
-            first, second = (_record_at(path, name, int(order[at + k])).get("token") for k in (0, 1))
-            if first == second and first is not None:
-                raise InputError(f"{path}: token {first!r} is used by more than one record")
+        hashes = pl.Series(table["token_hash"])
+        repeated = hashes.is_duplicated()  # a hash table pass, no sort
+        if repeated.any():
+            rows = repeated.arg_true()
+            groups: dict[int, list[int]] = {}
+            for row in rows.to_list():
+                groups.setdefault(int(hashes[row]), []).append(row)
+            for members in list(groups.values())[:16]:
+                first, second = (_record_at(path, name, members[k]).get("token") for k in (0, 1))
+                if first == second and first is not None:
+                    raise InputError(f"{path}: token {first!r} is used by more than one record")
 
 
 def _record_at(path: Path, table: str, row: int) -> dict[str, Any]:
