@@ -330,7 +330,7 @@ def _read(inputs: PaveInputs, gap_s: float, skip: Skips) -> Frames:
     cameras: list[list[dict[str, Any]]] = []
     calibrations: list[list[dict[str, Any]]] = []
     traj_offsets = [0]
-    traj_cols: dict[str, list[float]] = {k: [] for k in ("t", "x", "y", "vx", "vy", "ax", "ay")}
+    traj_parts: list[np.ndarray] = []
     size_cache: dict[str, tuple[int, int] | None] = {}
     for i, group in enumerate(groups):
         origin = f"{data_path} record {i}"
@@ -407,16 +407,15 @@ def _read(inputs: PaveInputs, gap_s: float, skip: Skips) -> Frames:
         trajectory = _field(group, ("trajectory",), origin, required=False) or []
         if not isinstance(trajectory, list):
             raise InputError(f"{origin}: 'trajectory' must be a list")
-        points = sorted(_trajectory_point(p, f"{origin} trajectory[{j}]", stamp) for j, p in enumerate(trajectory))
-        for point in points:
-            for key, value in zip(("t", "x", "y", "vx", "vy", "ax", "ay"), point, strict=True):
-                traj_cols[key].append(value)
+        points = _trajectory_points(trajectory, origin, stamp)
+        traj_parts.append(points)
         traj_offsets.append(traj_offsets[-1] + len(points))
 
     n = len(stamps)
     stamp_arr = np.asarray(stamps, dtype=np.int64)
     starts = np.asarray(traj_offsets, dtype=np.int64)
-    cols = {k: np.asarray(v, dtype=np.float64) for k, v in traj_cols.items()}
+    every_point = np.concatenate(traj_parts) if traj_parts else np.zeros((0, len(_POINT_KEYS)))
+    cols = {k: np.ascontiguousarray(every_point[:, i]) for i, k in enumerate(("t", "x", "y", "vx", "vy", "ax", "ay"))}
     group_of_point = np.repeat(np.arange(n), np.diff(starts))
     dt_s = (cols["t"] - stamp_arr[group_of_point]) / 1000.0 if n else np.zeros(0)
     heading = _derive_heading(dt_s, cols["x"], cols["y"], starts)
@@ -485,6 +484,33 @@ def _read(inputs: PaveInputs, gap_s: float, skip: Skips) -> Frames:
 
 _POINT_KEYS = ("timestamp", "x_m", "y_m", "vx_mps", "vy_mps", "ax_mps2", "ay_mps2")
 MAX_TRAJECTORY_OFFSET_MS = 600_000  # a point ten minutes from its frame is not part of a 6 s + 5 s window
+
+
+_PLAIN_NUMBERS = (float, int)
+
+
+def _trajectory_points(trajectory: list[Any], origin: str, stamp_ms: int) -> np.ndarray:
+    """A group's points as an (n, 7) array (t_ms, x, y, vx, vy, ax, ay), sorted by time (then values).
+
+    Fast path: plain JSON numbers, checked for finiteness and time offset with NumPy at once.
+    Anything else (strings, bools, missing keys, a bad value) takes the per-point path, which
+    either accepts it (numeric strings) or raises the InputError naming the point and field.
+    """
+    try:
+        rows = [tuple(p[key] for key in _POINT_KEYS) for p in trajectory]
+        plain = all(type(v) in _PLAIN_NUMBERS for row in rows for v in row)
+        values = np.array(rows, dtype=np.float64).reshape(len(rows), len(_POINT_KEYS)) if plain else None
+    except (KeyError, TypeError, OverflowError):
+        values = None
+    if values is not None and not (
+        np.isfinite(values).all() and (np.abs(values[:, 0] - stamp_ms) <= MAX_TRAJECTORY_OFFSET_MS).all()
+    ):
+        values = None
+    if values is None:  # the per-point path names what is wrong (or accepts numeric strings)
+        points = [_trajectory_point(p, f"{origin} trajectory[{j}]", stamp_ms) for j, p in enumerate(trajectory)]
+        values = np.array(points, dtype=np.float64).reshape(len(points), len(_POINT_KEYS))
+    order = np.lexsort(values.T[::-1])  # lexicographic by (t, x, y, ...), as sorting the tuples would
+    return values[order]
 
 
 def _trajectory_point(point: Any, origin: str, stamp_ms: int) -> tuple[float, ...]:
