@@ -147,11 +147,11 @@ def run_pipeline(timeline_path: Path, out: Path) -> dict[str, Any]:
     import polars as pl
 
     from tsfreq.adapters import ADAPTERS
+    from tsfreq.hashing import content_hash_parquet
     from tsfreq.io import PartitionWriter, file_sha256
     from tsfreq.manifests.assemble import assemble
     from tsfreq.manifests.builder import iter_scene_chunks_parquet
     from tsfreq.manifests.contracts import resolve_contracts
-    from tsfreq.manifests.hashing import content_hash_parquet
     from tsfreq.manifests.sampling import build_frame_index, sample_anchors
     from tsfreq.manifests.validity import evaluate_frames
     from tsfreq.schema import DROPPED, MANIFEST

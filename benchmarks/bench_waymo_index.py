@@ -55,7 +55,7 @@ from _common import (
 )
 
 from tsfreq.adapters import IndexOptions, IndexResult, waymo, waymo_fixture
-from tsfreq.adapters.tfrecord import masked_crc32c
+from tsfreq.tfrecord import masked_crc32c
 
 TARGET_READ_FRACTION = 0.02
 

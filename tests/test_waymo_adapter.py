@@ -22,7 +22,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from tsfreq.adapters import IndexOptions, IndexResult, waymo, waymo_fixture
-from tsfreq.adapters.tfrecord import (
+from tsfreq.errors import InputError, OptionError
+from tsfreq.tfrecord import (
     BufferSource,
     ShardFile,
     TFRecordReader,
@@ -40,7 +41,6 @@ from tsfreq.adapters.tfrecord import (
     repeated_floats,
     walk_fields,
 )
-from tsfreq.errors import InputError, OptionError
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 REAL_FRAME = SHARED / "data" / "waymo" / "pvps_data_one_frame.tfrecord"
@@ -190,7 +190,7 @@ def test_split_file_assigns_listed_sequences_and_counts_the_rest(dataset: Path, 
         zip(result.timeline["scene_id"].to_pylist(), result.timeline["split"].to_pylist(), strict=True)
     )
     assert splits == {first: "train", second: "val"}
-    assert result.skipped["frame_not_in_split_file"] == len(waymo_fixture.default_sequences()[2].indices)
+    assert result.skipped["frames_not_in_split_file"] == len(waymo_fixture.default_sequences()[2].indices)
     assert third not in splits
 
 

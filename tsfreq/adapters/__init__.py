@@ -2,6 +2,8 @@
 
 Each dataset lives in its own module, ``tsfreq.adapters.<name>``, exposing
 
+* ``ADAPTER``, an instance of a :class:`tsfreq.adapters.base.Adapter` subclass (the hooks and
+  the typed options class; the shared tail lives in the base),
 * ``index_dataset(root: Path, options: IndexOptions) -> IndexResult`` and
 * a fixture generator module ``tsfreq.adapters.<name>_fixture`` with
   ``generate(out: Path) -> Path`` that writes a small dataset in the *native* layout
@@ -14,14 +16,18 @@ place and a missing optional dependency of one adapter does not break the others
 from __future__ import annotations
 
 import importlib
+import importlib.util
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import ModuleType
 from typing import Any
 
-import pyarrow as pa
-
 from tsfreq.errors import OptionError
+from tsfreq.schema import CAMERA_ROLES
+from tsfreq.timeline import IndexResult
+
+__all__ = ["ADAPTERS", "DatasetInfo", "IndexOptions", "IndexResult", "dataset_info", "index_dataset",
+           "input_fingerprint"]
 
 
 @dataclass(frozen=True)
@@ -50,6 +56,8 @@ ADAPTERS: dict[str, DatasetInfo] = {
         (2, 4, 6, 8, 10),
         ("front", "front_left", "front_right", "side_left", "side_right", "rear_left", "rear", "rear_right"),
     ),
+    # a user-written timeline (tsfreq.adapters.timeline); its rig comes from the file (IndexResult.camera_roles)
+    "timeline": DatasetInfo("timeline", 10.0, (2, 4, 6, 8, 10), CAMERA_ROLES),
 }
 
 
@@ -59,9 +67,16 @@ class IndexOptions:
 
     split_file: Path | None = None
     val_fraction: float = 0.2
-    workers: int = 1
+    workers: int | str = 1  # a count, or "auto" (the adapter decides; WOD-E2E: only where a pool pays)
     on_corrupt: str = "error"  # "error" or "skip"
     extra: dict[str, Any] = field(default_factory=dict)
+    follow_symlinks: bool = False  # allow symbolic links below the root whose targets stay inside it
+
+    def __post_init__(self) -> None:
+        # a record read back (verify --rebuild) puts every non-shared key into ``extra``
+        if "follow_symlinks" in self.extra:
+            self.extra = dict(self.extra)
+            self.follow_symlinks = bool(self.extra.pop("follow_symlinks"))
 
     def as_record(self) -> dict[str, Any]:
         """Options as plain JSON values, for manifest sidecars (no absolute paths)."""
@@ -71,19 +86,9 @@ class IndexOptions:
             "split_file": self.split_file.name if self.split_file else None,
         }
         record.update({k: v for k, v in sorted(self.extra.items())})
+        if self.follow_symlinks:  # recorded only when set, so earlier records keep their bytes
+            record["follow_symlinks"] = True
         return record
-
-
-@dataclass
-class IndexResult:
-    """What an adapter hands to the operators."""
-
-    dataset: str
-    timeline: pa.Table  # tsfreq.schema.TIMELINE, sorted by (scene_id, frame)
-    poses: pa.Table | None  # tsfreq.schema.POSES, sorted by (scene_id, t_us), or None
-    fingerprint: dict[str, Any]  # content fingerprint of the native inputs (no absolute paths)
-    skipped: dict[str, int] = field(default_factory=dict)  # counted, never silent
-    notes: list[str] = field(default_factory=list)
 
 
 def dataset_info(name: str) -> DatasetInfo:
@@ -104,6 +109,8 @@ def adapter_module(name: str) -> ModuleType:
 def fixture_module(name: str) -> ModuleType:
     """Import ``tsfreq.adapters.<name>_fixture`` (the native-layout generator)."""
     dataset_info(name)
+    if importlib.util.find_spec(f"tsfreq.adapters.{name}_fixture") is None:
+        raise OptionError(f"--dataset {name} has no bundled sample: give its --root")
     return importlib.import_module(f"tsfreq.adapters.{name}_fixture")
 
 
@@ -112,3 +119,14 @@ def index_dataset(name: str, root: Path, options: IndexOptions | None = None) ->
     module = adapter_module(name)
     result: IndexResult = module.index_dataset(Path(root), options or IndexOptions())
     return result
+
+
+def input_fingerprint(name: str, root: Path, options: IndexOptions | None = None) -> dict[str, Any]:
+    """The input fingerprint ``index_dataset`` would store in ``index.json``, without reading frames.
+
+    Cheap next to indexing (PAVE: data.json hash and an image listing; nuScenes: table and
+    CAN-file hashes; WOD-E2E: each record's 16 framing bytes), so a builder can tell a stale
+    stored timeline from a current one.
+    """
+    fingerprint: dict[str, Any] = adapter_module(name).ADAPTER.input_fingerprint(Path(root), options or IndexOptions())
+    return fingerprint

@@ -53,25 +53,29 @@ from __future__ import annotations
 import contextlib
 import ctypes
 import hashlib
-import math
+import os
 import sys
 from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import duckdb
 import numpy as np
+import orjson
 import polars as pl
 import pyarrow as pa
 import pyarrow.compute as pc
 
 from tsfreq.adapters import ADAPTERS, IndexOptions, IndexResult
-from tsfreq.errors import InputError, OptionError
+from tsfreq.adapters.base import Adapter, Frames, Skips
+from tsfreq.adapters.nuscenes_splits import official_splits
+from tsfreq.adapters.options import SPLIT_MODES, AdapterOptions, option
+from tsfreq.errors import InputError
 from tsfreq.io import file_sha256
+from tsfreq.paths import Confinement
 from tsfreq.schema import CALIBRATION, CAMERA, COMMANDS, POSES, TIMELINE, TRAJECTORY_POINT
-from tsfreq.splits import assign_splits
 from tsfreq.timeline import finalize_timeline
 
 DATASET = "nuscenes"
@@ -136,44 +140,102 @@ _REQUIRED: dict[str, tuple[str, ...]] = {
 
 
 @dataclass(frozen=True)
-class NuScenesOptions:
+class NuScenesOptions(AdapterOptions):
     """The adapter's own options (``IndexOptions.extra``), with their documented defaults."""
 
-    version: str | None = None  # which v1.0-* folder, when the root holds several
-    group_tolerance_s: float = 0.5 * NOMINAL_PERIOD_S
-    command_horizon_s: float = 3.0
-    command_threshold_m: float = 2.0
-    diff_half_window_s: float = 0.25
-
-    @classmethod
-    def from_extra(cls, extra: dict[str, Any]) -> tuple[NuScenesOptions, list[str]]:
-        """Parse ``extra``; returns the options and the keys this adapter does not know."""
-        known = {f.name for f in fields(cls)}
-        values: dict[str, Any] = {}
-        for key, value in extra.items():
-            if key not in known or value is None:
-                continue
-            if key == "version":
-                values[key] = str(value)
-                continue
-            try:
-                number = float(value)
-            except (TypeError, ValueError):
-                raise OptionError(f"{key}: expected a number of seconds or metres, got {value!r}") from None
-            if not math.isfinite(number) or number <= 0:
-                raise OptionError(f"{key}: must be a positive number, got {value!r}")
-            values[key] = number
-        return cls(**values), sorted(k for k in extra if k not in known)
+    dataset: ClassVar[str] = DATASET
+    version: str | None = option(None, "which v1.0-* folder, when the root holds several (e.g. mini)")
+    group_tolerance_s: float = option(
+        0.5 * NOMINAL_PERIOD_S, "max time between CAM_FRONT and a joining camera record (s)", low=0, high=1.0
+    )
+    command_horizon_s: float = option(3.0, "look-ahead of the command rule (s)", low=0, high=60.0)
+    command_threshold_m: float = option(2.0, "lateral offset at the horizon that makes a turn (m)", low=0)
+    diff_half_window_s: float = option(
+        0.25, "half window of the pose-track finite differences (s)", low=0, high=10.0
+    )
+    split: str = option("hash", "hash (default) or official: the devkit's scene lists", choices=SPLIT_MODES)
 
     @property
     def command_source(self) -> str:
         return f"future_lateral_{self.command_threshold_m:g}m_{self.command_horizon_s:g}s"
 
 
+@dataclass
+class _Found:
+    """The files one index reads, found and confined by :meth:`NuScenesAdapter.discover`."""
+
+    root: Path
+    folder: Path  # the v1.0-* folder
+    paths: dict[str, Path]  # table name -> file
+    can_files: list[Path]  # this version's CAN-bus pose files
+
+
+class NuScenesAdapter(Adapter):
+    """nuScenes: the ``v1.0-*`` JSON tables and ``can_bus/`` (see the module docstring)."""
+
+    name = DATASET
+    options_class = NuScenesOptions
+
+    def index(self, root: Path, options: IndexOptions) -> IndexResult:
+        with _without_transparent_huge_pages():
+            return super().index(root, options)
+
+    def discover(self, root: Path, options: IndexOptions, settings: Any) -> _Found:
+        folder = _version_folder(root, settings.version)
+        paths = {name: folder / f"{name}.json" for name in TABLES_READ}
+        confinement = Confinement(root, options.follow_symlinks)
+        for path in paths.values():
+            if not os.path.lexists(path):
+                raise InputError(f"{path}: table missing")
+            confinement.path(path)  # a regular file inside the root, or a named error
+        # the CAN expansion ships every scene of the release; read (and fingerprint) only this version's
+        names = _scene_names(paths["scene"])
+        can_dir = root / "can_bus"
+        can_files = sorted(
+            path
+            for path in (can_dir.glob("scene-*_pose.json") if can_dir.is_dir() else [])
+            if path.name.removesuffix("_pose.json") in names
+        )
+        for path in can_files:
+            confinement.path(path)
+        return _Found(root, folder, paths, can_files)
+
+    def read(self, inputs: _Found, options: IndexOptions, settings: Any, skip: Skips) -> Frames:
+        return _read(inputs, options, settings, skip)
+
+    def fingerprint(self, inputs: _Found, options: IndexOptions, settings: Any, frames: Frames | None) -> dict[str, Any]:
+        if frames is not None:
+            return dict(frames.state)
+        files = [*inputs.paths.values(), *inputs.can_files]
+        with ThreadPoolExecutor(max_workers=2) as pool:
+            digests = dict(zip(files, pool.map(file_sha256, files), strict=True))
+        return _fingerprint(inputs.root, inputs.folder, inputs.paths, inputs.can_files, digests)
+
+    def finalize(self, table: pa.Table, origin: str) -> pa.Table:
+        columns = {name: _single_chunk(table[name]) for name in table.column_names}
+        return _finalize(columns, ("cameras", "calibrations"), origin)
+
+
+def _scene_names(path: Path) -> set[str]:
+    """The scene names of scene.json (a small table), to pick this version's CAN files.
+
+    A malformed file gives no names here; the typed scan of the read reports it, naming the record.
+    """
+    try:
+        records = orjson.loads(path.read_bytes())
+    except (OSError, orjson.JSONDecodeError):
+        return set()
+    if not isinstance(records, list):
+        return set()
+    return {r["name"] for r in records if isinstance(r, dict) and isinstance(r.get("name"), str)}
+
+
+ADAPTER = NuScenesAdapter()
+
+
 def index_dataset(root: Path, options: IndexOptions) -> IndexResult:
     """Read the nuScenes tables under ``root`` into a timeline and a dense pose table."""
-    with _without_transparent_huge_pages():
-        return _index_dataset(Path(root), options)
+    return ADAPTER.index(Path(root), options)
 
 
 @contextlib.contextmanager
@@ -205,31 +267,27 @@ def _prctl() -> Any:
         return None
 
 
-def _index_dataset(root: Path, options: IndexOptions) -> IndexResult:
-    settings, unknown = NuScenesOptions.from_extra(options.extra)
-    folder = _version_folder(root, settings.version)
+def _read(found: _Found, options: IndexOptions, settings: NuScenesOptions, skip: Skips) -> Frames:
     try:
-        inputs = _read_inputs(root, folder, hashed=True)
+        inputs = _read_inputs(found, hashed=True)
         records = _resolve_records(inputs)
     except _HashCollision:  # two distinct tokens share a 64-bit hash: join on the strings instead
-        inputs = _read_inputs(root, folder, hashed=False)
+        inputs = _read_inputs(found, hashed=False)
         records = _resolve_records(inputs)
     skipped: dict[str, int] = {}
     pose_skipped: dict[str, int] = {}
-    splits = _Splits.assign(records.scene_names, options)
     cameras = _camera_records(records, inputs, skipped)
     # the dense pose track (with its ego state) and the frames' camera lists are independent:
     # build them side by side (NumPy, Arrow and Polars release the GIL)
     with ThreadPoolExecutor(max_workers=1) as pool:
-        track = pool.submit(_pose_pipeline, records, inputs, splits, settings, pose_skipped)
-        frames = splits.keep_frames(
-            _group_frames(cameras, settings.group_tolerance_s, skipped), cameras, skipped
-        )
+        track = pool.submit(_pose_pipeline, records, inputs, settings, pose_skipped)
+        frames = _group_frames(cameras, settings.group_tolerance_s, skipped)
         lists = _camera_lists(inputs, cameras, frames)
         poses, pose_state, can = track.result()
     skipped.update(pose_skipped)
+    skip.update(skipped)
     inputs.release_big_tables()
-    timeline = _timeline(inputs, records, cameras, frames, lists, poses, pose_state, splits, settings)
+    table = _timeline(inputs, records, cameras, frames, lists, poses, pose_state, settings)
 
     notes = [
         f"frames: one per {ANCHOR_CHANNEL} record; the other cameras join one-to-one (mutually nearest "
@@ -238,21 +296,15 @@ def _index_dataset(root: Path, options: IndexOptions) -> IndexResult:
         f"elsewhere pose-track differences over +-{settings.diff_half_window_s:g} s",
         f"command: {settings.command_source} (lateral offset of the pose track at the horizon)",
     ]
-    if unknown:
-        notes.append(f"ignored options the nuscenes adapter does not use: {', '.join(unknown)}")
     if options.on_corrupt != "error":
         notes.append("on_corrupt has no effect for nuScenes: a malformed table is always an error")
-    if splits.unlisted:
-        notes.append(
-            f"{len(splits.unlisted)} scene(s) not in the split file were left out: {splits.unlisted[:3]}"
-        )
-    return IndexResult(
-        dataset=DATASET,
-        timeline=timeline,
+    return Frames(
+        table=table,
         poses=_pose_table(poses, pose_state, records.scene_names),
-        fingerprint=inputs.fingerprint,
-        skipped=dict(sorted((k, v) for k, v in skipped.items() if v)),
+        origin=str(inputs.paths["sample_data"].parent),
         notes=notes,
+        state=inputs.fingerprint,
+        official_splits=official_splits(found.folder.name, records.scene_names),
     )
 
 
@@ -304,12 +356,9 @@ def _version_folder(root: Path, version: str | None) -> Path:
     return found[0]
 
 
-def _read_inputs(root: Path, folder: Path, hashed: bool) -> _Inputs:
+def _read_inputs(found: _Found, hashed: bool) -> _Inputs:
     """All inputs; the two big scans run concurrently with the hashes, small tables and CAN files."""
-    paths = {name: folder / f"{name}.json" for name in TABLES_READ}
-    for path in paths.values():
-        if not path.is_file():
-            raise InputError(f"{path}: table missing")
+    root, folder, paths, can_files = found.root, found.folder, found.paths, found.can_files
     sensor = _scan(paths["sensor"], "sensor", hashed)
     calibrated_sensor = _scan(paths["calibrated_sensor"], "calibrated_sensor", hashed)
     scene = _scan(paths["scene"], "scene", hashed)
@@ -318,14 +367,6 @@ def _read_inputs(root: Path, folder: Path, hashed: bool) -> _Inputs:
     )
     camera_cs = pl.DataFrame(pl.from_arrow(calibrated_sensor.select(["token", "sensor_token"]))).filter(
         pl.col("sensor_token").is_in(cameras["token"].implode())
-    )
-    # the CAN expansion ships every scene of the release; read (and fingerprint) only this version's
-    names = set(scene["name"].to_pylist())
-    can_dir = root / "can_bus"
-    can_files = sorted(
-        path
-        for path in (can_dir.glob("scene-*_pose.json") if can_dir.is_dir() else [])
-        if path.name.removesuffix("_pose.json") in names
     )
     with ThreadPoolExecutor(max_workers=2) as pool:
         sample_data = pool.submit(
@@ -384,11 +425,16 @@ def _scan(path: Path, table: str, hashed: bool, camera_cs: pa.Array | None = Non
             f"SELECT {_key('sample_token', hashed, 'sample_key')}, "
             f"{_key('ego_pose_token', hashed, 'ego_pose_key')}, "
             f"{_key('calibrated_sensor_token', hashed, 'calibrated_sensor_key')}, timestamp, "
-            "CASE WHEN camera THEN token END AS token, CASE WHEN camera THEN filename END AS filename, width, height "
+            "CASE WHEN camera THEN token END AS token, CASE WHEN camera THEN filename END AS filename, width, height, "
+            "hash(token) AS token_hash "
             f"FROM (SELECT *, {camera} AS camera FROM {source})"
         )
     elif table == "ego_pose":
-        ok = "len(translation) = 3 AND len(r) = 4"
+        ok = (
+            "len(translation) = 3 AND len(r) = 4 AND isfinite(translation[1]) AND isfinite(translation[2]) "
+            "AND isfinite(translation[3]) AND isfinite(r[1]) AND isfinite(r[2]) AND isfinite(r[3]) "
+            "AND isfinite(r[4]) AND r[1] * r[1] + r[2] * r[2] + r[3] * r[3] + r[4] * r[4] > 1e-12"
+        )
         select = (
             f"SELECT {_key('token', hashed, 'key')}, timestamp, CASE WHEN {ok} THEN translation[1] END AS x, "
             f"CASE WHEN {ok} THEN translation[2] END AS y, CASE WHEN {ok} THEN translation[3] END AS z, "
@@ -407,7 +453,46 @@ def _scan(path: Path, table: str, hashed: bool, camera_cs: pa.Array | None = Non
     finally:
         con.close()
     _require_fields(result, path, table)
+    _check_values(result, path, table)
     return result
+
+
+MAX_TIMESTAMP_US = 4_102_444_800_000_000  # 2100-01-01; nuScenes times are Unix microseconds
+MAX_IMAGE_SIDE = 65_535
+
+
+def _check_values(table: pa.Table, path: Path, name: str) -> None:
+    """Range checks of one scanned table: timestamps, image sizes, unique record tokens."""
+    checks: list[tuple[str, pa.ChunkedArray, str]] = []
+    if name in ("sample_data", "ego_pose"):
+        t = table["timestamp"]
+        checks.append(("timestamp", pc.or_(pc.less(t, 0), pc.greater_equal(t, MAX_TIMESTAMP_US)),
+                       f"outside [0, {MAX_TIMESTAMP_US}) microseconds"))
+    if name == "sample_data":
+        camera = pc.is_valid(table["token"])
+        for column in ("width", "height"):
+            side = table[column]
+            bad = pc.and_(camera, pc.or_(pc.less_equal(side, 0), pc.greater(side, MAX_IMAGE_SIDE)))
+            checks.append((column, pc.fill_null(bad, False), f"outside [1, {MAX_IMAGE_SIDE}] pixels"))
+    for column, bad, problem in checks:
+        if pc.any(bad).as_py():
+            row = int(pc.indices_nonzero(bad.combine_chunks()).to_numpy()[0])
+            record = _record_at(path, name, row)
+            raise InputError(
+                f"{path}: record {record.get('token')!r} has {column} {record.get(column)!r}, {problem}"
+            )
+    if name == "sample_data":  # every record's token, by its 64-bit hash; a shared hash is checked exactly
+        hashes = pl.Series(table["token_hash"])
+        repeated = hashes.is_duplicated()  # a hash table pass, no sort
+        if repeated.any():
+            rows = repeated.arg_true()
+            groups: dict[int, list[int]] = {}
+            for row in rows.to_list():
+                groups.setdefault(int(hashes[row]), []).append(row)
+            for members in list(groups.values())[:16]:
+                first, second = (_record_at(path, name, members[k]).get("token") for k in (0, 1))
+                if first == second and first is not None:
+                    raise InputError(f"{path}: token {first!r} is used by more than one record")
 
 
 def _record_at(path: Path, table: str, row: int) -> dict[str, Any]:
@@ -431,7 +516,7 @@ def _require_fields(table: pa.Table, path: Path, name: str) -> None:
         token = _record_at(path, name, row).get("token")
         record = f"record {token!r}" if token else f"record {row} (which has no token)"
         if column in ("x", "y", "z", "yaw"):
-            problem = "lacks a 3-number 'translation' or a 4-number 'rotation'"
+            problem = "lacks a 3-number 'translation' or a 4-number 'rotation' (finite, rotation non-zero)"
         else:
             problem = f"lacks {column.replace('_key', '_token') if column != 'key' else 'token'!r}"
         raise InputError(f"{path}: {record} {problem} ({nulls} record(s) affected)")
@@ -459,7 +544,8 @@ def _read_can(files: list[Path]) -> pa.Table:
         table = con.sql(
             "SELECT regexp_extract(filename, '(scene-[^/\\\\]*)_pose\\.json$', 1) AS scene, utime, "
             "vel[1] AS vx, vel[2] AS vy, accel[1] AS ax, accel[2] AS ay, "
-            "coalesce(utime IS NOT NULL AND len(vel) >= 2 AND len(accel) >= 2, false) AS ok "
+            "coalesce(utime IS NOT NULL AND len(vel) >= 2 AND len(accel) >= 2 AND isfinite(vel[1]) "
+            "AND isfinite(vel[2]) AND isfinite(accel[1]) AND isfinite(accel[2]), false) AS ok "
             f"FROM read_json([{listing}], format = 'array', filename = true, "
             "columns = {utime: 'BIGINT', vel: 'DOUBLE[]', accel: 'DOUBLE[]'})"
         ).to_arrow_table()
@@ -688,11 +774,14 @@ class _PoseTrack:
 
 
 def _pose_pipeline(
-    records: _Records, inputs: _Inputs, splits: _Splits, settings: NuScenesOptions, skipped: dict[str, int]
+    records: _Records, inputs: _Inputs, settings: NuScenesOptions, skipped: dict[str, int]
 ) -> tuple[_PoseTrack, dict[str, np.ndarray], _CanTrack]:
-    """The dense pose track of the listed scenes, its CAN track and the ego state at every pose."""
+    """The dense pose track of every scene, its CAN track and the ego state at every pose.
+
+    Ego state at a pose uses poses of its own scene only, so leaving scenes out afterwards
+    (the split tail) gives the same values as leaving them out first.
+    """
     poses = _pose_track(records, inputs.ego_pose, skipped)
-    poses = poses.subset(splits.code[poses.scene] >= 0)
     can = _can_track(inputs.can, records, skipped)
     return poses, _pose_ego_state(poses, can, round(settings.diff_half_window_s * 1e6)), can
 
@@ -991,33 +1080,6 @@ def _group_frames(cameras: _Cameras, tolerance_s: float, skipped: dict[str, int]
 # --------------------------------------------------------------------------- splits and output tables
 
 
-@dataclass
-class _Splits:
-    """Split of every scene (a code into ``names``; -1 for scenes a split file does not list)."""
-
-    names: list[str]
-    code: np.ndarray
-    unlisted: list[str]
-
-    @classmethod
-    def assign(cls, scene_names: list[str], options: IndexOptions) -> _Splits:
-        membership, unlisted = assign_splits(scene_names, options.split_file, options.val_fraction)
-        names = sorted(set(membership.values()))
-        index = {name: i for i, name in enumerate(names)}
-        code = np.array(
-            [index[membership[s]] if s in membership else -1 for s in scene_names], dtype=np.int64
-        )
-        return cls(names, code, unlisted)
-
-    def keep_frames(self, frames: _Frames, cameras: _Cameras, skipped: dict[str, int]) -> _Frames:
-        """Leave out the frames of unlisted scenes, counting them."""
-        frame_keep = self.code[cameras.scene[frames.anchor]] >= 0
-        if self.unlisted:
-            skipped["scenes_not_in_split_file"] = len(self.unlisted)
-            skipped["frames_not_in_split_file"] = int((~frame_keep).sum())
-        return frames.subset(frame_keep)
-
-
 def _timeline(
     inputs: _Inputs,
     records: _Records,
@@ -1026,7 +1088,6 @@ def _timeline(
     lists: tuple[pa.ListArray, pa.ListArray],
     poses: _PoseTrack,
     pose_state: dict[str, np.ndarray],
-    splits: _Splits,
     settings: NuScenesOptions,
 ) -> pa.Table:
     """The TIMELINE table: one row per frame, with its cameras, ego state, pose and command."""
@@ -1043,7 +1104,6 @@ def _timeline(
     trajectory = pa.list_(TRAJECTORY_POINT)
     columns: dict[str, Any] = {
         "dataset": _labels(np.zeros(n, np.int32), [DATASET]),
-        "split": _labels(splits.code[scene], splits.names),
         "scene_id": _labels(scene, records.scene_names),
         "t_us": pa.array(t, pa.int64()),
         "source_id": _single_chunk(inputs.sample_data["token"].take(pa.array(cameras.row[anchor]))),
@@ -1059,7 +1119,7 @@ def _timeline(
         "calibrations": calibration_list,
     }
     inputs.sample_data = inputs.sample_data.schema.empty_table()
-    return _finalize(columns, ("cameras", "calibrations"), str(inputs.paths["sample_data"].parent))
+    return pa.table(columns)
 
 
 def _finalize(columns: dict[str, Any], heavy: tuple[str, ...], origin: str) -> pa.Table:
@@ -1128,7 +1188,20 @@ def _calibration_matrices(cs: pa.Table, cs_rows: np.ndarray, path: Path) -> tupl
         values = frame[column].explode()
         values = values.explode() if column == "camera_intrinsic" else values
         arrays[column] = values.cast(pl.Float64).to_numpy().reshape(frame.height, size)
-    w, x, y, z = (arrays["rotation"] / np.linalg.norm(arrays["rotation"], axis=1, keepdims=True)).T
+        finite = np.isfinite(arrays[column]).all(axis=1)
+        if not finite.all():
+            token = frame["token"][int(np.argmin(finite))]
+            raise InputError(f"{path}: camera calibration {token!r} has a non-finite value in {column!r}")
+    norm = np.linalg.norm(arrays["rotation"], axis=1, keepdims=True)
+    k = arrays["camera_intrinsic"]
+    for wrong, problem in (
+        (norm[:, 0] <= 1e-6, "a zero quaternion in 'rotation'"),
+        ((k[:, 0] <= 0) | (k[:, 4] <= 0), "non-positive focal lengths in 'camera_intrinsic'"),
+    ):
+        if wrong.any():
+            token = frame["token"][int(np.argmax(wrong))]
+            raise InputError(f"{path}: camera calibration {token!r} has {problem}")
+    w, x, y, z = (arrays["rotation"] / norm).T
     rotation = np.stack(
         [
             1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
@@ -1141,7 +1214,7 @@ def _calibration_matrices(cs: pa.Table, cs_rows: np.ndarray, path: Path) -> tupl
     extrinsic[:, [0, 1, 2, 4, 5, 6, 8, 9, 10]] = rotation
     extrinsic[:, [3, 7, 11]] = arrays["translation"]
     extrinsic[:, 15] = 1.0
-    return arrays["camera_intrinsic"], extrinsic
+    return k, extrinsic
 
 
 def _camera_columns(sample_data: pa.Table, rows: np.ndarray, path: Path) -> pa.Table:

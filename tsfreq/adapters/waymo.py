@@ -9,7 +9,7 @@ sequence are shuffled across shards and ``timestamp_micros`` is zero in this rel
   ``t_us = frame index * 100_000``. A gap in the index stays a gap in time; indices need
   not start at 0. A nonzero ``timestamp_micros`` is counted in the notes, never used for
   order, so one clock rules the whole dataset.
-* JPEG payloads are never read: the walker in :mod:`tsfreq.adapters.tfrecord` jumps over
+* JPEG payloads are never read: the walker in :mod:`tsfreq.tfrecord` jumps over
   them and each camera keeps its payload's absolute byte range inside its shard.
 
 Derived values (documented because they are not in the data):
@@ -33,8 +33,12 @@ notes but not kept: the timeline has no column for them.
 
 Options: ``workers`` and ``on_corrupt`` as for every adapter; ``extra["crc"]`` is
 ``"header"`` (default: length CRCs checked, payloads never read) or ``"full"`` (every
-payload CRC verified, every byte read; see :mod:`tsfreq.adapters.tfrecord`), and
-``extra["readahead"]`` the positional-read window in bytes (default 1024).
+payload CRC verified, every byte read; see :mod:`tsfreq.tfrecord`), and
+``extra["readahead"]`` the positional-read window in bytes (default 1024), ``extra["split"]``
+``"hash"`` or ``"official"`` (training*/validation* shards). ``workers="auto"`` starts a
+process pool only when the estimated serial time clearly exceeds the pool's start-up cost
+(:func:`auto_workers`; on the development VM a pool cost ~1.2 s, so a few thousand records
+stay serial).
 """
 
 from __future__ import annotations
@@ -42,19 +46,26 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import json
+import math
 import multiprocessing
+import os
 from collections.abc import Iterator
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
 from tsfreq.adapters import IndexOptions, IndexResult
-from tsfreq.adapters.tfrecord import (
+from tsfreq.adapters.base import Adapter, Frames, Skips
+from tsfreq.adapters.options import SPLIT_MODES, AdapterOptions, option
+from tsfreq.errors import InputError
+from tsfreq.paths import Confinement, open_regular
+from tsfreq.schema import CALIBRATION, CAMERA, TRAJECTORY_POINT
+from tsfreq.tfrecord import (
     CRC_MODES,
     DEFAULT_READAHEAD,
     WIRE_FIXED64,
@@ -74,9 +85,6 @@ from tsfreq.adapters.tfrecord import (
     repeated_floats,
     walk_fields,
 )
-from tsfreq.errors import InputError, OptionError
-from tsfreq.schema import CALIBRATION, CAMERA, TRAJECTORY_POINT
-from tsfreq.splits import assign_splits
 
 DATASET = "waymo"
 FRAME_PERIOD_US = 100_000  # 10 Hz camera frames
@@ -110,6 +118,9 @@ TRANSFORM_MATRIX = 1
 STATE_ARRAYS = (1, 2, 3, 4, 5, 6, 7)  # pos_x, pos_y, pos_z, vel_x, vel_y, accel_x, accel_y
 
 SHARD_GLOB = "*.tfrecord*"
+MAX_IMAGE_SIDE = 65_535
+MAX_FRAME_INDEX = 10**12 - 1  # 10**12 frames at 10 Hz: ~3,000 years; keeps t_us far inside int64
+MAX_POSE_TIMESTAMP_S = 4_102_444_800.0  # 2100-01-01
 _COMPRESSED_SUFFIXES = (".gz", ".zlib", ".zz", ".zst", ".bz2", ".snappy")
 
 
@@ -175,12 +186,16 @@ OPTICAL_TO_WAYMO_CAMERA = np.array(
 def decode_calibration(buf: bytes | memoryview) -> Calibration:
     """A CameraCalibration message: K from f_u, f_v, c_u, c_v; distortion k1..k3; extrinsic 4x4."""
     groups = group_fields(buf)
-    number = groups[CAL_NAME][-1].value if CAL_NAME in groups else 0
+    number = _varint(groups, CAL_NAME, "camera name")
     raw = repeated_floats(buf, groups.get(CAL_INTRINSIC, ()), "d")
     if raw.size < 4:
         raise WireFormatError(
             0, f"camera {number}: intrinsic has {raw.size} values, needs f_u, f_v, c_u, c_v"
         )
+    if not np.isfinite(raw).all():
+        raise WireFormatError(0, f"camera {number}: intrinsic has a non-finite value ({raw.tolist()})")
+    if not (raw[0] > 0 and raw[1] > 0):
+        raise WireFormatError(0, f"camera {number}: focal lengths f_u={raw[0]}, f_v={raw[1]} are not positive")
     f_u, f_v, c_u, c_v = (float(v) for v in raw[:4])
     extrinsic: tuple[float, ...] = ()
     for transform in groups.get(CAL_EXTRINSIC, ()):
@@ -192,12 +207,17 @@ def decode_calibration(buf: bytes | memoryview) -> Calibration:
             raise WireFormatError(
                 transform.offset, f"camera {number}: extrinsic has {matrix.size} values, not 16"
             )
+        if not np.isfinite(matrix).all():
+            raise WireFormatError(transform.offset, f"camera {number}: extrinsic has a non-finite value")
         # Waymo's camera frame is x forward, y left, z up; the timeline's convention is the
         # optical frame (x right, y down, z along the optical axis), so that K projects
         # points taken through the inverse extrinsic directly.
         extrinsic = tuple(float(v) for v in (matrix.reshape(4, 4) @ OPTICAL_TO_WAYMO_CAMERA).ravel())
-    width = groups[CAL_WIDTH][-1].value if CAL_WIDTH in groups else None
-    height = groups[CAL_HEIGHT][-1].value if CAL_HEIGHT in groups else None
+    width = _varint(groups, CAL_WIDTH, "width", None)
+    height = _varint(groups, CAL_HEIGHT, "height", None)
+    for side, value in (("width", width), ("height", height)):
+        if value is not None and not 0 < value <= MAX_IMAGE_SIDE:
+            raise WireFormatError(0, f"camera {number}: {side} {value} is outside [1, {MAX_IMAGE_SIDE}]")
     return Calibration(
         number=number,
         width=width,
@@ -206,6 +226,15 @@ def decode_calibration(buf: bytes | memoryview) -> Calibration:
         distortion=tuple(float(v) for v in raw[4:9]),
         extrinsic=extrinsic,
     )
+
+
+def _varint(groups: dict[int, list[WireField]], number: int, what: str, default: int | None = 0) -> Any:
+    """The last occurrence of a varint field (protobuf's rule for repeated scalars), type-checked."""
+    if number not in groups:
+        return default
+    last = groups[number][-1]
+    _expect(last, WIRE_VARINT, what)
+    return last.value
 
 
 def decode_states(buf: bytes | memoryview) -> States:
@@ -223,6 +252,9 @@ def decode_states(buf: bytes | memoryview) -> States:
             present[i] = True
         elif row.size:
             raise WireFormatError(0, f"trajectory array {STATE_ARRAYS[i]} has {row.size} values, not {n}")
+    if not np.isfinite(values[present]).all():
+        bad = int(np.flatnonzero(~np.isfinite(values).all(axis=1) & present)[0])
+        raise WireFormatError(0, f"trajectory array {STATE_ARRAYS[bad]} has a non-finite value")
     return States(values, present)
 
 
@@ -303,6 +335,8 @@ class _Decoder:
             elif f.number == IMAGE_POSE_TIMESTAMP:
                 _expect(f, WIRE_FIXED64, "pose_timestamp")
                 pose_ts = as_double(f.value)
+                if not math.isfinite(pose_ts) or abs(pose_ts) > MAX_POSE_TIMESTAMP_S:
+                    raise WireFormatError(f.offset, f"pose_timestamp {pose_ts} is not a finite time in seconds")
         if payload is None:
             out.images_without_payload += 1
             return
@@ -314,6 +348,8 @@ def parse_frame_name(name: str) -> tuple[str, int]:
     sequence, dash, index = name.rpartition("-")
     if not dash or not sequence or not (index.isascii() and index.isdigit()):
         raise ValueError(f"frame.context.name {name!r} is not '<sequence id>-<frame index>'")
+    if len(index) > 12:
+        raise ValueError(f"frame.context.name {name!r}: frame index above {MAX_FRAME_INDEX}")
     return sequence, int(index)
 
 
@@ -631,18 +667,26 @@ def index_shard(task: ShardTask) -> ShardIndex:
 # --------------------------------------------------------------------------- the dataset
 
 
-def find_shards(root: Path) -> list[Path]:
-    """Every ``*.tfrecord*`` file under ``root`` (hidden paths ignored), by relative path."""
+def find_shards(root: Path, follow_symlinks: bool = False) -> list[Path]:
+    """Every ``*.tfrecord*`` file under ``root`` (hidden paths ignored), by relative path.
+
+    Each must be a regular file inside the root (symbolic links only with ``follow_symlinks``
+    and only to targets inside the root); anything else at a shard name is a named error.
+    """
     if not root.is_dir():
         raise InputError(f"{root}: not a directory (expected WOD-E2E *.tfrecord* shards)")
+    confinement = Confinement(root, follow_symlinks)
     shards = sorted(
         (
             p
             for p in root.rglob(SHARD_GLOB)
-            if p.is_file() and not any(part.startswith(".") for part in p.relative_to(root).parts)
+            if not any(part.startswith(".") for part in p.relative_to(root).parts)
+            and not (p.is_dir() and not p.is_symlink())
         ),
         key=lambda p: p.relative_to(root).as_posix(),
     )
+    for shard in shards:
+        confinement.path(shard, "a WOD-E2E shard")
     if not shards:
         raise InputError(f"{root}: no {SHARD_GLOB} shards found")
     for shard in shards:
@@ -651,18 +695,16 @@ def find_shards(root: Path) -> list[Path]:
     return shards
 
 
-def _check_options(options: IndexOptions) -> tuple[str, int]:
-    if options.workers < 1:
-        raise OptionError(f"--workers: {options.workers} is below 1")
-    if options.on_corrupt not in ("error", "skip"):
-        raise OptionError(f"--on-corrupt: {options.on_corrupt!r} is not 'error' or 'skip'")
-    crc = str(options.extra.get("crc", "header"))
-    if crc not in CRC_MODES:
-        raise OptionError(f"crc: {crc!r} is not one of {', '.join(CRC_MODES)}")
-    readahead = int(options.extra.get("readahead", DEFAULT_READAHEAD))
-    if readahead < 16:
-        raise OptionError(f"readahead: {readahead} bytes is below 16")
-    return crc, readahead
+@dataclass(frozen=True)
+class WaymoOptions(AdapterOptions):
+    """The adapter's own options (``IndexOptions.extra``; ``--crc`` is ``crc``)."""
+
+    dataset: ClassVar[str] = DATASET
+    crc: str = option("header", "header: length CRCs only, JPEGs never read; full: every payload CRC",
+                      choices=CRC_MODES)
+    split: str = option("hash", "hash (default) or official: training*/validation* shards", choices=SPLIT_MODES)
+    readahead: int = option(DEFAULT_READAHEAD, "positional-read window (bytes)", low=16, high=1 << 26,
+                            low_inclusive=True)
 
 
 def _pool_context() -> multiprocessing.context.BaseContext:
@@ -678,6 +720,50 @@ def _pool_context() -> multiprocessing.context.BaseContext:
         context.set_forkserver_preload([__name__])
         return context
     return multiprocessing.get_context("spawn")
+
+
+POOL_START_S = 1.5
+"""Cost of starting the worker pool (forkserver, this module preloaded), rounded up from ~1.2 s
+measured on the loaded 2-core development VM; results also travel back pickled."""
+RECORD_S = 2.5e-4
+"""Serial indexing time per record (header CRCs), rounded down from the 0.5-1 ms measured on the
+same VM: underestimating the serial time makes ``auto`` choose a pool only when it clearly pays."""
+
+
+def auto_workers(tasks: list[ShardTask], cpus: int | None = None) -> tuple[int, int]:
+    """(workers, estimated records) for ``--workers auto``: a pool only where it is clearly faster.
+
+    The record count of each shard is estimated from its size and its first record's length
+    (one 12-byte read per shard). Shards are indexed whole, so with w workers the slowest one
+    gets ceil(shards / w) of them: w is the count that minimises
+    ``POOL_START_S + serial x ceil(shards / w) / shards``, and 1 unless that beats the serial time.
+    """
+    cpus = cpus if cpus is not None else len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (
+        os.cpu_count() or 1)
+    records = sum(_estimated_records(task) for task in tasks)
+    serial = records * RECORD_S
+    best, best_time = 1, serial
+    for workers in range(2, min(cpus, len(tasks)) + 1):
+        estimate = POOL_START_S + serial * math.ceil(len(tasks) / workers) / len(tasks)
+        if estimate < best_time:
+            best, best_time = workers, estimate
+    return best, records
+
+
+def _estimated_records(task: ShardTask) -> int:
+    try:
+        fd = open_regular(task.path)
+    except (OSError, ValueError):
+        return 0
+    try:
+        size = os.fstat(fd).st_size
+        header = os.pread(fd, 8, 0)
+    finally:
+        os.close(fd)
+    if len(header) < 8:
+        return 0
+    length = int.from_bytes(header, "little")
+    return max(1, size // max(length + 16, 16)) if length < size else 1
 
 
 def index_shards(tasks: list[ShardTask], workers: int) -> list[ShardIndex]:
@@ -771,60 +857,96 @@ def _notes(frames: pa.Table, shards: list[ShardIndex], counts: dict[str, int], c
     return notes
 
 
+class WaymoAdapter(Adapter):
+    """WOD-E2E: every ``*.tfrecord*`` shard under the root (see the module docstring)."""
+
+    name = DATASET
+    options_class = WaymoOptions
+
+    def discover(self, root: Path, options: IndexOptions, settings: Any) -> tuple[Path, list[ShardTask]]:
+        return root, [
+            ShardTask(str(path), path.relative_to(root).as_posix(), settings.crc, settings.readahead,
+                      options.on_corrupt)
+            for path in find_shards(root, options.follow_symlinks)
+        ]
+
+    def read(
+        self, inputs: tuple[Path, list[ShardTask]], options: IndexOptions, settings: Any, skip: Skips
+    ) -> Frames:
+        root, tasks = inputs
+        workers = options.workers
+        chosen = ""
+        if workers == "auto":
+            workers, estimate = auto_workers(tasks)
+            chosen = f"workers=auto: {workers} for {len(tasks)} shard(s), about {estimate} records"
+        shards = index_shards(tasks, int(workers))
+        frames = pa.concat_tables([s.table for s in shards])
+        _check_duplicates(frames, root)
+        counts: dict[str, int] = {}
+        for s in shards:
+            for key, value in s.counts.items():
+                counts[key] = counts.get(key, 0) + value
+        errors = [error for s in shards for error in s.corrupt]
+        skip("corrupt_record", sum(error.resumable for error in errors))  # one record lost each
+        skip("corrupt_shard_tail", sum(not error.resumable for error in errors))  # the rest of a shard each
+        for key in ("unknown_camera_image", "unknown_camera_calibration", "camera_without_image"):
+            skip(key, counts[key])
+        rows = frames.num_rows
+        table = frames.append_column("dataset", pa.repeat(pa.scalar(DATASET, pa.string()), rows))
+        for name in ("x", "y", "yaw"):
+            table = table.append_column(name, pa.nulls(rows, pa.float64()))
+        table = table.append_column("command_source", pa.repeat(pa.scalar(COMMAND_SOURCE, pa.string()), rows))
+        notes = _notes(frames, shards, counts, settings.crc) + ([chosen] if chosen else [])
+        return Frames(table, None, str(root), notes, state=shards,
+                      official_splits=_official_splits(frames) if settings.split == "official" else None)
+
+    def fingerprint(
+        self, inputs: tuple[Path, list[ShardTask]], options: IndexOptions, settings: Any, frames: Frames | None
+    ) -> dict[str, Any]:
+        shards = frames.state if frames is not None else [_framing(task) for task in inputs[1]]
+        return fingerprint(shards)
+
+    def finalize(self, table: pa.Table, origin: str) -> pa.Table:
+        # Imported here, not at the top, so that pool workers (which run index_shard only)
+        # never import Polars: lighter to start, and nothing of Polars' threads near a fork.
+        from tsfreq.timeline import finalize_timeline
+
+        return finalize_timeline(table, origin)
+
+
+def _framing(task: ShardTask) -> ShardIndex:
+    """A shard's framing digest and record count only (what the fingerprint needs; nothing decoded)."""
+    with ShardFile(Path(task.path), task.readahead) as shard:
+        reader = TFRecordReader(shard, task.uri, crc=task.crc, on_corrupt=task.on_corrupt)
+        for _ in reader:
+            pass
+        return ShardIndex(task.uri, shard.size, pa.table({}), reader.records, reader.framing_digest,
+                          shard.bytes_read, shard.reads, reader.corrupt, {})
+
+
+def _official_splits(frames: pa.Table) -> dict[str, str] | None:
+    """WOD-E2E's own split: scenes of ``training*`` shards -> train, ``validation*`` -> val.
+
+    None when any shard name says neither (then the hash split is the only one), or when a
+    sequence has records in both kinds of shard (it has no single official split).
+    """
+    if not frames.num_rows:
+        return None
+    kinds: dict[str, str] = {}
+    pairs = frames.select(["scene_id", "shard"]).group_by(["scene_id", "shard"], use_threads=False).aggregate([])
+    for scene, shard in sorted(zip(pairs["scene_id"].to_pylist(), pairs["shard"].to_pylist(), strict=True)):
+        name = shard.rsplit("/", 1)[-1]
+        kind = "train" if name.startswith("training") else "val" if name.startswith("validation") else None
+        if kind is None:
+            return None
+        if kinds.setdefault(scene, kind) != kind:
+            raise InputError(f"sequence {scene!r} has records in both training and validation shards")
+    return kinds
+
+
+ADAPTER = WaymoAdapter()
+
+
 def index_dataset(root: Path, options: IndexOptions) -> IndexResult:
     """Index every WOD-E2E shard under ``root`` into a timeline (see the module docstring)."""
-    # Imported here, not at the top, so that pool workers (which run index_shard only)
-    # never import Polars: lighter to start, and nothing of Polars' threads near a fork.
-    from tsfreq.timeline import finalize_timeline
-
-    root = Path(root)
-    crc, readahead = _check_options(options)
-    tasks = [
-        ShardTask(str(path), path.relative_to(root).as_posix(), crc, readahead, options.on_corrupt)
-        for path in find_shards(root)
-    ]
-    shards = index_shards(tasks, options.workers)
-    frames = pa.concat_tables([s.table for s in shards])
-    _check_duplicates(frames, root)
-
-    counts: dict[str, int] = {}
-    for s in shards:
-        for key, value in s.counts.items():
-            counts[key] = counts.get(key, 0) + value
-    errors = [error for s in shards for error in s.corrupt]
-    skipped = {
-        "corrupt_record": sum(error.resumable for error in errors),  # one record lost each
-        "corrupt_shard_tail": sum(not error.resumable for error in errors),  # the rest of a shard lost each
-    }
-    for key in ("unknown_camera_image", "unknown_camera_calibration", "camera_without_image"):
-        skipped[key] = counts[key]
-    notes = _notes(frames, shards, counts, crc)
-
-    membership, unlisted = assign_splits(
-        pc.unique(frames["scene_id"]).to_pylist(), options.split_file, options.val_fraction
-    )
-    scenes = pa.array(sorted(membership), pa.string())
-    position = pc.index_in(frames["scene_id"], value_set=scenes)
-    if unlisted:
-        keep = pc.is_valid(position)
-        skipped["frame_not_in_split_file"] = frames.num_rows - int(np.count_nonzero(keep.to_numpy()))
-        notes.append(f"{len(unlisted)} sequences are not in the split file and were left out")
-        frames, position = frames.filter(keep), position.filter(keep)
-    rows = frames.num_rows
-    null_f64 = pa.nulls(rows, pa.float64())
-    timeline = frames.append_column("dataset", pa.repeat(pa.scalar(DATASET, pa.string()), rows))
-    split_names = pa.array([membership[s] for s in scenes.to_pylist()], pa.string())
-    timeline = timeline.append_column("split", split_names.take(position))
-    for name in ("x", "y", "yaw"):
-        timeline = timeline.append_column(name, null_f64)
-    timeline = timeline.append_column(
-        "command_source", pa.repeat(pa.scalar(COMMAND_SOURCE, pa.string()), rows)
-    )
-    return IndexResult(
-        dataset=DATASET,
-        timeline=finalize_timeline(timeline, str(root)),
-        poses=None,
-        fingerprint=fingerprint(shards),
-        skipped={k: v for k, v in sorted(skipped.items()) if v},
-        notes=notes,
-    )
+    return ADAPTER.index(Path(root), options)

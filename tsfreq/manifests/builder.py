@@ -35,10 +35,10 @@ import pyarrow.parquet as pq
 from tsfreq import __version__
 from tsfreq.adapters import IndexOptions, dataset_info, index_dataset
 from tsfreq.errors import InputError, OptionError
+from tsfreq.hashing import content_hash_parquet
 from tsfreq.io import PartitionWriter, atomic_write_json, file_sha256, output_errors
 from tsfreq.manifests.assemble import assemble
 from tsfreq.manifests.contracts import Contract, resolve_contracts
-from tsfreq.manifests.hashing import content_hash_parquet
 from tsfreq.manifests.layout import (
     DROPPED_FILE,
     DROPPED_STORED,
@@ -279,7 +279,8 @@ def build_manifests(options: BuildOptions, progress: Any = None) -> BuildReport:
         with output_errors(out, "building into"):
             stage = new_stage(out)
             try:
-                report = _build_into(stage, out, options, contracts, plan, source, info.camera_roles, progress)
+                rig = getattr(source._result, "camera_roles", None) or info.camera_roles  # a user timeline names its rig
+                report = _build_into(stage, out, options, contracts, plan, source, rig, progress)
                 report.native_hz, report.notes = native, notes + report.notes
                 fault_point("stage")
                 moves = (timeline_rel(options.dataset), *[p.path for p in report.partitions], RELEASE_FILE)
@@ -316,7 +317,7 @@ class TimelineSource:
 
     @classmethod
     def indexed(cls, result: Any, options: BuildOptions) -> TimelineSource:
-        from tsfreq.manifests.hashing import content_hash
+        from tsfreq.hashing import content_hash
 
         record = {"timeline_content_hash": content_hash(result.timeline), "fingerprint": result.fingerprint,
                   "frames": result.timeline.num_rows, "scenes": len(pc.unique(result.timeline["scene_id"]))}
@@ -579,7 +580,8 @@ def _build_chunk(
         validity = evaluate_frames(chunk, index, contract, rig, poses)
         for hz in hz_list:
             anchors, dropped_grid = sampled[hz]
-            manifest, dropped = assemble(chunk, anchors, dropped_grid, validity, contract.name, split, options.dataset)
+            dataset = chunk["dataset"][0].as_py() if chunk.num_rows else options.dataset  # a user timeline's own name
+            manifest, dropped = assemble(chunk, anchors, dropped_grid, validity, contract.name, split, dataset)
             manifest_writer, dropped_writer = writers[partition_path(options.dataset, contract.name, split, hz)]
             manifest_writer.write(manifest)
             dropped_writer.write(dropped)

@@ -32,6 +32,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from tsfreq.errors import InputError, OutputError
+from tsfreq.hashing import content_hash
 from tsfreq.io import canonical_json, file_sha256
 from tsfreq.manifests.builder import (
     TIMELINE_FILES,
@@ -41,7 +42,6 @@ from tsfreq.manifests.builder import (
     list_partitions,
     release_record,
 )
-from tsfreq.manifests.hashing import content_hash
 from tsfreq.manifests.layout import (
     DROPPED_FILE,
     MANIFEST_FILE,
