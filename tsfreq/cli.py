@@ -9,36 +9,20 @@ themselves from ``tsfreq.commands.<name>`` modules (see :data:`COMMAND_MODULES`)
 from __future__ import annotations
 
 import importlib
-import json
 import sys
 from pathlib import Path
 from typing import Annotated, Any
 
 import typer
-from rich.console import Console
 from rich.table import Table
 
 from tsfreq import __version__
-from tsfreq.errors import TsfreqError
+from tsfreq.commands.shell import console, emit_json, error_line, missing_extra, out_console, run_guarded
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="Temporal sampling frequency for E2E driving data.")
-console = Console(stderr=True)
-out_console = Console()
 
 COMMAND_MODULES = ("stats", "training", "sweep", "models", "codebook")
 """Optional command modules: each exposes ``register(app)``; absent modules are skipped."""
-
-
-def emit_json(value: Any) -> None:
-    sys.stdout.write(json.dumps(value, indent=2, sort_keys=True, default=str) + "\n")
-
-
-def run_guarded(fn: Any) -> Any:
-    try:
-        return fn()
-    except TsfreqError as exc:
-        console.print(f"[bold red]error:[/] {exc}", highlight=False, soft_wrap=True)
-        raise typer.Exit(exc.exit_code) from None
 
 
 def parse_adapter_options(items: list[str] | None) -> dict[str, Any]:
@@ -332,4 +316,12 @@ _register_optional_commands()
 
 
 def main() -> None:
-    app()
+    """The ``tsfreq`` entry point: a missing optional extra is one line and exit 2, never a traceback."""
+    try:
+        app()
+    except ModuleNotFoundError as exc:
+        advice = missing_extra(exc)
+        if advice is None:
+            raise
+        error_line(advice)
+        sys.exit(2)

@@ -54,7 +54,7 @@ def register(app: typer.Typer) -> None:
         as_json: Annotated[bool, typer.Option("--json", help="Print machine-readable JSON")] = False,
     ) -> None:
         """Cluster 0.5 s motion primitives of the train futures into action tokens."""
-        from tsfreq.cli import emit_json, out_console, run_guarded
+        from tsfreq.commands.shell import emit_json, out_console, run_guarded
 
         summary = run_guarded(lambda: build_codebook(manifests, to, tokens, seed, iterations, hz, max_primitives))
         if as_json:
@@ -79,7 +79,7 @@ def register(app: typer.Typer) -> None:
         """Encode then decode every future: reconstruction ADE/FDE at 3 s and 5 s per dataset."""
         from rich.table import Table
 
-        from tsfreq.cli import emit_json, out_console, run_guarded
+        from tsfreq.commands.shell import emit_json, out_console, run_guarded
 
         rows = run_guarded(lambda: evaluate_codebook(codebook, manifests, split, hz))
         if as_json:

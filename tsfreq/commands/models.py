@@ -47,7 +47,7 @@ def register(app: typer.Typer) -> None:
         """List the registered models with each preset's parameter count (and the study's figure)."""
         from rich.table import Table
 
-        from tsfreq.cli import emit_json, out_console, run_guarded
+        from tsfreq.commands.shell import emit_json, out_console, run_guarded
 
         rows = run_guarded(lambda: model_rows(preset))
         if as_json:

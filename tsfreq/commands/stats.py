@@ -2,9 +2,8 @@
 
 Each command takes a manifest folder or a release bundle, calls one function of
 :mod:`tsfreq.manifests.stats` or :mod:`tsfreq.manifests.release_bundle` and renders the
-result (rich tables for people, ``--json`` / ``--csv`` for machines). The CLI helpers are
-imported when a command runs, not at import time, because ``tsfreq.cli`` imports this
-module while it is itself being imported.
+result (rich tables for people, ``--json`` / ``--csv`` for machines) through the shared
+:mod:`tsfreq.commands.shell`.
 """
 
 from __future__ import annotations
@@ -108,7 +107,7 @@ def _stats_tables(table: pa.Table) -> list[Table]:
 def _session_table(out: Path, compute: Callable[[Any], pa.Table], csv: Path | None,
                    allow_files: bool = False) -> pa.Table:
     """``compute`` over a DuckDB session on the manifests at ``out`` (errors reported by the CLI), also to CSV."""
-    from tsfreq import cli
+    from tsfreq.commands import shell
     from tsfreq.manifests.stats import stats_session, write_csv
 
     def work() -> pa.Table:
@@ -118,23 +117,23 @@ def _session_table(out: Path, compute: Callable[[Any], pa.Table], csv: Path | No
                 write_csv(con, table, csv)
             return table
 
-    table: pa.Table = cli.run_guarded(work)
+    table: pa.Table = shell.run_guarded(work)
     return table
 
 
 def stats_command(out: OutArg, as_json: JsonOpt = False, csv: CsvOpt = None) -> None:
     """Per partition: anchors, gaps, snap error, window overlap, frame reuse, ego motion, drops."""
-    from tsfreq import cli
+    from tsfreq.commands import shell
     from tsfreq.manifests.stats import compute_stats
 
     table = _session_table(out, compute_stats, csv)
     if as_json:
-        cli.emit_json(json_rows(table))
+        shell.emit_json(json_rows(table))
         return
     for rich_table in _stats_tables(table):
-        cli.out_console.print(rich_table)
+        shell.out_console.print(rich_table)
     if csv is not None:
-        cli.out_console.print(f"wrote {table.num_rows} rows to {csv}")
+        shell.out_console.print(f"wrote {table.num_rows} rows to {csv}")
 
 
 def render_rows(title: str, table: pa.Table, max_rows: int) -> Table:
@@ -160,18 +159,18 @@ def query_command(
 
     The statement cannot write any file; it reads only OUT's own files unless --allow-files.
     """
-    from tsfreq import cli
+    from tsfreq.commands import shell
     from tsfreq.manifests.stats import run_query
 
     table = _session_table(out, lambda con: run_query(con, sql), csv, allow_files)
     if as_json:
-        cli.emit_json(json_rows(table))
+        shell.emit_json(json_rows(table))
         return
-    cli.out_console.print(render_rows("query", table, max_rows))
+    shell.out_console.print(render_rows("query", table, max_rows))
     if table.num_rows > max_rows:
-        cli.out_console.print(f"… {table.num_rows - max_rows} more rows (use --json or --csv for all)")
+        shell.out_console.print(f"… {table.num_rows - max_rows} more rows (use --json or --csv for all)")
     if csv is not None:
-        cli.out_console.print(f"wrote {table.num_rows} rows to {csv}")
+        shell.out_console.print(f"wrote {table.num_rows} rows to {csv}")
 
 
 PLAN_COLUMNS = (
@@ -191,7 +190,7 @@ def plan_iterations_command(
     csv: CsvOpt = None,
 ) -> None:
     """Epochs per training frequency that match the reference's optimizer-step count."""
-    from tsfreq import cli
+    from tsfreq.commands import shell
     from tsfreq.manifests.stats import plan_iterations, stats_session, write_csv
 
     def work() -> pa.Table:
@@ -201,9 +200,9 @@ def plan_iterations_command(
                 write_csv(con, table, csv)
             return table
 
-    table = cli.run_guarded(work)
+    table = shell.run_guarded(work)
     if as_json:
-        cli.emit_json(json_rows(table))
+        shell.emit_json(json_rows(table))
         return
     rich_table = Table(
         title=f"iteration-matched epochs: {reference_hz:g} Hz x {epochs} epochs, batch {batch_size} (train split)",
@@ -215,7 +214,7 @@ def plan_iterations_command(
     for row in table.to_pylist():
         row["approx_step_error"] = None if row["approx_step_error"] is None else f"{row['approx_step_error']:+.1%}"
         rich_table.add_row(*(fmt(row[name]) for name, _ in PLAN_COLUMNS))
-    cli.out_console.print(rich_table)
+    shell.out_console.print(rich_table)
 
 
 def plot_command(
@@ -223,15 +222,15 @@ def plot_command(
     to: Annotated[Path, typer.Option("--to", help="Folder for the PNG files")] = Path("plots"),
 ) -> None:
     """PNG plots: anchors, overlap and displacement against frequency; gap histograms."""
-    from tsfreq import cli
+    from tsfreq.commands import shell
     from tsfreq.manifests.stats import plot_stats, stats_session
 
     def work() -> list[Path]:
         with stats_session(out) as con:
             return plot_stats(con, to)
 
-    for path in cli.run_guarded(work):
-        cli.out_console.print(f"wrote {path}", highlight=False)
+    for path in shell.run_guarded(work):
+        shell.out_console.print(f"wrote {path}", highlight=False)
 
 
 def release_command(
@@ -240,15 +239,15 @@ def release_command(
     as_json: JsonOpt = False,
 ) -> None:
     """Verify OUT and write one deterministic tar.gz: manifests, release.json and a card."""
-    from tsfreq import cli
+    from tsfreq.commands import shell
     from tsfreq.manifests.release_bundle import write_bundle
 
-    summary = cli.run_guarded(lambda: write_bundle(out, to))
+    summary = shell.run_guarded(lambda: write_bundle(out, to))
     if as_json:
-        cli.emit_json({"path": str(summary.path), "members": summary.members, "partitions": summary.partitions,
+        shell.emit_json({"path": str(summary.path), "members": summary.members, "partitions": summary.partitions,
                        "bytes": summary.bytes, "sha256": summary.sha256})
         return
-    cli.out_console.print(
+    shell.out_console.print(
         f"wrote {summary.path}: {summary.partitions} partitions, {summary.members} files, "
         f"{summary.bytes / 1e6:.1f} MB, sha256 {summary.sha256}",
         highlight=False,

@@ -38,7 +38,7 @@ def register(app: typer.Typer) -> None:
             "--rerun-diverged", help="Run again the runs a previous call marked diverged")] = False,
     ) -> None:
         """Train every (dataset, model, hz, seed) of CONFIG and append one row per run to its results file."""
-        from tsfreq.cli import console, out_console, run_guarded
+        from tsfreq.commands.shell import console, out_console, run_guarded
 
         def work():
             from tsfreq.training.sweep import run_sweep
@@ -58,7 +58,7 @@ def register(app: typer.Typer) -> None:
         metric: Annotated[str | None, typer.Option("--metric", help="Primary metric, e.g. ade_5s (default ade_3s)")] = None,
     ) -> None:
         """Tables (Markdown, CSV) and frequency-response curves, the best frequency marked."""
-        from tsfreq.cli import out_console, run_guarded
+        from tsfreq.commands.shell import out_console, run_guarded
         from tsfreq.training.report import write_report
 
         files = run_guarded(lambda: write_report(results, to, metric))
@@ -90,7 +90,7 @@ def register(app: typer.Typer) -> None:
         quiet: Annotated[bool, typer.Option("--quiet", help="No progress bars")] = False,
     ) -> None:
         """The toy capacity study: noisy BEV, widths x frequencies x seeds, through the sweep harness."""
-        from tsfreq.cli import console, out_console, run_guarded
+        from tsfreq.commands.shell import console, out_console, run_guarded
 
         def work():
             from tsfreq.training.toy.raster import RasterSpec

@@ -22,7 +22,7 @@ def register(app: typer.Typer) -> None:
         as_json: Annotated[bool, typer.Option("--json", help="Print machine-readable JSON")] = False,
     ) -> None:
         """One JSON per sample in the AutoVLA input contract, plus a chat-message form."""
-        from tsfreq.cli import emit_json, out_console, run_guarded
+        from tsfreq.commands.shell import emit_json, out_console, run_guarded
 
         def work() -> list[dict[str, Any]]:
             from tsfreq.errors import InputError
