@@ -178,6 +178,137 @@ def test_the_codebook_file_is_checked_by_content_hash(codebook_file: tuple[Path,
         cb.load(tmp_path / "altered.parquet")
 
 
+def test_each_primitive_is_six_sub_poses_a_tenth_of_a_second_apart_in_its_start_pose_frame() -> None:
+    straight = cb.primitives(HAND_MADE["straight"][None])
+    np.testing.assert_allclose(straight[:, :, 0], np.tile(np.arange(6) * 0.1 * 12.3, (10, 1)), atol=1e-9)
+    np.testing.assert_allclose(straight[:, :, 1:], 0.0, atol=1e-9)
+    future = HAND_MADE["turning"]
+    prims = cb.primitives(future[None])
+    starts = np.concatenate([np.zeros((1, 3)), future[:-1]])
+    # each primitive ends where the next true pose lies, seen from the step's start pose
+    np.testing.assert_allclose(prims[:, -1], cb.relative(starts, future), atol=1e-9)
+    assert np.abs(prims[5:, -1, 2]).max() > 0.05  # the turn is in the headings, not only the positions
+
+
+def test_box_corners_are_a_4_8_by_2_0_m_box_turned_with_the_heading() -> None:
+    corners = cb.contours(np.array([[[1.0, 2.0, np.pi / 2]]])).reshape(4, 2)
+    expected = {(0.0, 4.4), (2.0, 4.4), (2.0, -0.4), (0.0, -0.4)}  # 4.8 m along +y, 2.0 m across
+    assert {tuple(np.round(c, 9) + 0.0) for c in corners} == expected
+    # a heading of pi and of -pi is the same box
+    np.testing.assert_allclose(cb.contours(np.array([[[0.0, 0.0, np.pi]]])),
+                               cb.contours(np.array([[[0.0, 0.0, -np.pi]]])), atol=1e-12)
+
+
+def _straight(step_m: float, sideways_m: float = 0.0, end_heading: float = 0.0) -> np.ndarray:
+    u = np.arange(6) / 5
+    return np.stack([u * step_m, sideways_m * np.sin(np.pi * u), u * end_heading], axis=-1)
+
+
+def test_tokens_are_matched_by_the_whole_box_contour_not_the_end_point() -> None:
+    # three tokens ending at the same point: a detour, one that turns the box, and the straight move
+    book = cb.Codebook(np.stack([_straight(5.0, sideways_m=1.0), _straight(5.0, end_heading=1.2), _straight(5.0)]))
+    future = _rollout(10.0, 0.0, 0.0)  # 5 m per 0.5 s, straight
+    assert book.encode(future[None]).tolist() == [[2] * 10]
+
+
+def test_encoding_is_closed_loop_so_the_error_does_not_accumulate() -> None:
+    book = cb.Codebook(np.stack([_straight(0.0), _straight(5.0), _straight(7.0)]))
+    future = _rollout(12.6, 0.0, 0.0)[None]  # 6.3 m per step: between the two moves
+    tokens = book.encode(future)
+    assert set(tokens[0].tolist()) == {1, 2}  # the closed loop alternates to stay on the track
+    decoded = book.decode(tokens)
+    assert np.abs(decoded[0, :, 0] - future[0, :, 0]).max() < 1.5
+    open_loop = book.nearest(cb.contours(cb.primitives(future))).reshape(1, -1)  # each step alone: always 7 m
+    assert np.abs(book.decode(open_loop)[0, -1, 0] - future[0, -1, 0]) > 6.0
+    # on a learned codebook too, the closed loop beats step-by-step matching by a wide margin
+    drives, held_out = _family(np.random.default_rng(0), 300), _family(np.random.default_rng(1), 100)
+    learned = cb.build(drives, cb.BuildOptions(tokens=128))
+    closed = cb.reconstruction_errors(learned, held_out)["fde_5s"]
+    steps = learned.nearest(cb.contours(cb.primitives(held_out))).reshape(len(held_out), -1)
+    open_fde = float(np.linalg.norm(learned.decode(steps)[:, -1, :2] - held_out[:, -1, :2], axis=-1).mean())
+    assert closed < 0.6 * open_fde, (closed, open_fde)
+
+
+def test_headings_that_wrap_past_pi_round_trip_exactly() -> None:
+    u_turn = _rollout(5.0, 0.9, 0.0)  # 4.5 rad of heading over 5 s
+    wrapped = u_turn.copy()
+    wrapped[:, 2] = cb.wrap_angle(u_turn[:, 2])
+    assert wrapped[:, 2].min() < -2.0  # it does wrap
+    book = cb.build(wrapped[None], cb.BuildOptions(tokens=64))  # tiny data: every primitive is a token
+    assert cb.reconstruction_errors(book, wrapped[None])["max_fde_5s"] < 1e-6
+    assert book.encode(wrapped[None]).tolist() == book.encode(u_turn[None]).tolist()
+    np.testing.assert_allclose(np.cos(book.decode(book.encode(wrapped[None]))[0, :, 2] - u_turn[:, 2]), 1.0,
+                               atol=1e-9)
+
+
+def test_tiny_data_gives_a_codebook_of_what_there_is() -> None:
+    standing = cb.build(HAND_MADE["standing"][None], cb.BuildOptions(tokens=2048))
+    assert len(standing) == 1 and standing.header["tokens_requested"] == 2048
+    assert standing.encode(HAND_MADE["standing"][None]).tolist() == [[0] * 10]
+    one = cb.build(HAND_MADE["stopping"][None], cb.BuildOptions(tokens=2048))
+    assert 2 <= len(one) <= 11 and "fewer" in one.header["mode"]
+    assert cb.reconstruction_errors(one, HAND_MADE["stopping"][None])["max_fde_5s"] < 1e-6
+    with pytest.raises(cb.InputError, match="no futures"):
+        cb.build(np.zeros((0, 10, 3)))
+    empty = cb.reconstruction_errors(one, np.zeros((0, 10, 3)))
+    assert empty["samples"] == 0 and np.isnan(empty["ade_5s"])
+
+
+def test_futures_at_another_step_are_refused_with_a_named_error() -> None:
+    with pytest.raises(OptionError, match=r"0\.5 s"):
+        cb.build(HAND_MADE["straight"][None], step_s=1.0)
+    book = cb.build(HAND_MADE["straight"][None])
+    with pytest.raises(OptionError, match=r"0\.5 s"):
+        book.encode(HAND_MADE["straight"][None], step_s=0.25)
+
+
+def _tamper(table: Any, how: str) -> Any:
+    import pyarrow as pa
+
+    meta = table.schema.metadata
+    header = json.loads(meta[b"tsfreq.codebook"])
+    if how == "header not json":
+        return table.replace_schema_metadata({b"tsfreq.codebook": b"{not json"})
+    if how == "header a list":
+        return table.replace_schema_metadata({b"tsfreq.codebook": b"[1, 2]"})
+    if how == "column missing":
+        return table.drop(["heading"]).replace_schema_metadata(meta)
+    if how == "null pose":
+        xs = table.column("x").to_pylist()
+        xs[0] = None
+        return table.set_column(1, "x", pa.array(xs, type=table.schema.field("x").type)).replace_schema_metadata(meta)
+    if how == "short rows":
+        xs = pa.array([r[:5] for r in table.column("x").to_pylist()], type=pa.list_(pa.float64()))
+        return table.set_column(1, "x", xs).replace_schema_metadata(meta)
+    if how == "no rows":
+        return table.slice(0, 0).replace_schema_metadata(meta)
+    if how == "step changed":
+        header["future_step_s"] = 1.0
+    elif how == "format changed":
+        header["format"] = "tsfreq-action-codebook/0"
+    return table.replace_schema_metadata({b"tsfreq.codebook": json.dumps(header).encode()})
+
+
+@pytest.mark.parametrize("how", ["header not json", "header a list", "column missing", "null pose", "short rows",
+                                 "no rows", "step changed", "format changed"])
+def test_a_tampered_codebook_file_is_a_named_error(codebook_file: tuple[Path, str], tmp_path: Path,
+                                                   how: str) -> None:
+    import pyarrow.parquet as pq
+
+    target = tmp_path / "tampered.parquet"
+    pq.write_table(_tamper(pq.read_table(codebook_file[0]), how), target)
+    with pytest.raises(cb.CodebookError, match=r"tampered\.parquet"):
+        cb.load(target)
+
+
+def test_an_expected_hash_must_be_a_real_prefix(codebook_file: tuple[Path, str]) -> None:
+    path, digest = codebook_file
+    assert cb.load(path, digest[:12].upper()).content_hash == digest  # case does not matter
+    for bad in ("", digest[:8]):  # an empty or short prefix would match anything
+        with pytest.raises(cb.CodebookError, match="12 hex digits"):
+            cb.load(path, bad)
+
+
 def test_codebook_command_builds_and_evaluates(manifests: Path, tmp_path: Path) -> None:
     from tsfreq.cli import app
 
@@ -196,6 +327,48 @@ def test_codebook_command_builds_and_evaluates(manifests: Path, tmp_path: Path) 
     other = manifests / "dataset=pave/model=e2edriver/split=train/hz=10"
     wrong = CliRunner().invoke(app, ["codebook", "build", str(other), "--to", str(tmp_path / "x.parquet")])
     assert wrong.exit_code == 2 and "autovla" in wrong.output and not (tmp_path / "x.parquet").exists()
+
+
+def _fails_cleanly(args: list[str], *names: str) -> str:
+    """Runs ``tsfreq ARGS``: exit 2, a message naming ``names``, no traceback."""
+    from tsfreq.cli import app
+
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 2, result.output
+    assert isinstance(result.exception, SystemExit) and "Traceback" not in result.output
+    flat = " ".join(result.output.split())
+    assert all(n in flat for n in names), result.output
+    return flat
+
+
+def test_the_codebook_command_names_bad_input_and_exits_2(manifests: Path, codebook_file: tuple[Path, str],
+                                                         tmp_path: Path) -> None:
+    import pyarrow.parquet as pq
+
+    _fails_cleanly(["codebook", "build", str(manifests), "--to", str(tmp_path)], "is a folder")
+    val = manifests / PAVE_VAL
+    _fails_cleanly(["codebook", "build", str(val), "--to", str(tmp_path / "v.parquet")], "val partition", "train")
+    _fails_cleanly(["codebook", "build", str(tmp_path / "nowhere"), "--to", str(tmp_path / "n.parquet")], "nowhere")
+    _fails_cleanly(["codebook", "build", str(manifests), "--to", str(tmp_path / "t.parquet"), "--tokens", "1"],
+                   "--tokens 1")
+    tampered = tmp_path / "tampered.parquet"
+    pq.write_table(_tamper(pq.read_table(codebook_file[0]), "header not json"), tampered)
+    _fails_cleanly(["codebook", "eval", str(tampered), str(manifests)], "tampered.parquet", "not JSON")
+    (tmp_path / "junk.parquet").write_bytes(b"not parquet")
+    _fails_cleanly(["codebook", "eval", str(tmp_path / "junk.parquet"), str(manifests)], "not a Parquet file")
+    # an empty partition: build names it, eval reports it with null errors
+    empty = tmp_path / "empty" / PAVE_TRAIN
+    empty.mkdir(parents=True)
+    pq.write_table(pq.read_table(manifests / PAVE_TRAIN / "manifest.parquet").slice(0, 0), empty / "manifest.parquet")
+    (empty / "manifest.json").write_bytes((manifests / PAVE_TRAIN / "manifest.json").read_bytes())
+    _fails_cleanly(["codebook", "build", str(tmp_path / "empty"), "--to", str(tmp_path / "e.parquet")],
+                   "no futures", "0 rows")
+    from tsfreq.cli import app
+
+    ev = CliRunner().invoke(app, ["codebook", "eval", str(codebook_file[0]), str(empty), "--split", "train", "--json"])
+    assert ev.exit_code == 0, ev.output
+    row = json.loads(ev.stdout)[0]
+    assert row["samples"] == 0 and row["ade_5s"] is None
 
 
 # --------------------------------------------------------------------------- SFT data path and model

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import time
 from pathlib import Path
 from typing import Annotated, Any
@@ -12,8 +13,11 @@ import typer
 def build_codebook(manifests: list[Path], to: Path, tokens: int, seed: int, iterations: int, hz: str,
                    max_primitives: int) -> dict[str, Any]:
     """Build from the train partitions under ``manifests``, write ``to``; the summary the command prints."""
+    from tsfreq.errors import InputError
     from tsfreq.training.autovla import codebook as cb
 
+    if to.is_dir():  # before the build, not after it
+        raise InputError(f"--to {to}: is a folder; give the codebook file to write (e.g. {to / 'codebook.parquet'})")
     partitions = cb.find_partitions(manifests, "train", hz)
     started = time.perf_counter()
     book = cb.build_from_partitions(partitions, cb.BuildOptions(tokens, seed, iterations, max_primitives))
@@ -34,6 +38,9 @@ def evaluate_codebook(path: Path, manifests: list[Path], split: str, hz: str) ->
     rows = cb.evaluate_partitions(book, cb.find_partitions(manifests, split, hz))
     for row in rows:
         row["codebook_hash"] = book.content_hash
+        for key, value in row.items():  # a partition with no futures has no errors: null in JSON, not NaN
+            if isinstance(value, float) and math.isnan(value):
+                row[key] = None
     return rows
 
 
@@ -89,9 +96,9 @@ def register(app: typer.Typer) -> None:
         for col in ("dataset", "split", "hz", "samples", "ade_3s", "fde_3s", "ade_5s", "fde_5s", "max_fde_5s"):
             table.add_column(col, justify="left" if col in ("dataset", "split") else "right")
         for r in rows:
-            table.add_row(r["dataset"], r["split"], f"{r['hz']:g}", f"{int(r['samples'])}",
-                          *(f"{r.get(c, float('nan')):.3f}" for c in ("ade_3s", "fde_3s", "ade_5s", "fde_5s",
-                                                                      "max_fde_5s")))
+            table.add_row(r["dataset"], r["split"], "-" if r["hz"] is None else f"{r['hz']:g}", f"{int(r['samples'])}",
+                          *("-" if r.get(c) is None else f"{r[c]:.3f}" for c in ("ade_3s", "fde_3s", "ade_5s",
+                                                                                  "fde_5s", "max_fde_5s")))
         out_console.print(table)
 
     app.add_typer(group, name="codebook")

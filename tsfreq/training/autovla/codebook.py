@@ -99,7 +99,7 @@ def contours(poses: np.ndarray) -> np.ndarray:
     x = poses[..., 0, None] + c * _CORNERS[:, 0] - s * _CORNERS[:, 1]
     y = poses[..., 1, None] + s * _CORNERS[:, 0] + c * _CORNERS[:, 1]
     corners = np.stack([x, y], axis=-1)  # [..., P, 4, 2]
-    return corners.reshape(*poses.shape[:-2], -1)
+    return corners.reshape(*poses.shape[:-2], poses.shape[-2] * 8)  # explicit: an empty batch reshapes too
 
 
 def densify(future: np.ndarray, step_s: float = STEP_S, sub_step_s: float = SUB_STEP_S) -> np.ndarray:
@@ -140,9 +140,18 @@ def step_windows(dense: np.ndarray, steps: int, n: int) -> np.ndarray:
     return dense[:, index]
 
 
+def check_step(step_s: float) -> int:
+    """Sub-steps per future step; the primitives are 0.5 s (6 sub-poses at 0.1 s), so ``step_s`` must be 0.5."""
+    if not math.isclose(step_s, STEP_S, abs_tol=1e-9):
+        raise OptionError(f"a future step of {step_s:g} s: the action codebook's primitives are {STEP_S:g} s "
+                          f"({SUB_POSES} sub-poses at {SUB_STEP_S:g} s), so the futures must be {STEP_S:g} s apart "
+                          "(the autovla contract's future_step_s)")
+    return SUB_POSES - 1
+
+
 def primitives(future: np.ndarray, step_s: float = STEP_S) -> np.ndarray:
     """Every step of every future as a primitive: [B, T, 3] -> [B * T, 6, 3], each in its start pose's frame."""
-    n = round(step_s / SUB_STEP_S)
+    n = check_step(step_s)
     windows = step_windows(densify(future, step_s), future.shape[1], n)  # [B, T, 6, 3]
     local = relative(windows[:, :, :1], windows)
     return local.reshape(-1, n + 1, 3)
@@ -164,7 +173,7 @@ class Codebook:
             raise CodebookError(f"codebook poses must be [K, {SUB_POSES}, 3], got {self.poses.shape}")
         self._contours = contours(self.poses)  # [K, 48]
         self._sq = (self._contours**2).sum(-1)
-        self.header.setdefault("content_hash", content_hash(self.poses))
+        self.header["content_hash"] = content_hash(self.poses)  # always the poses' own (load checked the file's)
 
     def __len__(self) -> int:
         return len(self.poses)
@@ -199,7 +208,7 @@ class Codebook:
         future = np.nan_to_num(np.asarray(future, dtype=np.float64))
         if future.ndim != 3 or future.shape[-1] < 3:
             raise OptionError(f"futures must be [B, T, 3] (x, y, heading), got {future.shape}")
-        n = round(step_s / SUB_STEP_S)
+        n = check_step(step_s)
         b, t = future.shape[:2]
         windows = step_windows(densify(future, step_s), t, n)  # [B, T, 6, 3]
         current = np.zeros((b, 3))
@@ -213,6 +222,8 @@ class Codebook:
     def decode(self, tokens: np.ndarray) -> np.ndarray:
         """Tokens [B, T] -> poses [B, T, 3] (x, y, heading), chained from (0, 0, 0)."""
         tokens = np.asarray(tokens, dtype=np.int64)
+        if tokens.ndim != 2:
+            raise OptionError(f"tokens must be [B, T], got shape {tokens.shape}")
         if tokens.size and (tokens.min() < 0 or tokens.max() >= len(self)):
             raise OptionError(f"token ids must be in [0, {len(self)}), got {tokens.min()}..{tokens.max()}")
         b, t = tokens.shape
@@ -228,6 +239,8 @@ class Codebook:
     def save(self, path: Path | str) -> Path:
         """Write the codebook (Parquet, header JSON in the schema metadata) atomically; returns the path."""
         path = Path(path)
+        if path.is_dir():
+            raise InputError(f"{path}: is a folder; give the codebook file to write (e.g. {path / 'codebook.parquet'})")
         k = len(self)
         table = pa.table({
             "token": pa.array(np.arange(k, dtype=np.int32)),
@@ -250,31 +263,70 @@ def content_hash(poses: np.ndarray) -> str:
 
 
 def load(path: Path | str, expected_hash: str | None = None) -> Codebook:
-    """Read a codebook file, checking its format and content hash (and ``expected_hash`` when given)."""
+    """Read a codebook file, checking its format, its header against its poses and its content hash.
+
+    ``expected_hash`` (a prefix of at least 12 hex digits, case-insensitive) must match when
+    given. Every way a file can be wrong (not Parquet, no or malformed header, missing or
+    ragged columns, nulls, a header that disagrees with the table, altered poses) is a
+    :class:`CodebookError` naming the file.
+    """
     path = Path(path)
     if not path.is_file():
         raise CodebookError(f"{path}: codebook file not found (make one with `tsfreq codebook build`)")
     try:
         table = pq.read_table(path)
-    except (OSError, pa.ArrowInvalid) as exc:
+    except (OSError, pa.ArrowException) as exc:
         raise CodebookError(f"{path}: not a Parquet file ({exc})") from exc
     meta = (table.schema.metadata or {}).get(b"tsfreq.codebook")
     if meta is None:
         raise CodebookError(f"{path}: no tsfreq codebook header in the Parquet metadata")
-    header = json.loads(meta)
+    try:
+        header = json.loads(meta)
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise CodebookError(f"{path}: the codebook header is not JSON ({exc})") from None
+    if not isinstance(header, dict):
+        raise CodebookError(f"{path}: the codebook header is a JSON {type(header).__name__}, not an object")
     if header.get("format") != FORMAT:
         raise CodebookError(f"{path}: format {header.get('format')!r}, expected {FORMAT!r}")
-    try:
-        poses = np.stack([np.array(table[c].to_pylist(), dtype=np.float64) for c in ("x", "y", "heading")], axis=-1)
-    except KeyError as exc:
-        raise CodebookError(f"{path}: column {exc} missing") from None
+    poses = _read_poses(path, table)
+    _check_header(path, header, len(poses))
     actual = content_hash(poses)
     if actual != header.get("content_hash"):
         raise CodebookError(f"{path}: content hash {actual[:16]} does not match the header's "
                             f"{str(header.get('content_hash'))[:16]} (file altered?)")
-    if expected_hash is not None and not actual.startswith(expected_hash):
-        raise CodebookError(f"{path}: content hash {actual[:16]} is not the expected {expected_hash[:16]}")
+    if expected_hash is not None and not (len(expected_hash) >= 12 and actual.startswith(expected_hash.lower())):
+        raise CodebookError(f"{path}: content hash {actual[:16]} is not the expected {expected_hash[:16]!r} "
+                            "(give at least 12 hex digits of the hash `tsfreq codebook build` printed)")
     return Codebook(poses, header)
+
+
+def _read_poses(path: Path, table: pa.Table) -> np.ndarray:
+    """[K, 6, 3] float64 from the x, y, heading list columns; ragged lists, nulls or NaN are refused."""
+    columns = []
+    for name in ("x", "y", "heading"):
+        if name not in table.column_names:
+            raise CodebookError(f"{path}: column {name!r} missing")
+        column = table.column(name).combine_chunks()
+        if not (pa.types.is_list(column.type) or pa.types.is_fixed_size_list(column.type)) \
+                or not pa.types.is_floating(column.type.value_type):
+            raise CodebookError(f"{path}: column {name!r} is {column.type}, expected lists of floats")
+        lengths = column.value_lengths().to_numpy(zero_copy_only=False)
+        if column.null_count or (lengths != SUB_POSES).any() or column.flatten().null_count:
+            raise CodebookError(f"{path}: column {name!r} must hold {SUB_POSES} non-null values in every row")
+        columns.append(column.flatten().to_numpy(zero_copy_only=False).astype(np.float64).reshape(-1, SUB_POSES))
+    poses = np.stack(columns, axis=-1)
+    if len(poses) == 0 or not np.isfinite(poses).all():
+        raise CodebookError(f"{path}: {'no tokens' if len(poses) == 0 else 'non-finite token poses'}")
+    return poses
+
+
+def _check_header(path: Path, header: dict[str, Any], tokens: int) -> None:
+    """The header's geometry and counts must be this module's and the table's (they are not in the hash)."""
+    expected = {"tokens": tokens, "future_step_s": STEP_S, "sub_step_s": SUB_STEP_S,
+                "box_m": [BOX_LENGTH_M, BOX_WIDTH_M]}
+    for key, value in expected.items():
+        if header.get(key) != value:
+            raise CodebookError(f"{path}: header {key} = {header.get(key)!r}, the file holds {value!r}")
 
 
 # --------------------------------------------------------------------------- building
@@ -368,6 +420,7 @@ def build(futures: np.ndarray, options: BuildOptions | None = None, step_s: floa
     futures = np.asarray(futures, dtype=np.float64)
     if futures.ndim != 3 or futures.shape[-1] != 3 or len(futures) == 0:
         raise InputError(f"no futures to build a codebook from (got shape {futures.shape})")
+    check_step(step_s)
     total = len(futures)
     steps = futures.shape[1]
     rng = np.random.default_rng(options.seed)
@@ -470,12 +523,25 @@ def read_futures(partition: Path | str) -> FutureSet:
     cols = [TRAJECTORY_COLUMNS[c] for c in ("x", "y", "heading")]
     futures = values[:, cols].reshape(len(steps), contract.future_steps, 3)
     finite = np.isfinite(futures).all(axis=(1, 2))
-    sidecar = json.loads((part.manifest.parent / "manifest.json").read_text()) \
-        if (part.manifest.parent / "manifest.json").is_file() else {}
+    sidecar = _sidecar(part.manifest.parent)
     info = sidecar.get("partition", {})
     return FutureSet(part.manifest.parent, part.dataset, str(info.get("split", "")), float(info.get("hz", math.nan)),
                      str(sidecar.get("content_hash", "")), contract.future_step_s, futures[finite],
                      int((~finite).sum()))
+
+
+def _sidecar(partition: Path) -> dict[str, Any]:
+    """The partition's ``manifest.json`` (empty when absent or unreadable: the manifest itself was checked)."""
+    try:
+        value = json.loads((partition / "manifest.json").read_text())
+    except (OSError, ValueError):
+        return {}
+    return value if isinstance(value, dict) else {}
+
+
+def _partition_info(partition: Path) -> dict[str, Any]:
+    info = _sidecar(partition).get("partition", {})
+    return info if isinstance(info, dict) else {}
 
 
 def find_partitions(paths: Sequence[Path | str], split: str, hz: str = "max") -> list[Path]:
@@ -492,6 +558,10 @@ def find_partitions(paths: Sequence[Path | str], split: str, hz: str = "max") ->
     for raw in paths:
         path = Path(raw)
         if (path / "manifest.parquet").is_file():
+            given = str(_partition_info(path).get("split", ""))
+            if given != split:
+                raise InputError(f"{path}: a {given or 'unknown'} partition, where {split} partitions are wanted "
+                                 f"(a codebook is built from train futures only; eval takes --split)")
             found.append(path)
             continue
         if not path.is_dir():
@@ -515,14 +585,18 @@ def find_partitions(paths: Sequence[Path | str], split: str, hz: str = "max") ->
 
 
 def build_from_partitions(partitions: Sequence[Path], options: BuildOptions | None = None) -> Codebook:
-    """A codebook from the futures of ``partitions`` (all with the same future step)."""
+    """A codebook from the futures of ``partitions`` (all with the contract's 0.5 s future step)."""
     sets = [read_futures(p) for p in partitions]
     if not sets:
         raise InputError("no partitions to build a codebook from")
-    steps = {s.step_s for s in sets}
-    if len(steps) > 1:
-        raise InputError(f"partitions have different future steps {sorted(steps)}; build one codebook per step")
+    for s in sets:
+        if not math.isclose(s.step_s, STEP_S, abs_tol=1e-9):
+            raise InputError(f"{s.partition}: futures {s.step_s:g} s apart; the action codebook's primitives are "
+                             f"{STEP_S:g} s (contract autovla with future_step_s = {STEP_S:g})")
     futures = np.concatenate([s.futures for s in sets])
+    if len(futures) == 0:
+        raise InputError("no futures to build a codebook from: " + "; ".join(
+            f"{s.partition}: {len(s.futures)} rows, {s.skipped} skipped (non-finite future)" for s in sets))
     return build(futures, options, sets[0].step_s, [s.source() for s in sets])
 
 
