@@ -496,11 +496,17 @@ def test_local_weights_load_from_a_directory(batch: dict[str, Any], params: dict
     saved = spec.factory(**params)
     saved.vlm.save_pretrained(tmp_path)  # a local model directory as transformers writes it
     saved.codec.tokenizer.save_pretrained(tmp_path)
+    # like Qwen2.5-VL-Instruct's, the folder's generation config asks for sampling and a repetition penalty
+    config = json.loads((tmp_path / "generation_config.json").read_text())
+    config.update(do_sample=True, temperature=0.1, top_k=1, repetition_penalty=50.0)
+    (tmp_path / "generation_config.json").write_text(json.dumps(config))
     loaded = spec.factory(**{**params, "weights": str(tmp_path)})
     saved.eval()
     loaded.eval()
     with torch.no_grad():
         assert float(loaded.sft_loss(batch)) == pytest.approx(float(saved.sft_loss(batch)), rel=1e-6)
+        # evaluation is plain greedy decoding whatever the folder asked for
+        assert loaded.generate_tokens(batch, 10).tolist() == saved.generate_tokens(batch, 10).tolist()
     with pytest.raises(OptionError, match=r"no config\.json"):
         spec.factory(**{**params, "weights": str(tmp_path / "nothing")})
 

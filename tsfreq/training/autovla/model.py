@@ -206,6 +206,20 @@ def _config(sizes: dict[str, Any], codec: ChatCodec | None, vocab: int) -> Any:
                             tie_word_embeddings=text.get("tie_word_embeddings", False))
 
 
+def _plain_greedy(codec: ChatCodec) -> Any:
+    """A generation config of plain greedy decoding, replacing whatever the weights folder shipped.
+
+    Qwen2.5-VL-Instruct's ``generation_config.json`` asks for sampling and a repetition
+    penalty (1.05); transformers fills every option a call leaves unset from it, and a
+    repetition penalty would push the plan away from repeating an action token (a steady
+    drive is the same token ten times). Evaluation is the argmax of the model, nothing else.
+    """
+    from transformers import GenerationConfig
+
+    return GenerationConfig(do_sample=False, num_beams=1, repetition_penalty=1.0, eos_token_id=codec.eos_id,
+                            pad_token_id=codec.pad_id, bos_token_id=None)
+
+
 def _freeze_vision(vlm: nn.Module) -> None:
     visual = getattr(getattr(vlm, "model", vlm), "visual", None)
     if visual is None:
@@ -277,8 +291,7 @@ def build(codebook: str | None = None, codebook_hash: str | None = None, weights
         vlm = Qwen2_5_VLForConditionalGeneration(_config(TINY, codec, len(codec.tokenizer)))
         vlm.config._attn_implementation = attn_implementation
         vlm = vlm.to(dtype=DTYPES[dtype])
-    vlm.generation_config.pad_token_id = codec.pad_id
-    vlm.generation_config.eos_token_id = codec.eos_id
+    vlm.generation_config = _plain_greedy(codec)
     if freeze_vision:
         _freeze_vision(vlm)
     if lora:
