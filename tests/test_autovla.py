@@ -440,10 +440,16 @@ def test_the_labels_mask_everything_but_the_answer(batch: dict[str, Any], params
     # the action tokens are the codebook's closed-loop encoding of the future
     book = cb.load(params["codebook"])
     assert batch["action_tokens"].tolist() == book.encode(batch["future"].numpy()).tolist()
-    # the prompt for generation is the unmasked part, left-padded
+    # the prompt for generation is the unmasked part, left-padded, its mask on the prompt alone
     for b in range(2):
         n = int(mask[b].sum()) - 11
         assert batch["prompt_input_ids"][b, -n:].tolist() == ids[b, :n].tolist()
+        width = batch["prompt_attention_mask"].shape[1]
+        assert batch["prompt_attention_mask"][b].tolist() == [0] * (width - n) + [1] * n
+    assert mask[0].tolist() == [1] * int(mask[0].sum()) + [0] * (mask.shape[1] - int(mask[0].sum()))  # right-padded
+    # 3 views per sample, each a 4-frame video: 2 temporal patches of 2 frames 0.5 s apart, 1 s per grid step
+    assert batch["video_grid_thw"].shape == (6, 3) and (batch["video_grid_thw"][:, 0] == 2).all()
+    assert batch["second_per_grid_ts"].tolist() == [1.0] * 6
 
 
 def test_one_optimisation_step_of_the_tiny_model_lowers_the_loss_on_a_real_batch(
@@ -456,16 +462,19 @@ def test_one_optimisation_step_of_the_tiny_model_lowers_the_loss_on_a_real_batch
     visual = model.vlm.model.visual
     assert not any(p.requires_grad for p in visual.parameters())  # vision tower frozen
     assert all(p.requires_grad for p in model.vlm.model.language_model.parameters())
-    trainable = [p for p in model.parameters() if p.requires_grad]
-    optimizer = torch.optim.AdamW(trainable, lr=1e-3)
+    # as the harness does: every parameter handed to the optimizer, with weight decay
+    optimizer = torch.optim.AdamW(model.parameters(), lr=1e-3, weight_decay=0.01)
     model.train()
     before = spec.loss(batch, model(batch))
     optimizer.zero_grad()
     before.backward()
+    assert all(p.grad is None for p in visual.parameters())  # no gradient reaches the vision tower
+    assert all(p.grad is not None for p in model.vlm.model.language_model.parameters())
     frozen = [p.clone() for p in visual.parameters()]
     optimizer.step()
-    after = spec.loss(batch, model(batch))
-    assert float(after) < float(before)
+    with torch.no_grad():
+        after = spec.loss(batch, model(batch))
+    assert float(after) < float(before.detach())
     assert all(torch.equal(a, b) for a, b in zip(frozen, visual.parameters(), strict=True))
 
 
@@ -553,6 +562,67 @@ def test_a_malformed_generation_is_counted_and_scored_by_holding_the_last_pose(p
     np.testing.assert_allclose(poses[0], book.decode(tokens[:1])[0])
     none = decode_with_rule(book, np.full((1, 10), -1))
     np.testing.assert_array_equal(none, 0.0)
+
+
+def test_the_constraint_allows_only_action_tokens_then_the_end_token(params: dict[str, Any]) -> None:
+    from tsfreq.training.autovla.model import ActionConstraint, collate_for
+
+    codec = collate_for(params).codec
+    rule = ActionConstraint(prompt_width=7, steps=10, action_ids=codec.action_ids, eos_id=codec.eos_id)
+    vocab = len(codec.tokenizer)
+    scores = torch.randn(3, vocab, generator=torch.Generator().manual_seed(0))
+    scores[:, 5] = 1e4  # a text token the model strongly prefers
+    scores[:, codec.eos_id] = 1e4
+    for made in range(11):
+        picked = rule(torch.zeros(3, 7 + made, dtype=torch.long), scores.clone()).argmax(-1)
+        if made < 10:
+            assert (codec.token_index(picked) >= 0).all()
+        else:
+            assert (picked == codec.eos_id).all()
+
+
+def test_unconstrained_generation_counts_and_scores_malformed_answers(batch: dict[str, Any],
+                                                                      params: dict[str, Any]) -> None:
+    from tsfreq.training import registry
+
+    torch.manual_seed(0)
+    model = registry.get("autovla").factory(**{**params, "constrained": False})
+    model.eval()
+    with torch.no_grad():
+        out = model(batch)
+    # a random model over 768 tokens seldom writes 10 action tokens then the end token
+    assert out["counts"] == {"generated": 2, "malformed_generations": 2}
+    assert out["trajectory"].shape == (2, 10, 3) and torch.isfinite(out["trajectory"]).all()
+
+
+def test_a_user_template_sets_the_prompt_and_the_instructions(manifests: Path, params: dict[str, Any],
+                                                              tmp_path: Path) -> None:
+    from tsfreq.training.autovla.chat import USER_TEXT
+    from tsfreq.training.autovla.model import collate_for
+    from tsfreq.training.datasets import ManifestDataset
+
+    ds = ManifestDataset(manifests / PAVE_TRAIN)
+    samples = ds.__getitems__([0])
+    template = tmp_path / "prompt.toml"
+    template.write_text('system = "Drive {steps} steps."\n[instructions]\n'
+                        'unknown = "UNKNOWN-CMD"\nstraight = "STRAIGHT-CMD"\nleft = "LEFT-CMD"\nright = "RIGHT-CMD"\n')
+    collator = collate_for({**params, "template": str(template)})
+    assert collator.codec.template["user"] == USER_TEXT  # the default user turn asks for action tokens
+    out = collator(samples)
+    text = collator.codec.tokenizer.decode(out["input_ids"][0])
+    assert "Drive 10 steps." in text and "action tokens" in text
+    assert sum(f"{c}-CMD" in text for c in ("UNKNOWN", "STRAIGHT", "LEFT", "RIGHT")) == 1
+
+
+def test_the_collator_refuses_anything_but_3_views_of_4_frames(manifests: Path, params: dict[str, Any]) -> None:
+    from tsfreq.errors import InputError
+    from tsfreq.training.autovla.model import collate_for
+    from tsfreq.training.datasets import ManifestDataset
+
+    sample = dict(ManifestDataset(manifests / PAVE_TRAIN)[0])
+    sample["images"], sample["images_hw"] = sample["images"][:, 1:], sample["images_hw"][:, 1:]  # t-1.0 ... t
+    with pytest.raises(InputError, match="3 views x 4 frames"):
+        collate_for(params)([sample])
 
 
 def test_the_factory_requires_the_codebook_and_its_hash(codebook_file: tuple[Path, str]) -> None:

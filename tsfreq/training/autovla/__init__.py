@@ -28,13 +28,13 @@ from tsfreq.training.registry import ModelSpec, register
 
 STUDY_PROTOCOL: dict[str, Any] = {"optimizer": "adamw", "lr": 2e-5, "weight_decay": 0.0, "batch_size": 1,
                                   "grad_accum": 4, "epochs": 5, "seeds": [42, 43, 44]}
-"""The study's AutoVLA protocol (shared/docs/models.md); configs/autovla_study.toml applies it."""
+"""The study's AutoVLA protocol (shared/docs/models.md). The sweep config's ``[protocol]`` is what runs
+(configs/autovla_study.toml sets it); it is not a model parameter, so it is not in the presets, whose
+params go into every results row's config and must say only what the model was built with."""
 
 PRESETS: dict[str, dict[str, Any]] = {
-    "cpu": {"size": "tiny", "freeze_vision": True, "lora": None, "constrained": True, "dtype": "float32",
-            "protocol": {"optimizer": "adamw", "lr": 1e-3, "batch_size": 1, "grad_accum": 4, "epochs": 5}},
-    "study": {"size": "3b", "freeze_vision": True, "lora": None, "constrained": True, "dtype": "bfloat16",
-              "protocol": dict(STUDY_PROTOCOL)},
+    "cpu": {"size": "tiny", "freeze_vision": True, "lora": None, "constrained": True, "dtype": "float32"},
+    "study": {"size": "3b", "freeze_vision": True, "lora": None, "constrained": True, "dtype": "bfloat16"},
 }
 
 

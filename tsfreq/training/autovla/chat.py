@@ -37,7 +37,9 @@ from typing import Any
 import numpy as np
 import torch
 
-from tsfreq.errors import OptionError
+from tsfreq.errors import InputError, OptionError
+from tsfreq.schema import COMMANDS
+from tsfreq.training.anchors import INSTRUCTIONS
 from tsfreq.training.autovla.codebook import STEP_S, Codebook
 from tsfreq.training.export import DEFAULT_TEMPLATE, load_template
 
@@ -47,6 +49,7 @@ VISION_START, VISION_END = "<|vision_start|>", "<|vision_end|>"
 IMAGE_PAD, VIDEO_PAD = "<|image_pad|>", "<|video_pad|>"
 QWEN_SPECIAL = (PAD, IM_START, IM_END, VISION_START, VISION_END, IMAGE_PAD, VIDEO_PAD)
 FRAMES_FPS = 2.0  # the autovla contract's frames are 0.5 s apart
+VIEWS, FRAMES = 3, 4  # front, front-left, front-right x t-1.5, t-1.0, t-0.5, t
 PATCH, MERGE, TEMPORAL_PATCH = 14, 2, 2  # Qwen2.5-VL's vision patching
 
 USER_TEXT = (
@@ -208,7 +211,7 @@ def codec_for(codebook: Codebook, weights: str | None = None, video_backend: str
         raise OptionError("action tokens did not get consecutive ids (the tokenizer already had some of them?)")
     tokenizer.padding_side = "right"
     words = load_template(Path(template) if template else None)
-    if template is None:
+    if words["user"] == DEFAULT_TEMPLATE["user"]:  # the export's default asks for poses as text; ours for tokens
         words["user"] = USER_TEXT
     codec = ChatCodec(tokenizer, processor, codebook, ids, backend, words)
     _CODECS[key] = codec
@@ -247,6 +250,8 @@ def video_patches(videos: Sequence[torch.Tensor]) -> tuple[torch.Tensor, torch.T
 
 def _crop_views(images: torch.Tensor, hw: torch.Tensor) -> list[torch.Tensor]:
     """[B, V, F, 3, H, W] (+ valid [B, V, F, 2]) -> B * V videos [F, 3, h, w], padding removed."""
+    if not bool((hw == hw[:, :, -1:]).all()):
+        raise InputError("a camera's frames differ in size within one sample; a video needs one frame size")
     out = []
     for b in range(images.shape[0]):
         for v in range(images.shape[1]):
@@ -271,11 +276,16 @@ class SFTCollator:
         self.step_s = float(codec.codebook.header.get("future_step_s", STEP_S))
 
     def messages(self, batch: dict[str, Any], b: int) -> list[dict[str, Any]]:
+        """The system and user turns of sample ``b`` (the template's wording; see the module docstring)."""
         words = self.codec.template
         steps = int(batch["future"].shape[1])
         step_s = self.step_s
+        command = COMMANDS[int(batch["command"][b].argmax())]
+        instruction = words["instructions"].get(command, "")
+        if instruction == INSTRUCTIONS.get(command):  # not changed by the template: the dataset's own wording
+            instruction = batch["instruction"][b]
         values = {"speed": float(batch["speed"][b]), "acceleration": float(batch["acceleration"][b]),
-                  "instruction": batch["instruction"][b], "command": "", "trajectory": "",
+                  "instruction": instruction, "command": command, "trajectory": "",
                   "horizon_s": steps * step_s, "step_s": step_s, "steps": steps}
         frames = int(batch["images"].shape[2])
         user: list[dict[str, Any]] = []
@@ -296,6 +306,10 @@ class SFTCollator:
             return batch
         codec = self.codec
         count = len(batch["sample_id"])
+        views, frames = (int(n) for n in batch["images"].shape[1:3])
+        if (views, frames) != (VIEWS, FRAMES):
+            raise InputError(f"sample {batch['sample_id'][0]}: {views} views x {frames} frames; AutoVLA takes "
+                             f"{VIEWS} views x {FRAMES} frames (t-1.5 ... t at 2 Hz, the autovla contract)")
         future = batch["future"].numpy()
         tokens = codec.codebook.encode(future[..., :3], self.step_s)
         batch["action_tokens"] = torch.from_numpy(tokens)
@@ -310,6 +324,10 @@ class SFTCollator:
         lengths = mask.sum(1)
         positions = torch.arange(ids.shape[1])[None]
         in_answer = (positions >= (lengths - answer_len)[:, None]) & (positions < lengths[:, None])
+        expected = torch.cat([codec.action_ids[torch.from_numpy(tokens)], torch.full((count, 1), codec.eos_id)], 1)
+        if not torch.equal(ids[in_answer].view(count, answer_len), expected):
+            raise OptionError("the tokenizer did not end each text with its answer tokens (does it append or "
+                              "merge tokens?); the labels would not be the answer")
         labels = torch.where(in_answer, ids, torch.full_like(ids, -100))
         batch.update({k: v for k, v in inputs.items()})
         batch["labels"] = labels

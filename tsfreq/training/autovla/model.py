@@ -249,17 +249,15 @@ def build(codebook: str | None = None, codebook_hash: str | None = None, weights
           size: str = "tiny", freeze_vision: bool = True, lora: dict[str, Any] | None = None,
           constrained: bool = True, video_backend: str = "auto", template: str | None = None,
           action_loss_weight: float = 0.0, dtype: str = "float32", attn_implementation: str = "sdpa",
-          protocol: dict[str, Any] | None = None) -> AutoVLA | nn.Module:
+          ) -> AutoVLA | nn.Module:
     """The AutoVLA model for the sweep (parameters documented in docs/autovla.md).
 
     ``codebook`` (a file from ``tsfreq codebook build``) and ``codebook_hash`` (its content
     hash, or a prefix of at least 12 characters) are required, so that every results row
     records the codebook through the config. ``weights``: a local Qwen2.5-VL model
     directory (nothing is fetched); without it ``size="tiny"`` builds the cpu preset's random
-    model. ``protocol`` states the intended training protocol; the sweep config's
-    ``[protocol]`` is what the harness applies.
+    model. The training protocol is the sweep config's ``[protocol]``, not a parameter here.
     """
-    del protocol
     if dtype not in DTYPES:
         raise OptionError(f"dtype must be one of {', '.join(DTYPES)}, got {dtype!r}")
     if size not in ("tiny", "3b"):
