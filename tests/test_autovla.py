@@ -518,6 +518,19 @@ def test_local_weights_load_from_a_directory(batch: dict[str, Any], params: dict
         assert loaded.generate_tokens(batch, 10).tolist() == saved.generate_tokens(batch, 10).tolist()
     with pytest.raises(OptionError, match=r"no config\.json"):
         spec.factory(**{**params, "weights": str(tmp_path / "nothing")})
+    # a folder whose tokenizer lacks the action tokens (a base model): their rows start at the text rows' mean
+    from tsfreq.training.autovla.chat import local_tokenizer
+
+    base = tmp_path / "base"
+    saved.vlm.save_pretrained(base)
+    local_tokenizer().save_pretrained(base)
+    fresh = spec.factory(**{**params, "weights": str(base)})
+    first = int(fresh.codec.action_ids[0])
+    rows = fresh.vlm.get_input_embeddings().weight.detach()
+    torch.testing.assert_close(rows[fresh.codec.action_ids], rows[:first].mean(0).expand(len(fresh.codec.action_ids), -1))
+    # while a folder that has them (a fine-tuned model) keeps its trained rows
+    ids = loaded.codec.action_ids
+    assert torch.equal(loaded.vlm.get_input_embeddings().weight[ids], saved.vlm.get_input_embeddings().weight[ids])
 
 
 def test_generation_decodes_to_ten_poses_and_flows_into_ade_fde(batch: dict[str, Any],

@@ -122,6 +122,7 @@ class ChatCodec:
     action_ids: torch.Tensor  # [K] token id of action token k
     video_backend: str  # "transformers" or "tsfreq"
     template: dict[str, Any]
+    actions_added: bool = False  # the action tokens were new to the tokenizer (their embedding rows are untrained)
 
     @property
     def video_token_id(self) -> int:
@@ -205,7 +206,7 @@ def codec_for(codebook: Codebook, weights: str | None = None, video_backend: str
         return _CODECS[key]
     tokenizer, processor, backend = make_processor(weights, video_backend)
     strings = action_token_strings(len(codebook))
-    tokenizer.add_special_tokens({"additional_special_tokens": strings}, replace_extra_special_tokens=False)
+    added = tokenizer.add_special_tokens({"additional_special_tokens": strings}, replace_extra_special_tokens=False)
     ids = torch.tensor(tokenizer.convert_tokens_to_ids(strings), dtype=torch.long)
     if not bool((ids.diff() == 1).all()):
         raise OptionError("action tokens did not get consecutive ids (the tokenizer already had some of them?)")
@@ -213,7 +214,7 @@ def codec_for(codebook: Codebook, weights: str | None = None, video_backend: str
     words = load_template(Path(template) if template else None)
     if words["user"] == DEFAULT_TEMPLATE["user"]:  # the export's default asks for poses as text; ours for tokens
         words["user"] = USER_TEXT
-    codec = ChatCodec(tokenizer, processor, codebook, ids, backend, words)
+    codec = ChatCodec(tokenizer, processor, codebook, ids, backend, words, actions_added=added > 0)
     _CODECS[key] = codec
     return codec
 

@@ -220,6 +220,23 @@ def _plain_greedy(codec: ChatCodec) -> Any:
                             pad_token_id=codec.pad_id, bos_token_id=None)
 
 
+@torch.no_grad()
+def _init_action_rows(vlm: Any, codec: ChatCodec) -> None:
+    """Start every new action token's embedding (and output row, if untied) at the mean of the text rows.
+
+    ``resize_token_embeddings`` initialises only rows past the checkpoint's matrix, but
+    Qwen2.5's matrix is padded past its tokenizer (151,936 rows for 151,665 tokens), so the
+    first action tokens would otherwise start from the padding rows and the rest from the
+    resize's own initialisation: one rule for all of them instead. Only when the weights
+    folder's tokenizer lacked the action tokens: a fine-tuned folder keeps its trained rows.
+    """
+    first = int(codec.action_ids[0])
+    ids = codec.action_ids
+    for emb in {id(m): m for m in (vlm.get_input_embeddings(), vlm.get_output_embeddings()) if m is not None}.values():
+        weight = emb.weight
+        weight[ids] = weight[:first].float().mean(0).to(weight.dtype)
+
+
 def _freeze_vision(vlm: nn.Module) -> None:
     visual = getattr(getattr(vlm, "model", vlm), "visual", None)
     if visual is None:
@@ -283,6 +300,8 @@ def build(codebook: str | None = None, codebook_hash: str | None = None, weights
             Path(weights).expanduser(), local_files_only=True, dtype=DTYPES[dtype],
             attn_implementation=attn_implementation)
         vlm.resize_token_embeddings(len(codec.tokenizer))
+        if codec.actions_added:
+            _init_action_rows(vlm, codec)
     else:
         if size == "3b":
             raise OptionError("size='3b' without weights would train a random 3B model; give weights = DIR")
