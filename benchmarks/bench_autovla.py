@@ -97,8 +97,8 @@ def _sft_rates(out: Path, codebook: Path, digest: str, steps: int, warmup: int, 
     batches = [b for _, b in zip(range(steps), loader(), strict=False)]
     for b in batches[:warmup]:
         step(b)
-    with_data, precollated = [], []
-    for _ in range(rounds):
+    with_data, precollated, data_alone = [], [], []
+    for _ in range(rounds):  # the three loops paired in each round, medians over the rounds
         it = loader()
         start = time.perf_counter()
         for _ in range(steps):
@@ -112,8 +112,8 @@ def _sft_rates(out: Path, codebook: Path, digest: str, steps: int, warmup: int, 
         it = loader()
         for _ in range(steps):
             next(it)
-    collate_only = steps / (time.perf_counter() - start)
-    a, b = median(with_data), median(precollated)
+        data_alone.append(steps / (time.perf_counter() - start))
+    a, b, collate_only = median(with_data), median(precollated), median(data_alone)
     return {"batch_size": 1, "steps": steps, "samples_per_s_with_data": round(a, 3),
             "samples_per_s_precollated": round(b, 3), "samples_per_s_data_alone": round(collate_only, 3),
             "data_share": round(1.0 - a / b, 3), "parameters": sum(p.numel() for p in model.parameters()),
