@@ -627,6 +627,19 @@ def test_a_user_template_sets_the_prompt_and_the_instructions(manifests: Path, p
     assert sum(f"{c}-CMD" in text for c in ("UNKNOWN", "STRAIGHT", "LEFT", "RIGHT")) == 1
 
 
+def test_uint8_batches_give_the_same_video_patches_as_float32_ones(manifests: Path, params: dict[str, Any]) -> None:
+    from tsfreq.training.autovla.model import collate_for
+    from tsfreq.training.datasets import ManifestDataset
+
+    collate = collate_for(params)
+    if collate.codec.video_backend != "tsfreq":
+        pytest.skip("the processor normalises uint8 frames itself")
+    as_float = collate(ManifestDataset(manifests / PAVE_TRAIN).__getitems__([3]))
+    as_uint8 = collate(ManifestDataset(manifests / PAVE_TRAIN, image_dtype="uint8").__getitems__([3]))
+    torch.testing.assert_close(as_uint8["pixel_values_videos"], as_float["pixel_values_videos"], atol=1e-4, rtol=0)
+    assert torch.equal(as_uint8["input_ids"], as_float["input_ids"])
+
+
 def test_the_collator_refuses_anything_but_3_views_of_4_frames(manifests: Path, params: dict[str, Any]) -> None:
     from tsfreq.errors import InputError
     from tsfreq.training.autovla.model import collate_for

@@ -369,12 +369,10 @@ class SFTCollator:
 
 
 def _normalise(video: torch.Tensor) -> torch.Tensor:
-    """uint8 frames -> CLIP-normalised float32 (what the processor would do with do_rescale/do_normalize)."""
-    from tsfreq.training.frames import CLIP_MEAN, CLIP_STD
+    """uint8 frames -> CLIP-normalised float32, the datasets' own normalisation (same values as float32 batches)."""
+    from tsfreq.training.frames import CLIP_MEAN, CLIP_STD, normalize_images
 
-    mean = torch.tensor(CLIP_MEAN).view(1, 3, 1, 1)
-    std = torch.tensor(CLIP_STD).view(1, 3, 1, 1)
-    return (video.float() / 255.0 - mean) / std
+    return normalize_images(video, CLIP_MEAN, CLIP_STD)
 
 
 def _left_padded_prompts(ids: torch.Tensor, mask: torch.Tensor, mm: torch.Tensor, prompt_len: torch.Tensor,
