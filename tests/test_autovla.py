@@ -450,6 +450,11 @@ def test_the_labels_mask_everything_but_the_answer(batch: dict[str, Any], params
     # 3 views per sample, each a 4-frame video: 2 temporal patches of 2 frames 0.5 s apart, 1 s per grid step
     assert batch["video_grid_thw"].shape == (6, 3) and (batch["video_grid_thw"][:, 0] == 2).all()
     assert batch["second_per_grid_ts"].tolist() == [1.0] * 6
+    # the action tokens are special tokens: one id each, never split by the BPE
+    tok = codec.tokenizer
+    assert "<|act_0003|>" in tok.all_special_tokens
+    assert tok("x<|act_0003|><|act_0255|>", add_special_tokens=False)["input_ids"][-2:] == \
+        [int(codec.action_ids[3]), int(codec.action_ids[255])]
 
 
 def test_one_optimisation_step_of_the_tiny_model_lowers_the_loss_on_a_real_batch(
@@ -550,6 +555,16 @@ def test_generation_decodes_to_ten_poses_and_flows_into_ade_fde(batch: dict[str,
     acc.update(out["trajectory"], batch["future"], batch["future_mask"])
     result = acc.result()
     assert all(np.isfinite(result[k]) for k in ("ade_3s", "fde_3s", "ade_5s", "fde_5s"))
+    # lambda_a adds the cross-entropy of the 10 action positions per sample (not the end token)
+    with torch.no_grad():
+        plain = float(model.sft_loss(batch))
+        logits = model.vlm(**model._inputs(batch), use_cache=False).logits[:, :-1].float()
+        target = batch["labels"][:, 1:]
+        is_action = model.codec.token_index(target) >= 0
+        assert int(is_action.sum()) == 20
+        ce = float(torch.nn.functional.cross_entropy(logits[is_action], target[is_action]))
+        model.action_loss_weight = 0.5
+        assert float(model.sft_loss(batch)) == pytest.approx(plain + 0.5 * ce, rel=1e-5)
 
 
 def test_a_malformed_generation_is_counted_and_scored_by_holding_the_last_pose(params: dict[str, Any]) -> None:
