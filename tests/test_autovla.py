@@ -351,6 +351,8 @@ def test_the_codebook_command_names_bad_input_and_exits_2(manifests: Path, codeb
     _fails_cleanly(["codebook", "build", str(tmp_path / "nowhere"), "--to", str(tmp_path / "n.parquet")], "nowhere")
     _fails_cleanly(["codebook", "build", str(manifests), "--to", str(tmp_path / "t.parquet"), "--tokens", "1"],
                    "--tokens 1")
+    _fails_cleanly(["codebook", "build", str(manifests), "--to", str(tmp_path / "t.parquet"), "--seed", "-1"],
+                   "--seed -1")
     tampered = tmp_path / "tampered.parquet"
     pq.write_table(_tamper(pq.read_table(codebook_file[0]), "header not json"), tampered)
     _fails_cleanly(["codebook", "eval", str(tampered), str(manifests)], "tampered.parquet", "not JSON")

@@ -411,6 +411,8 @@ class BuildOptions:
             raise OptionError(f"--tokens {self.tokens}: a codebook needs at least 2 tokens")
         if self.iterations < 1 or self.max_primitives < 1:
             raise OptionError("iterations and max_primitives must be at least 1")
+        if self.seed < 0:
+            raise OptionError(f"--seed {self.seed}: the seed must be a non-negative integer")
 
 
 def build(futures: np.ndarray, options: BuildOptions | None = None, step_s: float = STEP_S,
