@@ -206,6 +206,37 @@ def _config(sizes: dict[str, Any], codec: ChatCodec | None, vocab: int) -> Any:
                             tie_word_embeddings=text.get("tie_word_embeddings", False))
 
 
+def _plain_greedy(codec: ChatCodec) -> Any:
+    """A generation config of plain greedy decoding, replacing whatever the weights folder shipped.
+
+    Qwen2.5-VL-Instruct's ``generation_config.json`` asks for sampling and a repetition
+    penalty (1.05); transformers fills every option a call leaves unset from it, and a
+    repetition penalty would push the plan away from repeating an action token (a steady
+    drive is the same token ten times). Evaluation is the argmax of the model, nothing else.
+    """
+    from transformers import GenerationConfig
+
+    return GenerationConfig(do_sample=False, num_beams=1, repetition_penalty=1.0, eos_token_id=codec.eos_id,
+                            pad_token_id=codec.pad_id, bos_token_id=None)
+
+
+@torch.no_grad()
+def _init_action_rows(vlm: Any, codec: ChatCodec) -> None:
+    """Start every new action token's embedding (and output row, if untied) at the mean of the text rows.
+
+    ``resize_token_embeddings`` initialises only rows past the checkpoint's matrix, but
+    Qwen2.5's matrix is padded past its tokenizer (151,936 rows for 151,665 tokens), so the
+    first action tokens would otherwise start from the padding rows and the rest from the
+    resize's own initialisation: one rule for all of them instead. Only when the weights
+    folder's tokenizer lacked the action tokens: a fine-tuned folder keeps its trained rows.
+    """
+    first = int(codec.action_ids[0])
+    ids = codec.action_ids
+    for emb in {id(m): m for m in (vlm.get_input_embeddings(), vlm.get_output_embeddings()) if m is not None}.values():
+        weight = emb.weight
+        weight[ids] = weight[:first].float().mean(0).to(weight.dtype)
+
+
 def _freeze_vision(vlm: nn.Module) -> None:
     visual = getattr(getattr(vlm, "model", vlm), "visual", None)
     if visual is None:
@@ -235,17 +266,15 @@ def build(codebook: str | None = None, codebook_hash: str | None = None, weights
           size: str = "tiny", freeze_vision: bool = True, lora: dict[str, Any] | None = None,
           constrained: bool = True, video_backend: str = "auto", template: str | None = None,
           action_loss_weight: float = 0.0, dtype: str = "float32", attn_implementation: str = "sdpa",
-          protocol: dict[str, Any] | None = None) -> AutoVLA | nn.Module:
+          ) -> AutoVLA | nn.Module:
     """The AutoVLA model for the sweep (parameters documented in docs/autovla.md).
 
     ``codebook`` (a file from ``tsfreq codebook build``) and ``codebook_hash`` (its content
     hash, or a prefix of at least 12 characters) are required, so that every results row
     records the codebook through the config. ``weights``: a local Qwen2.5-VL model
     directory (nothing is fetched); without it ``size="tiny"`` builds the cpu preset's random
-    model. ``protocol`` states the intended training protocol; the sweep config's
-    ``[protocol]`` is what the harness applies.
+    model. The training protocol is the sweep config's ``[protocol]``, not a parameter here.
     """
-    del protocol
     if dtype not in DTYPES:
         raise OptionError(f"dtype must be one of {', '.join(DTYPES)}, got {dtype!r}")
     if size not in ("tiny", "3b"):
@@ -271,14 +300,15 @@ def build(codebook: str | None = None, codebook_hash: str | None = None, weights
             Path(weights).expanduser(), local_files_only=True, dtype=DTYPES[dtype],
             attn_implementation=attn_implementation)
         vlm.resize_token_embeddings(len(codec.tokenizer))
+        if codec.actions_added:
+            _init_action_rows(vlm, codec)
     else:
         if size == "3b":
             raise OptionError("size='3b' without weights would train a random 3B model; give weights = DIR")
         vlm = Qwen2_5_VLForConditionalGeneration(_config(TINY, codec, len(codec.tokenizer)))
         vlm.config._attn_implementation = attn_implementation
         vlm = vlm.to(dtype=DTYPES[dtype])
-    vlm.generation_config.pad_token_id = codec.pad_id
-    vlm.generation_config.eos_token_id = codec.eos_id
+    vlm.generation_config = _plain_greedy(codec)
     if freeze_vision:
         _freeze_vision(vlm)
     if lora:
