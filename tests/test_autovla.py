@@ -24,6 +24,7 @@ pytest.importorskip("tokenizers")
 from typer.testing import CliRunner  # noqa: E402
 
 from tsfreq.errors import OptionError  # noqa: E402
+from tsfreq.io import file_sha256  # noqa: E402
 from tsfreq.manifests.builder import BuildOptions, build_manifests  # noqa: E402
 from tsfreq.training.autovla import codebook as cb  # noqa: E402
 
@@ -362,7 +363,9 @@ def test_the_codebook_command_names_bad_input_and_exits_2(manifests: Path, codeb
     empty = tmp_path / "empty" / PAVE_TRAIN
     empty.mkdir(parents=True)
     pq.write_table(pq.read_table(manifests / PAVE_TRAIN / "manifest.parquet").slice(0, 0), empty / "manifest.parquet")
-    (empty / "manifest.json").write_bytes((manifests / PAVE_TRAIN / "manifest.json").read_bytes())
+    sidecar = json.loads((manifests / PAVE_TRAIN / "_manifest.json").read_text())
+    sidecar["files"]["manifest.parquet"] = file_sha256(empty / "manifest.parquet")  # a consistent empty partition
+    (empty / "_manifest.json").write_text(json.dumps(sidecar))
     _fails_cleanly(["codebook", "build", str(tmp_path / "empty"), "--to", str(tmp_path / "e.parquet")],
                    "no futures", "0 rows")
     from tsfreq.cli import app

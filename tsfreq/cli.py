@@ -295,6 +295,20 @@ def contracts(
     out_console.print(table)
 
 
+def _print_version(value: bool) -> None:
+    if value:
+        out_console.print(__version__)
+        raise typer.Exit()
+
+
+@app.callback()
+def _options(
+    show_version: Annotated[bool, typer.Option("--version", callback=_print_version, is_eager=True,
+                                               help="Print the tsfreq version and exit")] = False,
+) -> None:
+    """Temporal sampling frequency for E2E driving data."""
+
+
 @app.command()
 def version() -> None:
     """Print the tsfreq version."""

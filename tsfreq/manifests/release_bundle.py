@@ -1,6 +1,6 @@
 """Release bundles: one deterministic tar.gz of a verified manifest folder, and its reader.
 
-A bundle holds every partition (manifest.parquet, dropped.parquet, manifest.json),
+A bundle holds every partition (manifest.parquet, _dropped.parquet, _manifest.json),
 ``release.json``, each dataset's ``timeline/dataset=<d>/index.json`` and ``build.json``
 (what the manifests were built from, with which options; the timeline Parquet itself is
 left out, since the manifests carry everything a trainer reads), and ``CARD.md``, a

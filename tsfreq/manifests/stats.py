@@ -4,7 +4,7 @@
 relations: the views ``manifests``, ``dropped`` and ``timeline`` over the Parquet files
 (hive partitioning, so ``dataset``, ``model``, ``split`` and ``hz`` come from the partition
 path), and a small ``partitions`` table built from ``release.json`` and each partition's
-``manifest.json`` (paths, counts, hashes, the contract's window lengths). It then runs
+``_manifest.json`` (paths, counts, hashes, the contract's window lengths). It then runs
 ``stats.sql``, which defines every statistic as one named view, so the numbers a user
 reads in ``tsfreq stats`` and the ones their own ``tsfreq query`` sees are the same SQL.
 
@@ -82,7 +82,7 @@ class ManifestFolder:
 
     out: Path
     release: dict[str, Any]
-    sidecars: dict[str, dict[str, Any]]  # partition path -> manifest.json
+    sidecars: dict[str, dict[str, Any]]  # partition path -> its _manifest.json
 
     @property
     def datasets(self) -> list[str]:
@@ -122,7 +122,7 @@ def check_partition_files(out: Path, release: dict[str, Any]) -> list[str]:
             failures.append(f"{rel}: listed in release.json but missing")
             continue
         if file_sha256(sidecar_path) != entry["files"].get(SIDECAR_FILE):
-            failures.append(f"{rel}: manifest.json differs from the sha256 in release.json")
+            failures.append(f"{rel}: _manifest.json differs from the sha256 in release.json")
             continue
         sidecar = json.loads(sidecar_path.read_text())
         for name in PARQUET_FILES:
@@ -386,7 +386,7 @@ def plot_stats(con: duckdb.DuckDBPyConnection, to: Path) -> list[Path]:
     try:
         from matplotlib.figure import Figure
     except ModuleNotFoundError:
-        raise OptionError("plot: needs matplotlib (pip install matplotlib)") from None
+        raise OptionError("plot: needs the 'plot' extra (matplotlib is not installed): pip install 'tsfreq[plot]'") from None
     import polars as pl
 
     to = Path(to)

@@ -533,9 +533,11 @@ def read_futures(partition: Path | str) -> FutureSet:
 
 
 def _sidecar(partition: Path) -> dict[str, Any]:
-    """The partition's ``manifest.json`` (empty when absent or unreadable: the manifest itself was checked)."""
+    """The partition's sidecar (empty when absent or unreadable: the manifest itself was checked)."""
+    from tsfreq.manifests.layout import SIDECAR_FILE
+
     try:
-        value = json.loads((partition / "manifest.json").read_text())
+        value = json.loads((partition / SIDECAR_FILE).read_text())
     except (OSError, ValueError):
         return {}
     return value if isinstance(value, dict) else {}
