@@ -386,6 +386,12 @@ def test_the_keyframe_share_of_a_nuscenes_partition(tmp_path: Path) -> None:
     assert keyframe_fraction(tmp_path) == pytest.approx(0.5)
     pl.DataFrame([dict(rows[0], dataset="pave")]).write_parquet(tmp_path / "manifest.parquet")
     assert keyframe_fraction(tmp_path) is None
+    # in a manifest folder the dataset is a key of the path, not a column of the file
+    for dataset, expected in (("nuscenes", 0.5), ("pave", None)):
+        folder = tmp_path / "out" / f"dataset={dataset}/model=e2edriver/split=train/hz=2"
+        folder.mkdir(parents=True)
+        pl.DataFrame([{"context_frames": r["context_frames"]} for r in rows]).write_parquet(folder / "manifest.parquet")
+        assert keyframe_fraction(folder) == (pytest.approx(expected) if expected else None)
 
 
 def test_on_the_nuscenes_sample_the_2hz_grid_lands_on_keyframes_only(tmp_path: Path) -> None:

@@ -568,3 +568,9 @@ def test_a_batch_of_mixed_image_sizes_is_a_clear_error(tmp_path: Path) -> None:
     with pytest.raises(InputError, match=r"cannot batch 'images'.*shapes"):
         collate(batch)
     assert collate(ds.__getitems__([1]))["images"].shape == (1, 2, 3, 48, 64)
+
+
+def test_a_dataset_says_its_partition_contract_and_length(pave_out: Path, pave_root: Path) -> None:
+    ds = ManifestDataset(pave_out / "dataset=pave/model=tiny-ssr/split=train/hz=10", pave_root)
+    assert repr(ds) == (f"ManifestDataset('dataset=pave/model=tiny-ssr/split=train/hz=10', contract='tiny-ssr', "
+                        f"builder='tiny-ssr', len={len(ds)})")

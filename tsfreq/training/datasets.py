@@ -72,6 +72,11 @@ class _PartitionSamples:
         self.loader = FrameLoader(self.root, JpegDecoder(decoder), cache)
         self.assembler = SampleAssembler(self.builder, self.spec, self.loader, image_dtype, on_error, reuse_buffers)
 
+    def __repr__(self) -> str:
+        where = self.partition.key.path if self.partition.key is not None else str(self.partition.manifest.parent)
+        return (f"{type(self).__name__}({where!r}, contract={self.partition.contract.name!r}, "
+                f"builder={self.builder.name!r}, len={len(self)})")  # type: ignore[arg-type]
+
     def stats(self) -> dict[str, Any]:
         """Counts of this process (a DataLoader worker has its own; batches carry per-sample counts)."""
         cache = self.loader.cache

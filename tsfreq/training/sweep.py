@@ -100,9 +100,16 @@ def keyframe_fraction(partition: Path) -> float | None:
     from tsfreq.manifests.layout import MANIFEST_FILE, parse_partition, partition_out
 
     folder = Path(partition).resolve()
-    if parse_partition(folder.relative_to(partition_out(folder)).as_posix()).dataset != "nuscenes":
+    path = folder / MANIFEST_FILE
+    dataset: str | None
+    try:  # the dataset is a partition key: in the path (or, in a file outside the layout, a column)
+        dataset = parse_partition(folder.relative_to(partition_out(folder)).as_posix()).dataset
+    except (ValueError, IndexError):
+        names = pl.read_parquet_schema(path)
+        dataset = pl.read_parquet(path, columns=["dataset"])["dataset"][0] if "dataset" in names else None
+    if dataset != "nuscenes":
         return None
-    frame = pl.read_parquet(Path(partition) / MANIFEST_FILE, columns=["context_frames"])
+    frame = pl.read_parquet(path, columns=["context_frames"])
     if frame.height == 0:
         return None
     context = pl.col("context_frames")
