@@ -152,16 +152,22 @@ def run_pipeline(timeline_path: Path, out: Path) -> dict[str, Any]:
     from tsfreq.manifests.assemble import assemble
     from tsfreq.manifests.builder import iter_scene_chunks_parquet
     from tsfreq.manifests.contracts import resolve_contracts
+    from tsfreq.manifests.layout import (
+        DROPPED_FILE,
+        DROPPED_STORED,
+        MANIFEST_FILE,
+        MANIFEST_STORED,
+        partition_path,
+    )
     from tsfreq.manifests.sampling import build_frame_index, sample_anchors
     from tsfreq.manifests.validity import evaluate_frames
-    from tsfreq.schema import DROPPED, MANIFEST
 
     phase = dict.fromkeys(("read", "compute", "encode", "hash"), 0.0)
     start = time.perf_counter()
     contract = resolve_contracts(["e2edriver"])[0]
     writers = {
-        hz: (PartitionWriter(out / f"hz={hz:g}" / "manifest.parquet", MANIFEST),
-             PartitionWriter(out / f"hz={hz:g}" / "dropped.parquet", DROPPED))
+        hz: (PartitionWriter(out / partition_path("waymo", "e2edriver", "train", hz) / MANIFEST_FILE, MANIFEST_STORED),
+             PartitionWriter(out / partition_path("waymo", "e2edriver", "train", hz) / DROPPED_FILE, DROPPED_STORED))
         for hz in HZ
     }
     chunks = iter_scene_chunks_parquet(timeline_path, 50_000)
@@ -219,7 +225,8 @@ def run_build(root: Path, out: Path) -> dict[str, Any]:
         .wrap("tsfreq.manifests.builder", "_finish_partition", "finish partitions (reasons, hashes, sidecars)")
         .wrap("tsfreq.manifests.builder", "content_hash_parquet", "partition content hashing")
         .wrap("tsfreq.manifests.builder", "file_sha256", "partition file sha256")
-        .wrap("tsfreq.manifests.builder", "write_release", "release.json")
+        .wrap("tsfreq.manifests.builder", "release_record", "release.json record (reads every sidecar, sha256)")
+        .wrap("tsfreq.manifests.builder", "publish", "publish (lock held: swap stage into OUT)")
     )
     with timer.active():
         report = build_manifests(BuildOptions("waymo", list(HZ), out, root=root, models=["e2edriver"]))
@@ -230,7 +237,9 @@ def run_build(root: Path, out: Path) -> dict[str, Any]:
 
 def manifest_bytes_per_anchor(produced: Path) -> float:
     """manifest.parquet bytes over anchors, over all partitions (e2edriver only here)."""
-    files = sorted(produced.rglob("manifest.parquet"))
+    from tsfreq.manifests.layout import MANIFEST_FILE
+
+    files = sorted(produced.rglob(MANIFEST_FILE))
     rows = sum(pq.ParquetFile(f).metadata.num_rows for f in files)
     return round(sum(f.stat().st_size for f in files) / rows, 1) if rows else float("nan")
 

@@ -60,8 +60,16 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(1, str(Path(__file__).resolve().parent.parent))  # run from a checkout without installing
 from _common import emit
 
+from tsfreq.io import file_sha256
 from tsfreq.manifests.contracts import load_contracts
-from tsfreq.schema import MANIFEST
+from tsfreq.manifests.layout import (
+    MANIFEST_FILE,
+    MANIFEST_STORED,
+    SIDECAR_FILE,
+    parse_partition,
+    partition_out,
+    partition_path,
+)
 from tsfreq.training.buffers import DEFAULT_MAX_SLOTS
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
@@ -102,7 +110,11 @@ def _trajectory(steps: int, step_s: float, sign: int) -> list[dict[str, float]]:
 
 
 def write_partition(folder: Path, model: str, cameras: list[dict[str, Any]], anchors: int, dataset: str) -> Path:
-    """An e2edriver-shaped partition whose every anchor shows ``cameras`` (one frame at t)."""
+    """An e2edriver-shaped partition whose every anchor shows ``cameras`` (one frame at t).
+
+    ``folder`` is a partition path (``.../dataset=<d>/model=<m>/split=<s>/hz=<f>``): the keys
+    live there and in the sidecar, not in the file (:data:`~tsfreq.manifests.layout.MANIFEST_STORED`).
+    """
     contract = load_contracts()[model]
     history = list(reversed(_trajectory(contract.history_steps, contract.history_step_s, -1)))
     future = [{**p, "dt_s": p["dt_s"] + contract.future_step_s, "x": p["x"] + 10.0 * contract.future_step_s}
@@ -111,8 +123,7 @@ def write_partition(folder: Path, model: str, cameras: list[dict[str, Any]], anc
     for i in range(anchors):
         t_us = 1_000_000 + i * 100_000
         rows.append({
-            "sample_id": f"{dataset}/bench/{t_us}", "dataset": dataset, "split": "train", "scene_id": "bench",
-            "model": model, "hz": 10.0, "replica": 0, "phase_s": 0.0, "grid_t_us": t_us, "snap_error_us": 0,
+            "sample_id": f"{dataset}/bench/{t_us}", "scene_id": "bench", "replica": 0, "phase_s": 0.0, "grid_t_us": t_us, "snap_error_us": 0,
             "frame": i, "t_us": t_us, "source_id": str(i),
             "context_frames": [{"offset_s": 0.0, "frame": i, "t_us": t_us,
                                 "cameras": [{**c, "t_us": t_us} for c in cameras]}],
@@ -121,9 +132,10 @@ def write_partition(folder: Path, model: str, cameras: list[dict[str, Any]], anc
             "x": None, "y": None, "yaw": None,
         })
     folder.mkdir(parents=True, exist_ok=True)
-    pq.write_table(pa.Table.from_pylist(rows, schema=MANIFEST), folder / "manifest.parquet")
-    (folder / "manifest.json").write_text(json.dumps({"contract": contract.as_record(),
-                                                      "partition": {"model": model, "dataset": dataset}}))
+    key = parse_partition(folder.relative_to(partition_out(folder)).as_posix())
+    pq.write_table(pa.Table.from_pylist(rows, schema=MANIFEST_STORED), folder / MANIFEST_FILE)
+    (folder / SIDECAR_FILE).write_text(json.dumps({"contract": contract.as_record(), "partition": key.as_record(),
+                                                   "files": {MANIFEST_FILE: file_sha256(folder / MANIFEST_FILE)}}))
     return folder
 
 
@@ -301,14 +313,20 @@ def epoch_anchors(rows: int, bare_fps: float, frames_per_anchor: int) -> int:
 
 
 def lengthened(partition: Path, anchors: int, out: Path) -> Path:
-    """A copy of ``partition`` whose rows repeat until there are at least ``anchors`` (one long epoch)."""
-    table = pq.read_table(partition / "manifest.parquet")
+    """A copy of ``partition`` whose rows repeat until there are at least ``anchors`` (one long epoch).
+
+    ``out`` is a partition path too; the copied sidecar records the new file's sha256, so the
+    Dataset's file check passes on the copy.
+    """
+    table = pq.ParquetFile(partition / MANIFEST_FILE).read()  # the stored columns only (no keys from the path)
     if table.num_rows >= anchors or table.num_rows == 0:
         return partition
     copies = math.ceil(anchors / table.num_rows)
     out.mkdir(parents=True, exist_ok=True)
-    pq.write_table(pa.concat_tables([table] * copies), out / "manifest.parquet")
-    (out / "manifest.json").write_bytes((partition / "manifest.json").read_bytes())
+    pq.write_table(pa.concat_tables([table] * copies), out / MANIFEST_FILE)
+    sidecar = json.loads((partition / SIDECAR_FILE).read_text())
+    sidecar["files"] = {**sidecar.get("files", {}), MANIFEST_FILE: file_sha256(out / MANIFEST_FILE)}
+    (out / SIDECAR_FILE).write_text(json.dumps(sidecar))
     return out
 
 
@@ -340,7 +358,7 @@ def throughput(name: str, partition: Path, root: Path, blobs: list[bytes], repea
 
     original_rows = _rows(partition)
     frames_per_anchor = max(1, len(blobs) // max(1, original_rows))
-    layout_root = next((p.parent for p in partition.parents if p.name.startswith("dataset=")), partition.parent)
+    layout_root = partition_out(partition)
     rows = []
     for size, spec_name, reduction, batch in SIZES:
         spec = ImageSpec(scale=1.0) if spec_name == "full" else IMAGE_SPECS[spec_name]
@@ -400,7 +418,7 @@ def throughput(name: str, partition: Path, root: Path, blobs: list[bytes], repea
 
 
 def _rows(partition: Path) -> int:
-    return int(pq.ParquetFile(partition / "manifest.parquet").metadata.num_rows)
+    return int(pq.ParquetFile(partition / MANIFEST_FILE).metadata.num_rows)
 
 
 # --------------------------------------------------------------------------- sources
@@ -420,7 +438,7 @@ def waymo_source(tmp: Path, anchors: int) -> tuple[Path, Path, list[bytes]] | No
                                                         "side_right")[n % 5],
                         "uri": WAYMO_RECORD.name, "t_us": 0, "width": w, "height": h, "byte_offset": offset,
                         "byte_length": length})
-    part = write_partition(tmp / "waymo" / "dataset=waymo/model=e2edriver/split=train/hz=10", "e2edriver", cameras,
+    part = write_partition(tmp / "waymo" / partition_path("waymo", "e2edriver", "train", 10.0), "e2edriver", cameras,
                            anchors, "waymo")
     blobs = [data[offset : offset + length] for _ in range(anchors) for offset, length in ranges]
     return part, WAYMO_RECORD.parent, blobs
@@ -441,7 +459,7 @@ def pave_source(out: Path, root: Path | None = None) -> tuple[Path, Path, list[b
     from tsfreq.training.anchors import AnchorTable, open_partition
 
     root = root or bundled_root("pave")
-    part = out / "dataset=pave/model=e2edriver/split=train/hz=10"
+    part = out / partition_path("pave", "e2edriver", "train", 10.0)
     table = AnchorTable(open_partition(part).read())
     blobs = [(root / c.uri).read_bytes() for i in range(len(table)) for f in table.anchor(i).context_frames
              for c in f.cameras]
@@ -487,7 +505,7 @@ def cache_rates(out: Path) -> list[dict[str, Any]]:
     rows = []
     for model in ("e2edriver", "tiny-ssr", "autovla"):
         for hz in ("2", "10"):
-            part = out / f"dataset=pave/model={model}/split=train/hz={hz}"
+            part = out / partition_path("pave", model, "train", hz)
             table = AnchorTable(open_partition(part).read())
             refs = [(c.uri, c.byte_offset) for i in range(len(table)) for f in
                     (*table.anchor(i).context_frames, table.anchor(i).recon_frame) if f is not None

@@ -39,9 +39,10 @@ HZ = 10.0
 
 def _batches(out: Path, root: Path, model: str, count: int) -> tuple[list[dict[str, Any]], float]:
     """``count`` batches of the model's contract and the loader's samples/s decoding them."""
+    from tsfreq.manifests.layout import partition_path
     from tsfreq.training.datasets import ManifestDataset, collate
 
-    ds = ManifestDataset(out / f"dataset=pave/model={model}/split=train/hz=10", root)
+    ds = ManifestDataset(out / partition_path("pave", model, "train", HZ), root)
     n = len(ds)
     index = [[(i * BATCH + j) % n for j in range(BATCH)] for i in range(count)]
     start = time.perf_counter()
@@ -121,7 +122,7 @@ def main() -> None:
         }
         print(f"{m:<15}{params / 1e6:>9.2f}M" + "".join(f"{by_threads[t]:>13.1f}" for t in thread_counts)
               + f"{loader_rate:>12.1f}{best / loader_rate:>13.3f}")
-    emit("models", figures)
+    emit("models", figures, quick=args.quick)
 
 
 if __name__ == "__main__":

@@ -179,7 +179,7 @@ def child_breakdown(root: Path, out: Path) -> dict[str, Any]:
         .wrap("tsfreq.adapters.nuscenes", "file_sha256", "input sha256, summed over files (beside the scans)")
         .wrap("tsfreq.timeline", "write_index", "write step (all of it)")
         .wrap("tsfreq.timeline", "write_parquet", "timeline + poses Parquet write")
-        .wrap("tsfreq.hashing", "content_hash", "content hashing (timeline + poses)")
+        .wrap("tsfreq.timeline", "content_hash", "content hashing (timeline + poses)")
         .wrap("tsfreq.timeline", "file_sha256", "output file sha256")
     )
     with timer.active():

@@ -56,7 +56,7 @@ from _common import (
 HZ = (2.0, 4.0, 6.0, 8.0, 10.0)
 ROLES = ("front", "front_left", "front_right", "side_left", "side_right", "rear_left", "rear", "rear_right")
 NAMES = ("FRONT", "FRONT_LEFT", "FRONT_RIGHT", "SIDE_LEFT", "SIDE_RIGHT", "REAR_LEFT", "REAR", "REAR_RIGHT")
-GENERATOR_VERSION = 1
+GENERATOR_VERSION = 2  # 2: the layout of tsfreq.manifests.layout (keys in the path only, _ files)
 
 
 def synthetic_timeline(first_scene: int, scenes: int, seconds: float = 20.0, rate: float = 10.0,
@@ -158,16 +158,25 @@ def build_folder(out: Path, scenes: int, chunk_scenes: int) -> dict[str, Any]:
     from tsfreq.hashing import content_hash_parquet
     from tsfreq.io import PartitionWriter, atomic_write_json, file_sha256
     from tsfreq.manifests.assemble import assemble
-    from tsfreq.manifests.builder import partition_path, write_release
+    from tsfreq.manifests.builder import write_release
     from tsfreq.manifests.contracts import resolve_contracts
+    from tsfreq.manifests.layout import (
+        DROPPED_FILE,
+        DROPPED_STORED,
+        MANIFEST_FILE,
+        MANIFEST_STORED,
+        PARQUET_FILES,
+        SIDECAR_FILE,
+        partition_path,
+    )
     from tsfreq.manifests.sampling import build_frame_index, canonical_hz, sample_anchors
     from tsfreq.manifests.validity import evaluate_frames
-    from tsfreq.schema import DROPPED, MANIFEST, MANIFEST_SCHEMA_VERSION, TIMELINE_SCHEMA_VERSION
+    from tsfreq.schema import MANIFEST_SCHEMA_VERSION, TIMELINE_SCHEMA_VERSION
 
     contract = resolve_contracts(["e2edriver"])[0]
     rels = {hz: partition_path("waymo", contract.name, "train", hz) for hz in HZ}
-    writers = {hz: (PartitionWriter(out / rel / "manifest.parquet", MANIFEST),
-                    PartitionWriter(out / rel / "dropped.parquet", DROPPED)) for hz, rel in rels.items()}
+    writers = {hz: (PartitionWriter(out / rel / MANIFEST_FILE, MANIFEST_STORED),
+                    PartitionWriter(out / rel / DROPPED_FILE, DROPPED_STORED)) for hz, rel in rels.items()}
     frames = 0
     for first in range(0, scenes, chunk_scenes):
         chunk = synthetic_timeline(first, min(chunk_scenes, scenes - first))
@@ -188,16 +197,16 @@ def build_folder(out: Path, scenes: int, chunk_scenes: int) -> dict[str, Any]:
               "timeline_content_hash": None}
     for hz, rel in rels.items():
         folder = out / rel
-        reasons = pq.read_table(folder / "dropped.parquet", columns=["reason"])["reason"].value_counts().to_pylist()
-        atomic_write_json(folder / "manifest.json", {
+        reasons = pq.read_table(folder / DROPPED_FILE, columns=["reason"])["reason"].value_counts().to_pylist()
+        atomic_write_json(folder / SIDECAR_FILE, {
             "tsfreq_version": __version__, "manifest_schema_version": MANIFEST_SCHEMA_VERSION,
             "timeline_schema_version": TIMELINE_SCHEMA_VERSION,
             "partition": {"dataset": "waymo", "model": contract.name, "split": "train", "hz": canonical_hz(hz)},
             "rows": writers[hz][0].rows, "dropped_rows": writers[hz][1].rows,
             "dropped_by_reason": {r["values"]: r["counts"] for r in sorted(reasons, key=lambda r: r["values"])},
-            "content_hash": content_hash_parquet(folder / "manifest.parquet"),
-            "dropped_content_hash": content_hash_parquet(folder / "dropped.parquet"),
-            "files": {name: file_sha256(folder / name) for name in ("manifest.parquet", "dropped.parquet")},
+            "content_hash": content_hash_parquet(folder / MANIFEST_FILE),
+            "dropped_content_hash": content_hash_parquet(folder / DROPPED_FILE),
+            "files": {name: file_sha256(folder / name) for name in PARQUET_FILES},
             "options": {"benchmark": "bench_stats"}, "contract": contract.as_record(), "inputs": inputs,
         })
     write_release(out)
@@ -219,24 +228,30 @@ def measure_stats(out: Path) -> dict[str, float]:
 
 
 def _files(out: Path, name: str) -> str:
-    release = json.loads((out / "release.json").read_text())
+    from tsfreq.manifests.layout import RELEASE_FILE
+
+    release = json.loads((out / RELEASE_FILE).read_text())
     return "[" + ", ".join(f"'{out / p['path'] / name}'" for p in release["partitions"]) + "]"
 
 
 def stats_columns() -> dict[str, list[str]]:
-    """Columns of the manifest and dropped schemas that stats.sql names (comments left out).
+    """Columns of the manifest and dropped schemas that stats.sql names (comments left out), per file.
 
-    A name in the SQL is not proof the column is read, so the scan over them is, if anything,
-    a slightly high floor; it never leaves out a column the statistics need.
+    The partition keys come from the path (hive partitioning), as ``open_stats`` reads them;
+    the other columns from the files (:data:`~tsfreq.manifests.layout.MANIFEST_STORED`,
+    :data:`~tsfreq.manifests.layout.DROPPED_STORED`). A name in the SQL is not proof the column
+    is read, so the scan over them is, if anything, a slightly high floor; it never leaves out
+    a column the statistics need.
     """
     import re
 
+    from tsfreq.manifests.layout import DROPPED_FILE, DROPPED_STORED, KEYS, MANIFEST_FILE, MANIFEST_STORED
     from tsfreq.manifests.stats import stats_sql
-    from tsfreq.schema import DROPPED, MANIFEST
 
     words = set(re.findall(r"[A-Za-z_][A-Za-z0-9_]*", re.sub(r"--[^\n]*", "", stats_sql())))
-    return {"manifest.parquet": [c for c in MANIFEST.names if c in words],
-            "dropped.parquet": [c for c in DROPPED.names if c in words]}
+    keys = [k for k in KEYS if k in words]
+    return {MANIFEST_FILE: keys + [c for c in MANIFEST_STORED.names if c in words],
+            DROPPED_FILE: keys + [c for c in DROPPED_STORED.names if c in words]}
 
 
 def measure_scan(out: Path) -> dict[str, Any]:
@@ -248,7 +263,8 @@ def measure_scan(out: Path) -> dict[str, Any]:
     start = time.perf_counter()
     for name, names in columns.items():
         hashed = ", ".join(f'max(hash("{c}"))' for c in names)
-        con.execute(f"SELECT count(*), {hashed} FROM read_parquet({_files(out, name)})").fetchone()
+        con.execute(f"SELECT count(*), {hashed} FROM read_parquet({_files(out, name)}, hive_partitioning = true)"
+                    ).fetchone()
     return {"seconds": time.perf_counter() - start, "columns": columns}
 
 
@@ -256,11 +272,13 @@ def measure_count(out: Path) -> dict[str, float]:
     """Timed: a bare DuckDB count(*) over the same manifest and dropped files (footers only)."""
     import duckdb
 
+    from tsfreq.manifests.layout import DROPPED_FILE, MANIFEST_FILE
+
     con = duckdb.connect(":memory:")
     start = time.perf_counter()
     rows = con.execute(
-        f"SELECT (SELECT count(*) FROM read_parquet({_files(out, 'manifest.parquet')}, hive_partitioning = true))"
-        f" + (SELECT count(*) FROM read_parquet({_files(out, 'dropped.parquet')}, hive_partitioning = true))"
+        f"SELECT (SELECT count(*) FROM read_parquet({_files(out, MANIFEST_FILE)}, hive_partitioning = true))"
+        f" + (SELECT count(*) FROM read_parquet({_files(out, DROPPED_FILE)}, hive_partitioning = true))"
     ).fetchone()
     return {"seconds": time.perf_counter() - start, "rows": rows[0] if rows else 0}
 

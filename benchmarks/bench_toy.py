@@ -5,7 +5,10 @@ rendered synthetic anchors, per width; the median of ``--repeats`` runs. Overhea
 share of the training loop's wall time spent outside forward + loss + backward +
 optimizer step (batch assembly, bookkeeping, progress), from the same runs.
 
-    python benchmarks/bench_toy.py [--steps 20] [--repeats 3] [--threads 2]
+    python benchmarks/bench_toy.py [--steps 20] [--repeats 3] [--threads 2] [--quick]
+
+``--quick`` (a smoke run: 5 steps, 2 repeats, widths 16 and 48) writes
+``results/toy.quick.json`` instead of ``results/toy.json``.
 """
 
 from __future__ import annotations
@@ -35,7 +38,10 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--widths", default="16,48,64")
+    parser.add_argument("--quick", action="store_true", help="smoke run: 5 steps, 2 repeats, widths 16,48")
     args = parser.parse_args()
+    if args.quick:
+        args.steps, args.repeats, args.widths = 5, 2, "16,48"
     torch.set_num_threads(args.threads)
     widths = [int(w) for w in args.widths.split(",")]
     with tempfile.TemporaryDirectory() as tmp:
@@ -65,7 +71,7 @@ def main() -> None:
         "threads": args.threads, "batch_size": 32, "steps": args.steps, "repeats": args.repeats, "raster": size,
         "widths": {str(r["width"]): {k: v for k, v in r.items() if k != "width"} for r in rows},
         "max_overhead_fraction": max(r["overhead_fraction"] for r in rows),
-    })
+    }, quick=args.quick)
 
 
 if __name__ == "__main__":

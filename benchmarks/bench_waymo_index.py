@@ -54,8 +54,9 @@ from _common import (
     tsfreq_argv,
 )
 
-from tsfreq.adapters import IndexOptions, IndexResult, waymo, waymo_fixture
+from tsfreq.adapters import IndexOptions, waymo, waymo_fixture
 from tsfreq.tfrecord import masked_crc32c
+from tsfreq.timeline import IndexResult
 
 TARGET_READ_FRACTION = 0.02
 
