@@ -370,10 +370,18 @@ class CallTimer:
         return timed
 
     def record(self) -> dict[str, Any]:
-        """Seconds and calls per label, in the order the labels were wrapped."""
+        """Seconds and calls per label, in the order the labels were wrapped.
+
+        ``uncalled_hooks`` names the functions that were wrapped but never called: a function
+        the library still defines but no longer calls (or calls through another name, such as
+        a module that imported it by name) times nothing, which would otherwise pass unseen.
+        """
         order = [label for _, _, label in self._targets if label in self.seconds]
+        missing = set(self.missing)
         return {
             "seconds": {label: round(self.seconds[label], 3) for label in order},
             "calls": {label: self.calls[label] for label in order},
             "missing_hooks": self.missing,
+            "uncalled_hooks": [f"{module}.{attr}" for module, attr, label in self._targets
+                               if label not in self.calls and f"{module}.{attr}" not in missing],
         }

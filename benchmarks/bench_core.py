@@ -406,6 +406,7 @@ def part_b(tmp: Path, sequences: int, rounds: int) -> dict[str, Any]:
         "build_imports_s": field_spread(runs["in_process"], "import_seconds"),
         "build_phases_s": {label: spread(values) for label, values in phases.items()},
         "missing_hooks": runs["in_process"][0]["phases"]["missing_hooks"],
+        "uncalled_hooks": runs["in_process"][0]["phases"].get("uncalled_hooks", []),
         "floor_copy_process_s": field_spread(runs["copy"], "process_seconds"),
         "floor_copy_in_process_s": field_spread(runs["copy"], "seconds"),
         "floor_encode_in_process_s": field_spread(runs["encode"], "seconds"),
@@ -443,6 +444,8 @@ def report(a: dict[str, Any] | None, b: dict[str, Any] | None) -> None:
             print(f"{'  ' + label:58}{fmt_spread(values):>22}")
         if b["missing_hooks"]:
             print(f"  not timed (functions no longer there): {', '.join(b['missing_hooks'])}")
+        if b.get("uncalled_hooks"):
+            print(f"  wrapped but never called (a stale hook): {', '.join(b['uncalled_hooks'])}")
         print(f"{'floor: raw read of the shards + copy of the output':58}{fmt_spread(b['floor_copy_in_process_s']):>22}")
         print(f"{'floor: encode of the same output rows':58}{fmt_spread(b['floor_encode_in_process_s']):>22}")
         print(f"{'start-up: python -c import tsfreq.cli':58}{fmt_spread(b['startup_import_tsfreq_cli_s']):>22}")

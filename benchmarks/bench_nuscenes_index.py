@@ -363,6 +363,8 @@ def report(figures: dict[str, Any]) -> None:
     print(f"  {label:70}{b['input_sha256_alone_seconds']:8.2f} s")
     if b["phases"]["missing_hooks"]:
         print(f"  not timed (functions no longer there): {', '.join(b['phases']['missing_hooks'])}")
+    if b["phases"].get("uncalled_hooks"):
+        print(f"  wrapped but never called (a stale hook): {', '.join(b['phases']['uncalled_hooks'])}")
 
 
 def main() -> None:
