@@ -179,7 +179,7 @@ def child_breakdown(root: Path, out: Path) -> dict[str, Any]:
         .wrap("tsfreq.adapters.nuscenes", "file_sha256", "input sha256, summed over files (beside the scans)")
         .wrap("tsfreq.timeline", "write_index", "write step (all of it)")
         .wrap("tsfreq.timeline", "write_parquet", "timeline + poses Parquet write")
-        .wrap("tsfreq.hashing", "content_hash", "content hashing (timeline + poses)")
+        .wrap("tsfreq.timeline", "content_hash", "content hashing (timeline + poses)")
         .wrap("tsfreq.timeline", "file_sha256", "output file sha256")
     )
     with timer.active():
@@ -363,6 +363,8 @@ def report(figures: dict[str, Any]) -> None:
     print(f"  {label:70}{b['input_sha256_alone_seconds']:8.2f} s")
     if b["phases"]["missing_hooks"]:
         print(f"  not timed (functions no longer there): {', '.join(b['phases']['missing_hooks'])}")
+    if b["phases"].get("uncalled_hooks"):
+        print(f"  wrapped but never called (a stale hook): {', '.join(b['phases']['uncalled_hooks'])}")
 
 
 def main() -> None:
