@@ -17,7 +17,18 @@ import typer
 from rich.table import Table
 
 from tsfreq import __version__
-from tsfreq.commands.shell import console, emit_json, error_line, missing_extra, out_console, run_guarded
+from tsfreq.commands.shell import (
+    build_progress,
+    check_out_folder,
+    console,
+    emit_json,
+    error_line,
+    missing_extra,
+    out_console,
+    parse_hz_text,
+    progress_enabled,
+    run_guarded,
+)
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="Temporal sampling frequency for E2E driving data.")
 
@@ -83,6 +94,11 @@ OptionOpt = Annotated[
 ]
 CrcOpt = Annotated[str | None, typer.Option("--crc", help="Waymo: header (default; never reads JPEGs) or full")]
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print machine-readable JSON")]
+OutOpt = Annotated[Path, typer.Option("--out", help="Output folder (default ./tsfreq-out)")]
+DEFAULT_OUT = Path("tsfreq-out")
+"""Never the checkout's ``manifests/`` folder, which holds the committed golden cards."""
+QuietOpt = Annotated[bool, typer.Option("--quiet", "-q", help="No progress display")]
+WideOpt = Annotated[bool, typer.Option("--wide", help="All columns (the default view fits 80 columns)")]
 FollowSymlinksOpt = Annotated[
     bool, typer.Option("--follow-symlinks", help="Allow symbolic links below the root that stay inside it")
 ]
@@ -91,7 +107,7 @@ FollowSymlinksOpt = Annotated[
 @app.command()
 def index(
     dataset: DatasetOpt,
-    out: Annotated[Path, typer.Option("--out", help="Output folder")] = Path("manifests"),
+    out: OutOpt = DEFAULT_OUT,
     root: RootOpt = None,
     split_file: SplitFileOpt = None,
     val_fraction: ValFractionOpt = 0.2,
@@ -101,20 +117,24 @@ def index(
     crc: CrcOpt = None,
     option: OptionOpt = None,
     follow_symlinks: FollowSymlinksOpt = False,
+    quiet: QuietOpt = False,
     as_json: JsonOpt = False,
 ) -> None:
     """Read a native dataset into OUT/timeline/dataset=<d>/ (timeline, poses, index.json)."""
 
     def work() -> dict[str, Any]:
         from tsfreq.adapters import index_dataset
+        from tsfreq.adapters.base import index_progress
         from tsfreq.io import replace_dir, staging_dir
         from tsfreq.sample_data import bundled_root
         from tsfreq.timeline import timeline_dir, write_index
 
+        check_out_folder(out)
         options = _index_options(split_file, val_fraction, workers, on_corrupt, gap_s, crc, option)
         options.follow_symlinks = follow_symlinks
         dataset_root = root if root is not None else bundled_root(dataset)
-        result = index_dataset(dataset, dataset_root, options)
+        with build_progress(progress_enabled(quiet, as_json)) as shown, index_progress(shown.index_hook):
+            result = index_dataset(dataset, dataset_root, options)
         with staging_dir(out) as stage:
             record = write_index(result, stage / "timeline", {"index": options.as_record()})
             replace_dir(stage / "timeline", timeline_dir(out, dataset))
@@ -137,7 +157,7 @@ def build_manifest(
     dataset: DatasetOpt,
     hz: Annotated[str | None, typer.Option("--hz", help="e.g. 2,4,8 or 7.5 or 2,4,...,20 (default: the study's sweep)")] = None,
     model: Annotated[list[str] | None, typer.Option("--model", "-m", help="Contract(s); repeat or comma-separate")] = None,
-    out: Annotated[Path, typer.Option("--out", help="Output folder")] = Path("manifests"),
+    out: OutOpt = DEFAULT_OUT,
     root: RootOpt = None,
     phase: Annotated[float, typer.Option("--phase", help="Grid offset in seconds, in [0, 1/f)")] = 0.0,
     phases: Annotated[int, typer.Option("--phases", help="Build N phase-shifted replicas")] = 1,
@@ -154,20 +174,23 @@ def build_manifest(
     timeline: Annotated[Path | None, typer.Option("--timeline", help="Build from this stored timeline folder (from `tsfreq index`) instead of the inputs")] = None,
     strict: Annotated[bool, typer.Option("--strict", help="An empty partition or a low kept share is an error")] = False,
     clean: Annotated[bool, typer.Option("--clean", help="Remove this dataset's partitions the build does not produce")] = False,
+    quiet: QuietOpt = False,
+    wide: WideOpt = False,
     as_json: JsonOpt = False,
 ) -> None:
     """Build one verified manifest per (model, split, frequency) under OUT.
 
     Partitions of other models, frequencies and datasets already in OUT are kept.
     """
-    from rich.progress import Progress
 
     def work() -> Any:
         from tsfreq.adapters import dataset_info
-        from tsfreq.manifests.builder import BuildOptions, build_manifests, parse_hz
+        from tsfreq.adapters.base import index_progress
+        from tsfreq.manifests.builder import BuildOptions, build_manifests
 
+        check_out_folder(out)
         info = dataset_info(dataset)
-        freqs = parse_hz(hz) if hz is not None else list(info.default_sweep_hz)
+        freqs = parse_hz_text(hz) if hz is not None else list(info.default_sweep_hz)
         models = [m.strip() for item in (model or []) for m in item.split(",") if m.strip()] or None
         options = BuildOptions(
             dataset=dataset, hz=[float(f) for f in freqs], out=out, root=root, models=models, phase_s=phase,
@@ -175,9 +198,8 @@ def build_manifest(
             index=_index_options(split_file, val_fraction, workers, on_corrupt, gap_s, crc, option),
             strict=strict, clean=clean, timeline=timeline,
         )
-        with Progress(console=console, transient=True, disable=as_json) as bar:
-            task = bar.add_task(f"building {dataset}", total=None)
-            return build_manifests(options, progress=lambda s: bar.advance(task))
+        with build_progress(progress_enabled(quiet, as_json)) as shown, index_progress(shown.index_hook):
+            return build_manifests(options, progress=shown.partition)
 
     report = run_guarded(work)
     for note in report.notes:
@@ -192,11 +214,18 @@ def build_manifest(
             "notes": report.notes,
         })
         return
-    table = Table(title=f"{report.dataset}: {report.frames} frames, {report.scenes} scenes, native {report.native_hz:.2f} Hz")
-    for col in ("model", "split", "hz", "anchors", "dropped", "content hash"):
-        table.add_column(col, justify="right" if col in ("hz", "anchors", "dropped") else "left")
+    table = Table(title=f"{report.dataset}: {report.frames} frames, {report.scenes} scenes, "
+                  f"native {report.native_hz:.2f} Hz")
+    columns = ["model", "split", "hz", "anchors", "dropped"] + (["dropped by reason", "content hash"] if wide else [])
+    for col in columns:
+        table.add_column(col, justify="right" if col in ("hz", "anchors", "dropped") else "left",
+                         overflow="fold")
     for p in report.partitions:
-        table.add_row(p.model, p.split, p.hz, str(p.rows), str(p.dropped_rows), p.content_hash[:16])
+        cells = [p.model, p.split, p.hz, str(p.rows), str(p.dropped_rows)]
+        if wide:
+            reasons = ", ".join(f"{k}={v}" for k, v in sorted(p.dropped_by_reason.items())) or "–"
+            cells += [reasons, p.content_hash]
+        table.add_row(*cells)
     out_console.print(table)
     if report.skipped:
         out_console.print("skipped while indexing: " + ", ".join(f"{k}={v}" for k, v in sorted(report.skipped.items())))
@@ -238,6 +267,7 @@ def verify(
 def sample_data(
     dataset: DatasetOpt,
     out: Annotated[Path, typer.Option("--out", help="Where to write the sample")] = Path("sample-data"),
+    as_json: JsonOpt = False,
 ) -> None:
     """Write the bundled sample of DATASET in its native layout under OUT."""
 
@@ -247,7 +277,10 @@ def sample_data(
         return write_sample(dataset, out)
 
     path = run_guarded(work)
-    out_console.print(f"wrote the {dataset} sample to {path}")
+    if as_json:
+        emit_json({"dataset": dataset, "path": str(path)})
+        return
+    out_console.print(f"wrote the {dataset} sample to {path}", highlight=False, soft_wrap=True)
 
 
 @app.command()

@@ -20,6 +20,9 @@ in :meth:`Adapter.index`:
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from contextvars import ContextVar
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar
@@ -32,6 +35,32 @@ from tsfreq.adapters import IndexOptions, IndexResult
 from tsfreq.adapters.options import AdapterOptions
 from tsfreq.errors import OptionError
 from tsfreq.splits import assign_splits, check_split_assignment
+
+ProgressHook = Callable[[str, int, "int | None", int], None]
+"""``hook(stage, done, total, frames)``: a stage of indexing, files done of total (None: unknown), frames read."""
+
+_PROGRESS: ContextVar[ProgressHook | None] = ContextVar("tsfreq_index_progress", default=None)
+
+
+@contextmanager
+def index_progress(hook: ProgressHook | None) -> Iterator[None]:
+    """Send indexing progress to ``hook`` while the block runs (the CLI's progress bar).
+
+    A context rather than an option, so the recorded :class:`IndexOptions` (and with them
+    the manifests' bytes) do not change; adapters report per file or shard, never per row.
+    """
+    token = _PROGRESS.set(hook)
+    try:
+        yield
+    finally:
+        _PROGRESS.reset(token)
+
+
+def report_progress(stage: str, done: int = 0, total: int | None = None, frames: int = 0) -> None:
+    """Tell the active :func:`index_progress` hook (if any) where indexing stands; cheap when none is."""
+    hook = _PROGRESS.get()
+    if hook is not None:
+        hook(stage, done, total, frames)
 
 
 class Skips:
@@ -108,12 +137,17 @@ class Adapter(ABC):
     def index(self, root: Path, options: IndexOptions) -> IndexResult:
         """Native files under ``root`` -> IndexResult (timeline, poses, fingerprint, skips, notes)."""
         settings = self.settings(options)
+        report_progress("finding inputs")
         inputs = self.discover(Path(root), options, settings)
         skip = Skips()
+        report_progress("reading")
         frames = self.read(inputs, options, settings, skip)
+        report_progress("assigning splits", frames=frames.table.num_rows)
         table, poses, notes = assign_split_column(frames, options, settings, skip)
         skip("ego_values_nan_as_null", _nan_count(table))  # the timeline tail stores them as null
+        report_progress("checking the timeline", frames=table.num_rows)
         timeline = self.finalize(table, frames.origin)
+        report_progress("indexed", frames=timeline.num_rows)
         return IndexResult(
             dataset=self.name,
             timeline=timeline,

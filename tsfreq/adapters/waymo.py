@@ -60,7 +60,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from tsfreq.adapters import IndexOptions, IndexResult
-from tsfreq.adapters.base import Adapter, Frames, Skips
+from tsfreq.adapters.base import Adapter, Frames, Skips, report_progress
 from tsfreq.adapters.options import SPLIT_MODES, AdapterOptions, option
 from tsfreq.errors import InputError
 from tsfreq.paths import Confinement, open_regular
@@ -768,10 +768,24 @@ def _estimated_records(task: ShardTask) -> int:
 
 def index_shards(tasks: list[ShardTask], workers: int) -> list[ShardIndex]:
     """Index shards serially (one worker) or in a process pool, results in task order."""
+    done: list[ShardIndex] = []
+    frames = 0
+
+    def step(shard: ShardIndex) -> None:
+        nonlocal frames
+        done.append(shard)
+        frames += shard.table.num_rows
+        report_progress("reading shards", len(done), len(tasks), frames)
+
+    report_progress("reading shards", 0, len(tasks), 0)
     if workers == 1 or len(tasks) == 1:
-        return [index_shard(task) for task in tasks]
+        for task in tasks:
+            step(index_shard(task))
+        return done
     with ProcessPoolExecutor(max_workers=min(workers, len(tasks)), mp_context=_pool_context()) as pool:
-        return list(pool.map(index_shard, tasks))
+        for shard in pool.map(index_shard, tasks):
+            step(shard)
+    return done
 
 
 def _scene_codes(frames: pa.Table) -> tuple[np.ndarray, np.ndarray]:

@@ -43,6 +43,7 @@ def register(app: typer.Typer) -> None:
     def models(
         preset: Annotated[str | None, typer.Option("--preset", help="Only this preset (e.g. study, cpu)")] = None,
         as_json: Annotated[bool, typer.Option("--json", help="Print machine-readable JSON")] = False,
+        wide: Annotated[bool, typer.Option("--wide", help="Also each model's contract, options and description")] = False,
     ) -> None:
         """List the registered models with each preset's parameter count (and the study's figure)."""
         from rich.table import Table
@@ -54,15 +55,22 @@ def register(app: typer.Typer) -> None:
             emit_json(rows)
             return
         table = Table(title="models")
-        for col in ("model", "preset", "parameters", "study", "deviation"):
+        columns = ["model", "preset", "parameters", "study", "deviation"] + (["options"] if wide else [])
+        for col in columns:
             table.add_column(col, justify="right" if col in ("parameters", "study", "deviation") else "left",
-                             no_wrap=True)
+                             no_wrap=col != "options")
         for row in rows:
             target, dev = row["study_parameters"], row["deviation"]
-            table.add_row(row["model"], row["preset"], f"{row['parameters'] / 1e6:.2f} M",
-                          "" if target is None else f"{target / 1e6:.0f} M",
-                          "" if dev is None else f"{dev * 100:+.1f} %")
+            cells = [row["model"], row["preset"], f"{row['parameters'] / 1e6:.2f} M",
+                     "" if target is None else f"{target / 1e6:.0f} M", "" if dev is None else f"{dev * 100:+.1f} %"]
+            if wide:
+                cells.append(", ".join(f"{k}={v}" for k, v in sorted(row["options"].items())) or "–")
+            table.add_row(*cells)
         out_console.print(table)
+        if not wide:
+            out_console.print("study: the study's parameter count; --wide: options, contracts, descriptions",
+                              highlight=False)
+            return
         described = {r["model"]: (r["contract"], r["description"]) for r in rows}
         for name, (contract, description) in described.items():
             out_console.print(f"[bold]{name}[/] (contract {contract}): {description}", highlight=False,

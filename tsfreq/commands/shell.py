@@ -10,8 +10,12 @@ naming the extra to install and exits 2, instead of a traceback.
 from __future__ import annotations
 
 import json
+import re
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, TypeVar
 
 import typer
@@ -72,3 +76,105 @@ def run_guarded(fn: Callable[[], T]) -> T:
             raise
         error_line(advice)
         raise typer.Exit(2) from None
+
+
+@dataclass
+class BuildProgress:
+    """A rich progress display for ``index`` and ``build-manifest``: stage, counts, elapsed and ETA.
+
+    ``index_hook`` takes the adapters' ``(stage, files done, files total, frames)`` reports
+    (:func:`tsfreq.adapters.base.index_progress`); ``partition`` takes the builder's
+    per-partition summaries. Does nothing when disabled (``--quiet``, ``--json``, or
+    standard error is not a terminal).
+    """
+
+    progress: Any = None
+    task: Any = None
+    partitions: int = 0
+    rows: int = 0
+    frames: int = 0
+    stages: list[str] = field(default_factory=list)
+
+    def index_hook(self, stage: str, done: int, total: int | None, frames: int) -> None:
+        self.frames = max(self.frames, frames)
+        self.stages.append(stage)
+        if self.progress is None:
+            return
+        label = f"indexing: {stage}" + (f", {self.frames:,} frames" if self.frames else "")
+        if total is None:  # a stage of the shared tail: keep the file counts shown so far
+            self.progress.update(self.task, description=label)
+        else:
+            self.progress.update(self.task, description=label, completed=done, total=total)
+
+    def partition(self, summary: Any) -> None:
+        self.partitions += 1
+        self.rows += int(getattr(summary, "rows", 0))
+        self.stages.append("partition")
+        if self.progress is None:
+            return
+        self.progress.update(self.task, description=f"writing: {self.partitions} partitions "
+                             f"({self.rows:,} anchors), last {getattr(summary, 'path', '')}",
+                             completed=self.partitions, total=None)
+
+
+def progress_enabled(quiet: bool, as_json: bool = False) -> bool:
+    """Progress only for a person watching: not with --quiet or --json, nor when stderr is no terminal."""
+    return not quiet and not as_json and console.is_terminal
+
+
+@contextmanager
+def build_progress(enabled: bool) -> Iterator[BuildProgress]:
+    """A :class:`BuildProgress` shown on standard error while the block runs (when ``enabled``)."""
+    state = BuildProgress()
+    if not enabled:
+        yield state
+        return
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        SpinnerColumn,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
+
+    with Progress(SpinnerColumn(), TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+                  TimeElapsedColumn(), TextColumn("eta"), TimeRemainingColumn(), console=console,
+                  transient=True) as bar:
+        state.progress, state.task = bar, bar.add_task("starting", total=None)
+        yield state
+
+
+_RANGE = re.compile(r"^\s*(\d+(?:\.\d+)?)\s*(?:-|:|\.\.)\s*(\d+(?:\.\d+)?)\s*$")
+
+
+def parse_hz_text(text: str, flag: str = "--hz") -> list[float]:
+    """``--hz`` values; a range written ``2-20`` is refused with the spelling that works (``2,4,...,20``)."""
+    from tsfreq.errors import OptionError
+    from tsfreq.manifests.builder import parse_hz
+
+    match = _RANGE.match(text)
+    if match:
+        first, last = float(match.group(1)), float(match.group(2))
+        step = first if first > 0 and abs(round((last - first) / first) * first - (last - first)) < 1e-9 else 1.0
+        second = first + step
+        hint = f"{first:g},{second:g},...,{last:g}" if last > second else f"{first:g},{last:g}"
+        raise OptionError(f"{flag} {text!r}: a range is written as a list with '...': try {flag} {hint}")
+    return parse_hz(text)
+
+
+GOLDEN_CARDS = "*.card.json"
+
+
+def check_out_folder(out: Path) -> Path:
+    """Refuse an OUT that is the repository's committed golden-card folder (``manifests/*.card.json``).
+
+    Those cards are checked by a test; a build written next to them would be committed by accident.
+    """
+    from tsfreq.errors import OptionError
+
+    if out.is_dir() and any(out.glob(GOLDEN_CARDS)):
+        raise OptionError(f"--out {out}: this folder holds the committed golden cards ({GOLDEN_CARDS}); "
+                          "choose another output folder (the default is ./tsfreq-out)")
+    return out

@@ -88,6 +88,31 @@ STATS_TABLES: tuple[tuple[str, tuple[StatsColumn, ...]], ...] = (
 """The ``stats`` tables: (title, ((header, cell), ...)); every table starts with the partition key."""
 
 
+NARROW_STATS: tuple[StatsColumn, ...] = (
+    ("anchors", lambda r: fmt(r["anchors"])),
+    ("dropped", lambda r: fmt(r["dropped"])),
+    ("gap ms", lambda r: _ms(r["gap_mean_s"])),
+    ("overlap", lambda r: fmt(r["future_overlap"], 3)),
+    ("disp m", lambda r: fmt(r["displacement_mean_m"], 3)),
+)
+"""The default ``stats`` view: one table that fits 80 columns (``--wide`` for the three full tables)."""
+NARROW_CAPTION = ("gap ms: mean gap between consecutive anchors; overlap: shared share of the future window; "
+                  "disp m: mean ego displacement between anchors. --wide for all columns.")
+
+
+def _narrow_stats_table(table: pa.Table) -> Table:
+    rich_table = Table(title="partitions (train at every f; val at the highest)", caption=NARROW_CAPTION,
+                       show_edge=False)
+    rich_table.add_column("partition", overflow="fold")
+    rich_table.add_column("hz", justify="right")
+    for header, _ in NARROW_STATS:
+        rich_table.add_column(header, justify="right", no_wrap=True)
+    for row in table.to_pylist():
+        key = f"{row['dataset']}/{row['model']}/{row['split']}"
+        rich_table.add_row(key, fmt(row["hz"]), *(cell(row) for _, cell in NARROW_STATS))
+    return rich_table
+
+
 def _stats_tables(table: pa.Table) -> list[Table]:
     rows = table.to_pylist()
     tables = []
@@ -121,7 +146,10 @@ def _session_table(out: Path, compute: Callable[[Any], pa.Table], csv: Path | No
     return table
 
 
-def stats_command(out: OutArg, as_json: JsonOpt = False, csv: CsvOpt = None) -> None:
+WideOpt = Annotated[bool, typer.Option("--wide", help="All columns in three tables (the default fits 80 columns)")]
+
+
+def stats_command(out: OutArg, as_json: JsonOpt = False, csv: CsvOpt = None, wide: WideOpt = False) -> None:
     """Per partition: anchors, gaps, snap error, window overlap, frame reuse, ego motion, drops."""
     from tsfreq.commands import shell
     from tsfreq.manifests.stats import compute_stats
@@ -130,7 +158,7 @@ def stats_command(out: OutArg, as_json: JsonOpt = False, csv: CsvOpt = None) -> 
     if as_json:
         shell.emit_json(json_rows(table))
         return
-    for rich_table in _stats_tables(table):
+    for rich_table in _stats_tables(table) if wide else [_narrow_stats_table(table)]:
         shell.out_console.print(rich_table)
     if csv is not None:
         shell.out_console.print(f"wrote {table.num_rows} rows to {csv}")
@@ -220,6 +248,7 @@ def plan_iterations_command(
 def plot_command(
     out: OutArg,
     to: Annotated[Path, typer.Option("--to", help="Folder for the PNG files")] = Path("plots"),
+    as_json: JsonOpt = False,
 ) -> None:
     """PNG plots: anchors, overlap and displacement against frequency; gap histograms."""
     from tsfreq.commands import shell
@@ -229,7 +258,11 @@ def plot_command(
         with stats_session(out) as con:
             return plot_stats(con, to)
 
-    for path in shell.run_guarded(work):
+    paths = shell.run_guarded(work)
+    if as_json:
+        shell.emit_json({"plots": [str(p) for p in paths]})
+        return
+    for path in paths:
         shell.out_console.print(f"wrote {path}", highlight=False)
 
 

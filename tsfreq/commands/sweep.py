@@ -2,17 +2,45 @@
 
 from __future__ import annotations
 
-from dataclasses import replace
+import csv
+from dataclasses import asdict, replace
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 
+JsonOpt = Annotated[bool, typer.Option("--json", help="Print machine-readable JSON (nothing else on stdout)")]
+
 
 def _floats(text: str) -> tuple[float, ...]:
-    from tsfreq.manifests.builder import parse_hz
+    from tsfreq.commands.shell import parse_hz_text
 
-    return tuple(parse_hz(text))
+    return tuple(parse_hz_text(text))
+
+
+def csv_rows(path: Path) -> list[dict[str, Any]]:
+    """A report CSV as JSON-ready rows (numbers where a cell is one)."""
+    rows: list[dict[str, Any]] = []
+    with Path(path).open(newline="") as handle:
+        for row in csv.DictReader(handle):
+            parsed: dict[str, Any] = {}
+            for key, value in row.items():
+                try:
+                    parsed[key] = float(value) if value not in ("", None) else None
+                    if parsed[key] is not None and parsed[key].is_integer() and "." not in value and "e" not in value:
+                        parsed[key] = int(value)
+                except ValueError:
+                    parsed[key] = value
+            rows.append(parsed)
+    return rows
+
+
+def report_record(files: Any) -> dict[str, Any]:
+    """What ``report --json`` prints: every file written and the best-frequency rows."""
+    record: dict[str, Any] = {key: (None if value is None else [str(p) for p in value] if isinstance(value, list) else str(value))
+              for key, value in asdict(files).items()}
+    record["best"] = csv_rows(files.best_csv)
+    return record
 
 
 def _ints(text: str, option: str) -> tuple[int, ...]:
@@ -36,17 +64,21 @@ def register(app: typer.Typer) -> None:
         quiet: Annotated[bool, typer.Option("--quiet", help="No progress bars")] = False,
         rerun_diverged: Annotated[bool, typer.Option(
             "--rerun-diverged", help="Run again the runs a previous call marked diverged")] = False,
+        as_json: JsonOpt = False,
     ) -> None:
         """Train every (dataset, model, hz, seed) of CONFIG and append one row per run to its results file."""
-        from tsfreq.commands.shell import console, out_console, run_guarded
+        from tsfreq.commands.shell import console, emit_json, out_console, run_guarded
 
         def work():
             from tsfreq.training.sweep import run_sweep
 
-            return run_sweep(config, console=console, show_progress=not quiet,
+            return run_sweep(config, console=console, show_progress=not quiet and not as_json,
                              rerun_diverged=True if rerun_diverged else None)
 
         summary = run_guarded(work)
+        if as_json:
+            emit_json({**asdict(summary), "results": str(summary.results)})
+            return
         out_console.print(f"{len(summary.ran)} run(s) done ({len(summary.diverged)} diverged), "
                           f"{len(summary.skipped)} already finished; "
                           f"{summary.rows} row(s) in {summary.results}", highlight=False, soft_wrap=True)
@@ -56,12 +88,16 @@ def register(app: typer.Typer) -> None:
         results: Annotated[Path, typer.Argument(help="results.parquet written by tsfreq sweep or tsfreq toy")],
         to: Annotated[Path, typer.Option("--to", help="Folder for report.md, CSVs and PNG curves")],
         metric: Annotated[str | None, typer.Option("--metric", help="Primary metric, e.g. ade_5s (default ade_3s)")] = None,
+        as_json: JsonOpt = False,
     ) -> None:
         """Tables (Markdown, CSV) and frequency-response curves, the best frequency marked."""
-        from tsfreq.commands.shell import out_console, run_guarded
+        from tsfreq.commands.shell import emit_json, out_console, run_guarded
         from tsfreq.training.report import write_report
 
         files = run_guarded(lambda: write_report(results, to, metric))
+        if as_json:
+            emit_json(report_record(files))
+            return
         out_console.print(f"wrote {files.markdown}, {files.summary_csv.name}, {files.best_csv.name} and "
                           f"{len(files.plots)} curve(s) to {to}", highlight=False, soft_wrap=True)
 
@@ -88,9 +124,10 @@ def register(app: typer.Typer) -> None:
         threads: Annotated[int | None, typer.Option("--threads", help="torch threads (default 1)")] = None,
         device: Annotated[str, typer.Option("--device", help="cpu, cuda or auto")] = "cpu",
         quiet: Annotated[bool, typer.Option("--quiet", help="No progress bars")] = False,
+        as_json: JsonOpt = False,
     ) -> None:
         """The toy capacity study: noisy BEV, widths x frequencies x seeds, through the sweep harness."""
-        from tsfreq.commands.shell import console, out_console, run_guarded
+        from tsfreq.commands.shell import console, emit_json, out_console, run_guarded
 
         def work():
             from tsfreq.training.toy.raster import RasterSpec
@@ -127,10 +164,15 @@ def register(app: typer.Typer) -> None:
                 protocol = replace(protocol, lr=lr)
             changes["protocol"] = protocol
             options = replace(options, **changes)  # type: ignore[arg-type]
-            summary, data = run_toy(options, console=console, show_progress=not quiet)
+            summary, data = run_toy(options, console=console, show_progress=not quiet and not as_json)
             return summary, data
 
         summary, data = run_guarded(work)
+        if as_json:
+            emit_json({"dataset": data.dataset, "sequences": dict(data.sequences), "val_anchors": len(data.val),
+                       "sweep": {**asdict(summary), "results": str(summary.results)},
+                       "best": csv_rows(out / "report" / "best.csv"), "report": str(out / "report" / "report.md")})
+            return
         best = (out / "report" / "best.csv").read_text().strip().splitlines()
         out_console.print(f"{data.dataset}: {data.sequences['train']} train / {data.sequences['val']} val "
                           f"sequences, {len(data.val)} val anchors at 10 Hz; {len(summary.ran)} run(s) done, "
