@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import csv
 from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Annotated, Any
@@ -19,19 +18,17 @@ def _floats(text: str) -> tuple[float, ...]:
 
 
 def csv_rows(path: Path) -> list[dict[str, Any]]:
-    """A report CSV as JSON-ready rows (numbers where a cell is one)."""
-    rows: list[dict[str, Any]] = []
-    with Path(path).open(newline="") as handle:
-        for row in csv.DictReader(handle):
-            parsed: dict[str, Any] = {}
-            for key, value in row.items():
-                try:
-                    parsed[key] = float(value) if value not in ("", None) else None
-                    if parsed[key] is not None and parsed[key].is_integer() and "." not in value and "e" not in value:
-                        parsed[key] = int(value)
-                except ValueError:
-                    parsed[key] = value
-            rows.append(parsed)
+    """A report CSV (best.csv) as JSON-ready rows, typed as Polars reads it (labels stay text)."""
+    import math
+
+    import polars as pl
+
+    frame = pl.read_csv(path, schema_overrides={"hz_label": pl.String}, infer_schema_length=None)
+    rows = frame.to_dicts()
+    for row in rows:
+        for key, value in row.items():
+            if isinstance(value, float) and not math.isfinite(value):
+                row[key] = None
     return rows
 
 

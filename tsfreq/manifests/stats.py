@@ -31,6 +31,7 @@ from pathlib import Path
 from typing import Any
 
 import duckdb
+import numpy as np
 import pyarrow as pa
 
 from tsfreq.errors import InputError, OptionError, VerifyError
@@ -376,6 +377,34 @@ def _file_name(*parts: str) -> str:
     return "_".join(re.sub(r"[^A-Za-z0-9.-]+", "-", p) for p in parts) + ".png"
 
 
+MARKERS = ("o", "s", "^", "D", "v", "P", "X", "*", "<", ">", "h", "p")
+LINESTYLES = ("-", "--", "-.", ":")
+
+
+def series_style(i: int) -> dict[str, Any]:
+    """A distinct colour and marker for series ``i`` (27 colours, 12 markers; line style beyond 27)."""
+    from matplotlib import colormaps
+
+    colours = [c for name in ("tab10", "Dark2", "Set1") for c in getattr(colormaps[name], "colors", ())]
+    return {"color": colours[i % len(colours)], "marker": MARKERS[i % len(MARKERS)],
+            "linestyle": LINESTYLES[(i // len(colours)) % len(LINESTYLES)], "markersize": 6}
+
+
+def clip_outliers(values: np.ndarray, period_ms: float) -> tuple[np.ndarray, float, int]:
+    """Gap values for a histogram: a few long gaps set apart so the bulk stays readable.
+
+    Returns ``(values, upper, beyond)``: the values at most ``upper`` (the axis limit), and how
+    many were above it (0: nothing set apart; the plot draws them as one red bar at the edge). A gap counts as an outlier above ``max(4 x median, 2 x 1/f)``; they
+    are folded only when they are few (at most 5 % of the gaps, at least one allowed), e.g. the
+    nuScenes sweeps' occasional multi-second holes.
+    """
+    upper = max(4.0 * float(np.median(values)), 2.0 * period_ms)
+    beyond = int(np.count_nonzero(values > upper))
+    if beyond == 0 or beyond > max(1, 0.05 * len(values)):
+        return values, float(values.max()), 0
+    return values[values <= upper], upper, beyond
+
+
 def plot_stats(con: duckdb.DuckDBPyConnection, to: Path) -> list[Path]:
     """PNG plots of the train split against frequency, one line per dataset and model.
 
@@ -385,6 +414,7 @@ def plot_stats(con: duckdb.DuckDBPyConnection, to: Path) -> list[Path]:
     """
     try:
         from matplotlib.figure import Figure
+        from matplotlib.ticker import FuncFormatter, NullFormatter
     except ModuleNotFoundError:
         raise OptionError("plot: needs the 'plot' extra (matplotlib is not installed): pip install 'tsfreq[plot]'") from None
     import polars as pl
@@ -404,29 +434,33 @@ def plot_stats(con: duckdb.DuckDBPyConnection, to: Path) -> list[Path]:
         fig.savefig(to / name, dpi=110)
         written.append(to / name)
 
+    styles = {key: series_style(i) for i, key in enumerate(curves)}
+
     def line_plot(ax: Any, column: str, ylabel: str, title: str) -> None:
         for (dataset, model), part in curves.items():
             if part[column].null_count() == part.height:  # e.g. no history window in the contract
                 continue
-            ax.plot(part["hz"].to_numpy(), part[column].to_numpy(), marker="o", label=f"{dataset} / {model}")
+            ax.plot(part["hz"].to_numpy(), part[column].to_numpy(), label=f"{dataset} / {model}",
+                    **styles[(dataset, model)])
         ax.set_xlabel("sampling frequency (Hz)")
         ax.set_ylabel(ylabel)
         ax.set_title(title)
         ax.grid(alpha=0.3)
-        ax.legend(fontsize="small")
+        if ax.get_legend_handles_labels()[0]:  # outside the data, to the right
+            ax.legend(fontsize="small", loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0.0)
 
-    fig = Figure(figsize=(7, 4.5), layout="constrained")
+    fig = Figure(figsize=(9, 4.5), layout="constrained")
     line_plot(fig.add_subplot(), "anchors", "kept anchors (count)", "Training anchors per frequency (train split)")
     save(fig, "anchors_vs_hz.png")
 
-    fig = Figure(figsize=(12, 4.5), layout="constrained")
+    fig = Figure(figsize=(15, 4.5), layout="constrained")
     line_plot(fig.add_subplot(1, 2, 1), "future_overlap", "shared fraction of the future window",
               "Future-window overlap of consecutive anchors")
     line_plot(fig.add_subplot(1, 2, 2), "history_overlap", "shared fraction of the history window",
               "History-window overlap of consecutive anchors")
     save(fig, "overlap_vs_hz.png")
 
-    fig = Figure(figsize=(7, 4.5), layout="constrained")
+    fig = Figure(figsize=(9, 4.5), layout="constrained")
     line_plot(fig.add_subplot(), "displacement_mean_m", "mean ego displacement (m)",
               "Ego displacement between consecutive anchors (train split)")
     save(fig, "displacement_vs_hz.png")
@@ -441,10 +475,24 @@ def plot_stats(con: duckdb.DuckDBPyConnection, to: Path) -> list[Path]:
             ax = fig.add_subplot(rows, cols, i + 1)
             sel = train_gaps.filter((pl.col("dataset") == dataset) & (pl.col("model") == model) & (pl.col("hz") == hz))
             values_ms = sel["gap_s"].to_numpy() * 1e3
+            title = f"{hz:g} Hz ({len(values_ms)} gaps)"
             if len(values_ms):
-                ax.hist(values_ms, bins=40, color="tab:blue")
+                shown, upper, beyond = clip_outliers(values_ms, 1e3 / hz)
+                lo = min(float(shown.min()), 1e3 / hz) * 0.9
+                hi = upper if beyond else max(float(shown.max()), 1e3 / hz) * 1.05
+                bins: Any = np.linspace(lo, hi, 41) if hi > lo else 40
+                _, edges, _ = ax.hist(shown, bins=bins, color="tab:blue")
+                if beyond:  # a few long gaps (holes in the data) would squash the bulk: one red bar, log counts
+                    width = float(edges[1] - edges[0]) or upper * 0.02
+                    ax.bar([upper + width], [beyond], width=width, color="tab:red")
+                    ax.set_yscale("log")
+                    ax.set_ylim(bottom=0.7)
+                    ax.yaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
+                    ax.yaxis.set_minor_formatter(NullFormatter())
+                    ax.annotate(f"{beyond} > {upper:.0f} ms\n(max {values_ms.max():.0f} ms)", (0.98, 0.95),
+                                xycoords="axes fraction", ha="right", va="top", fontsize="small", color="tab:red")
             ax.axvline(1e3 / hz, color="tab:red", linestyle="--", linewidth=1)
-            ax.set_title(f"{hz:g} Hz ({len(values_ms)} gaps)", fontsize="medium")
+            ax.set_title(title, fontsize="medium")
             ax.set_xlabel("gap (ms)")
             ax.set_ylabel("pairs (count)")
         fig.suptitle(f"{dataset} / {model}: gaps between consecutive anchors (train split; dashed: 1/f)")

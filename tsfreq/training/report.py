@@ -295,15 +295,21 @@ def plot_group(group: pl.DataFrame, best_row: dict[str, Any], path: Path) -> Pat
     hz = group["hz"].to_list()
     mean = group[f"{m}_mean"].to_list()
     std = [0.0 if s is None or math.isnan(s) else s for s in group[f"{m}_std"].to_list()]
-    fig, ax = plt.subplots(figsize=(5.0, 3.4), dpi=120)
-    ax.errorbar(hz, mean, yerr=std, marker="o", capsize=3, lw=1.5)
+    seeds = group["seeds"].to_list() if "seeds" in group.columns else None
+    fig, ax = plt.subplots(figsize=(6.6, 3.4), dpi=120)
+    label = f"mean ± std over seeds{f' (n={max(seeds)})' if seeds else ''}"
+    ax.errorbar(hz, mean, yerr=std, marker="o", color="tab:blue", capsize=3, lw=1.5, label=label)
     ax.plot([best_row["best_hz"]], [best_row["value"]], marker="*", ms=16, color="tab:red", ls="none",
-            label=f"best: {best_row['hz_label']} Hz")
+            label=f"best: {best_row['hz_label']} Hz ({best_row['value']:.3g} m)", zorder=5)
+    ax.axvline(best_row["best_hz"], color="tab:red", lw=0.8, ls=":", alpha=0.7)
+    cv = best_row.get("cv_ade_3s")
+    if m == "ade_3s" and cv is not None and math.isfinite(cv):
+        ax.axhline(cv, color="tab:gray", ls="--", lw=1, label=f"constant velocity ({cv:.3g} m)")
     ax.set_xlabel("training frequency (Hz)")
     ax.set_ylabel(f"{_title(m)} (m)")
     ax.set_title(f"{best_row['dataset']} · {best_row['model']} · {best_row['schedule']}", fontsize=9)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0.0)  # outside the data
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp.png")
@@ -321,8 +327,9 @@ def plot_capacity(best: pl.DataFrame, path: Path, title: str) -> Path:
     import matplotlib.pyplot as plt
 
     ordered = best.sort("params")
-    fig, ax = plt.subplots(figsize=(5.0, 3.4), dpi=120)
-    ax.plot(ordered["params"].to_list(), ordered["best_hz"].to_list(), marker="o", lw=1.5, label="best f")
+    fig, ax = plt.subplots(figsize=(6.6, 3.4), dpi=120)
+    ax.plot(ordered["params"].to_list(), ordered["best_hz"].to_list(), marker="o", color="tab:blue", lw=1.5,
+            label="best f")
     for r in ordered.iter_rows(named=True):
         ax.annotate(r["model"], (r["params"], r["best_hz"]), textcoords="offset points", xytext=(4, 4), fontsize=7)
         if r["tie"] and r["second_hz"] is not None:
@@ -333,7 +340,7 @@ def plot_capacity(best: pl.DataFrame, path: Path, title: str) -> Path:
     ax.set_xticks(params, [f"{p / 1e6:.2f}M" for p in params])
     if ordered["tie"].any():
         ax.plot([], [], color="tab:gray", lw=4, alpha=0.4, label="tied runner-up")
-    ax.legend(fontsize=7)
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0.0)
     ax.set_xlabel("parameters")
     ax.set_ylabel("best training frequency (Hz)")
     ax.set_title(title, fontsize=9)
