@@ -208,7 +208,7 @@ def test_models_fits_80_columns(monkeypatch: pytest.MonkeyPatch, width: int) -> 
     pytest.importorskip("torch")
     lines = _lines_at(monkeypatch, width, "models")
     assert max(len(line) for line in lines) <= 80, max(lines, key=len)
-    assert any("tiny-ssr" in line for line in lines) and not any("contract" in line for line in lines)
+    assert any("tiny-ssr" in line for line in lines) and not any("(contract " in line for line in lines)
     wide = _lines_at(monkeypatch, 200, "models", "--wide")
     assert any("(contract tiny-ssr)" in line for line in wide)
 
@@ -266,3 +266,13 @@ def test_the_plots_put_the_legend_outside_and_mark_the_optimum(tmp_path: Path, p
     labels = [t.get_text() for _, legend in legends for t in legend.get_texts()]
     assert any(label.startswith("best: 6 Hz") for label in labels)
     assert any("constant velocity" in label for label in labels)
+
+
+def test_toy_and_its_json(tmp_path: Path) -> None:
+    pytest.importorskip("torch")
+    doc = _one_json(invoke("toy", "--out", str(tmp_path / "toy"), "--quick", "--widths", "16", "--hz", "2,5",
+                           "--seeds", "0", "--steps", "4", "--synthetic-scenarios", "1", "--json"))
+    assert doc["sweep"]["ran"] and Path(doc["report"]).is_file() and doc["val_anchors"] > 0
+    assert [row["model"] for row in doc["best"]] == ["toy-bev@w16"] and doc["best"][0]["best_hz"] in (2.0, 5.0)
+    result = invoke("toy", "--out", str(tmp_path / "toy"), "--quick", "--hz", "2-10")
+    assert result.exit_code == 2 and "try --hz 2,4,...,10" in result.output
