@@ -400,10 +400,12 @@ def test_query_cli_prints_json_and_writes_csv(toy: Path, tmp_path: Path) -> None
 
 
 def test_stats_cli_table_json_and_csv(toy: Path, tmp_path: Path) -> None:
-    result = runner.invoke(app, ["stats", str(toy), "--csv", str(tmp_path / "s.csv")])
+    result = runner.invoke(app, ["stats", str(toy), "--csv", str(tmp_path / "s.csv"), "--wide"])
     assert result.exit_code == 0, result.output
     for title in ("anchors, gaps", "window overlap", "dropped grid points"):
         assert title in result.stdout
+    narrow = runner.invoke(app, ["stats", str(toy)])  # the default: one table that fits 80 columns
+    assert narrow.exit_code == 0 and "partitions (train" in narrow.stdout and "anchors, gaps" not in narrow.stdout
     assert (tmp_path / "s.csv").read_text().startswith("dataset,model,split,hz,anchors")
     rows = json.loads(runner.invoke(app, ["stats", str(toy), "--json"]).stdout)
     assert [r["anchors"] for r in rows] == [3, 7, 5, 0]
