@@ -152,6 +152,7 @@ def build_manifest(
     crc: CrcOpt = None,
     option: OptionOpt = None,
     timeline: Annotated[Path | None, typer.Option("--timeline", help="Build from this stored timeline folder (from `tsfreq index`) instead of the inputs")] = None,
+    reindex: Annotated[bool, typer.Option("--reindex", help="Index the inputs even when OUT holds a current timeline of them")] = False,
     strict: Annotated[bool, typer.Option("--strict", help="An empty partition or a low kept share is an error")] = False,
     clean: Annotated[bool, typer.Option("--clean", help="Remove this dataset's partitions the build does not produce")] = False,
     as_json: JsonOpt = False,
@@ -173,7 +174,7 @@ def build_manifest(
             dataset=dataset, hz=[float(f) for f in freqs], out=out, root=root, models=models, phase_s=phase,
             phases=phases, val_hz=val_hz, tolerance_factor=tolerance, contracts_file=contracts,
             index=_index_options(split_file, val_fraction, workers, on_corrupt, gap_s, crc, option),
-            strict=strict, clean=clean, timeline=timeline,
+            strict=strict, clean=clean, timeline=timeline, reindex=reindex,
         )
         with Progress(console=console, transient=True, disable=as_json) as bar:
             task = bar.add_task(f"building {dataset}", total=None)

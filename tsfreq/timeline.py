@@ -16,13 +16,12 @@ import numpy as np
 import polars as pl
 import pyarrow as pa
 import pyarrow.compute as pc
-import pyarrow.parquet as pq
 
 from tsfreq import __version__
 from tsfreq.errors import InputError
 from tsfreq.hashing import content_hash
 from tsfreq.io import atomic_write_json, file_sha256, write_parquet
-from tsfreq.schema import POSES, TIMELINE, TIMELINE_SCHEMA_VERSION, TRAJECTORY_FIELDS
+from tsfreq.schema import TIMELINE, TIMELINE_SCHEMA_VERSION, TRAJECTORY_FIELDS
 
 
 @dataclass
@@ -112,26 +111,6 @@ def _first_row(table: pa.Table, column: pa.ChunkedArray) -> str:
     return f"scene {table['scene_id'][row].as_py()!r}, t_us {table['t_us'][row].as_py()}"
 
 
-def empty_poses() -> pa.Table:
-    return POSES.empty_table()
-
-
-def scene_gap_stats(timeline: pa.Table) -> pl.DataFrame:
-    """Per scene: first and last frame time, frame count and the median native gap (µs)."""
-    frame = pl.from_arrow(timeline.select(["scene_id", "t_us"]))
-    assert isinstance(frame, pl.DataFrame)
-    return (
-        frame.sort("scene_id", "t_us")
-        .group_by("scene_id", maintain_order=True)
-        .agg(
-            t0=pl.col("t_us").min(),
-            t1=pl.col("t_us").max(),
-            n_frames=pl.len(),
-            median_gap_us=pl.col("t_us").diff().median(),
-        )
-    )
-
-
 def native_rate_hz(timeline: pa.Table) -> float:
     """The dataset's native camera rate: 1 / median of all within-scene frame gaps."""
     frame = pl.from_arrow(timeline.select(["scene_id", "t_us"]))
@@ -165,6 +144,8 @@ def write_index(result: IndexResult, folder: Path, options: dict[str, Any]) -> d
         "notes": result.notes,
         "options": options,
     }
+    if result.camera_roles is not None:  # a user timeline's rig, so a build from this folder sees it too
+        record["camera_roles"] = list(result.camera_roles)
     if result.poses is not None:
         write_parquet(folder / "poses.parquet", result.poses)
         files["poses.parquet"] = file_sha256(folder / "poses.parquet")
@@ -173,14 +154,3 @@ def write_index(result: IndexResult, folder: Path, options: dict[str, Any]) -> d
     record["files"] = files
     atomic_write_json(folder / "index.json", record)
     return record
-
-
-def read_timeline(folder: Path) -> tuple[pa.Table, pa.Table | None]:
-    """Read a timeline folder written by :func:`write_index`."""
-    path = folder / "timeline.parquet"
-    if not path.is_file():
-        raise InputError(f"{path}: no timeline here (run `tsfreq index` first)")
-    timeline = pq.read_table(path).cast(TIMELINE)
-    poses_path = folder / "poses.parquet"
-    poses = pq.read_table(poses_path).cast(POSES) if poses_path.is_file() else None
-    return timeline, poses

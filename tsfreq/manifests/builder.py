@@ -33,7 +33,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from tsfreq import __version__
-from tsfreq.adapters import IndexOptions, dataset_info, index_dataset
+from tsfreq.adapters import IndexOptions, dataset_info, index_dataset, input_fingerprint
 from tsfreq.errors import InputError, OptionError
 from tsfreq.hashing import content_hash_parquet
 from tsfreq.io import PartitionWriter, atomic_write_json, file_sha256, output_errors
@@ -140,6 +140,7 @@ class BuildOptions:
     strict: bool = False  # an empty partition or a low kept share is an error, not a warning
     clean: bool = False  # remove every partition of the dataset this build does not produce
     timeline: Path | None = None  # a stored timeline folder to build from instead of indexing the inputs
+    reindex: bool = False  # index the inputs even when OUT holds a current timeline of them
 
     def validate(self) -> None:
         """Refuse options that are not finite or not in range, before any work (OptionError)."""
@@ -163,6 +164,8 @@ class BuildOptions:
             raise OptionError(f"--phases: {self.phases} must be between 1 and {MAX_PHASES}")
         if self.chunk_frames < 1:
             raise OptionError(f"chunk_frames: {self.chunk_frames} must be at least 1")
+        if self.reindex and self.timeline is not None:
+            raise OptionError("--reindex and --timeline exclude each other (index the inputs, or read a timeline)")
 
     @classmethod
     def from_record(cls, record: dict[str, Any], out: Path, root: Path | None,
@@ -242,6 +245,111 @@ def _split_plan(options: BuildOptions) -> dict[str, list[float]]:
     return {TRAIN: list(options.hz), VAL: [val_hz]}
 
 
+def index_record_options(index: IndexOptions) -> dict[str, Any]:
+    """``index.json``'s ``options``: the index options, and the split file's sha256 where one is given.
+
+    The options record only the split file's name; its digest lets a later build tell an
+    edited split file from the one the timeline was indexed with.
+    """
+    record: dict[str, Any] = {"index": index.as_record()}
+    if index.split_file is not None and Path(index.split_file).is_file():
+        record["split_file_sha256"] = file_sha256(Path(index.split_file))
+    return record
+
+
+def reuse_or_index(out: Path, options: BuildOptions) -> tuple[TimelineSource, str | None]:
+    """The timeline already in ``out`` when it is current for these inputs and options, else a fresh index.
+
+    Returns the source and a note: "reusing ..." or "re-indexing: <what changed>" (no note
+    when ``out`` holds no timeline of the dataset yet). See :func:`stale_reason`.
+    """
+    folder = timeline_dir(out, options.dataset)
+    root = _resolve_root(options)
+    present = (folder / "index.json").is_file()
+    if options.reindex:
+        reason: str | None = "--reindex"
+    else:
+        reason = stale_reason(folder, options, root) if present else "no timeline in OUT"
+        if reason is None:
+            return TimelineSource.stored(folder, options), (
+                f"reusing {timeline_rel(options.dataset)}: inputs and index options unchanged (--reindex to index again)")
+    source = TimelineSource.indexed(index_dataset(options.dataset, root, options.index), options)
+    return source, f"re-indexing: {reason}" if present else None
+
+
+def stale_reason(folder: Path, options: BuildOptions, root: Path) -> str | None:
+    """Why the timeline in ``folder`` cannot stand for indexing ``root`` now (None: it can).
+
+    Checked, cheapest first: a readable index.json of this dataset, schema and tsfreq
+    version; the same index options (and split-file sha256); every timeline file's sha256
+    as index.json recorded it; and the input fingerprint of ``root``
+    (:func:`tsfreq.adapters.input_fingerprint`, which reads no frame) equal to the one
+    recorded, naming the inputs that differ.
+    """
+    try:
+        record = json.loads((folder / "index.json").read_text())
+    except (OSError, ValueError) as exc:
+        return f"{timeline_rel(options.dataset)}/index.json is unreadable ({exc})"
+    if not isinstance(record, dict):
+        return "index.json is not a JSON object"
+    if record.get("dataset") != options.dataset:
+        return f"the timeline in OUT is of {record.get('dataset')!r}"
+    if record.get("timeline_schema_version") != TIMELINE_SCHEMA_VERSION:
+        return f"timeline schema v{record.get('timeline_schema_version')}, this tsfreq writes v{TIMELINE_SCHEMA_VERSION}"
+    if record.get("tsfreq_version") != __version__:
+        return f"indexed by tsfreq {record.get('tsfreq_version')}, this is {__version__}"
+    stored_options: dict[str, Any] = record["options"] if isinstance(record.get("options"), dict) else {}
+    wanted, recorded = options.index.as_record(), stored_options.get("index") or {}
+    differ = sorted(k for k in set(wanted) | set(recorded) if wanted.get(k) != recorded.get(k))
+    if differ:
+        return "index options changed (" + ", ".join(
+            f"{k}: {recorded.get(k)!r} -> {wanted.get(k)!r}" for k in differ) + ")"
+    if options.index.split_file is not None:
+        now = index_record_options(options.index).get("split_file_sha256")
+        if stored_options.get("split_file_sha256") != now:
+            return f"split file {Path(options.index.split_file).name} changed (or its sha256 was not recorded)"
+    for name, digest in (record.get("files") or {}).items():
+        if not (folder / name).is_file() or file_sha256(folder / name) != digest:
+            return f"{timeline_rel(options.dataset)}/{name} changed since it was indexed"
+    if not (folder / "timeline.parquet").is_file():
+        return "no timeline.parquet in OUT"
+    changes = fingerprint_changes(record.get("fingerprint"), input_fingerprint(options.dataset, root, options.index))
+    if changes:
+        shown = ", ".join(changes[:5]) + (f" and {len(changes) - 5} more" if len(changes) > 5 else "")
+        return f"inputs changed since indexing: {shown}"
+    return None
+
+
+def fingerprint_changes(old: Any, new: Any, path: str = "") -> list[str]:
+    """The inputs two fingerprints disagree on, by name (``tables: v1.0-mini/sample.json``).
+
+    A level holding nested records (tables, shards) names the records that differ, not its
+    own summary digests; a level of plain values (bytes, sha256) is one input. Lists of
+    records are matched by their ``name``.
+    """
+    if old == new:
+        return []
+    if isinstance(old, list) and isinstance(new, list) and all(
+            isinstance(e, dict) and "name" in e for e in [*old, *new]):
+        old, new = {e["name"]: e for e in old}, {e["name"]: e for e in new}
+    if not (isinstance(old, dict) and isinstance(new, dict)):
+        return [path or "the fingerprint"]
+    keys = sorted(str(k) for k in {*old, *new} if old.get(k) != new.get(k))
+    containers = [k for k in keys if isinstance(old.get(k), (dict, list)) or isinstance(new.get(k), (dict, list))]
+    if path and not containers:  # a record of plain values (bytes, sha256): one input
+        return [path]
+    changes: list[str] = []
+    for key in containers or keys:
+        name = f"{path}: {key}" if path else key
+        if key not in old:
+            changes.append(f"{name} (new)")
+        elif key not in new:
+            changes.append(f"{name} (gone)")
+        else:
+            changes.extend(fingerprint_changes(old[key], new[key], name))
+    return changes
+
+
 def build_manifests(options: BuildOptions, progress: Any = None) -> BuildReport:
     """Build every partition of one dataset into ``options.out`` (see module docstring).
 
@@ -270,8 +378,8 @@ def build_manifests(options: BuildOptions, progress: Any = None) -> BuildReport:
         if options.timeline is not None:
             source = TimelineSource.stored(Path(options.timeline), options)
         else:
-            source = TimelineSource.indexed(index_dataset(options.dataset, _resolve_root(options), options.index),
-                                            options)
+            source, note = reuse_or_index(out, options)
+            notes += [note] if note else []
         native = source.native_hz
         for hz in sorted({h for hzs in plan.values() for h in hzs}):
             check_frequency(hz, native, options.dataset)
@@ -279,7 +387,7 @@ def build_manifests(options: BuildOptions, progress: Any = None) -> BuildReport:
         with output_errors(out, "building into"):
             stage = new_stage(out)
             try:
-                rig = getattr(source._result, "camera_roles", None) or info.camera_roles  # a user timeline names its rig
+                rig = source.camera_roles or info.camera_roles  # a user timeline names its rig
                 report = _build_into(stage, out, options, contracts, plan, source, rig, progress)
                 report.native_hz, report.notes = native, notes + report.notes
                 fault_point("stage")
@@ -311,6 +419,7 @@ class TimelineSource:
     poses: pa.Table | None
     native_hz: float
     skipped: dict[str, int]
+    camera_roles: tuple[str, ...] | None = None  # the rig, where the dataset's registry entry cannot say
     _table: pa.Table | None = None  # in memory (indexed) ...
     _folder: Path | None = None  # ... or on disk (stored)
     _result: Any = None  # the adapter's result, for writing its timeline folder
@@ -322,7 +431,7 @@ class TimelineSource:
         record = {"timeline_content_hash": content_hash(result.timeline), "fingerprint": result.fingerprint,
                   "frames": result.timeline.num_rows, "scenes": len(pc.unique(result.timeline["scene_id"]))}
         return cls(options.dataset, record, result.poses, native_rate_hz(result.timeline), dict(result.skipped),
-                   _table=result.timeline, _result=result)
+                   result.camera_roles, _table=result.timeline, _result=result)
 
     @classmethod
     def stored(cls, folder: Path, options: BuildOptions) -> TimelineSource:
@@ -350,8 +459,9 @@ class TimelineSource:
                                  "index the inputs again")
         poses_path = folder / "poses.parquet"
         poses = pq.read_table(poses_path).cast(POSES) if poses_path.is_file() else None
+        roles = record.get("camera_roles")
         return cls(options.dataset, record, poses, float(record["native_rate_hz"]), dict(record.get("skipped", {})),
-                   _folder=folder)
+                   tuple(roles) if roles else None, _folder=folder)
 
     @property
     def frames(self) -> int:
@@ -369,7 +479,7 @@ class TimelineSource:
     def write(self, folder: Path, options: BuildOptions) -> dict[str, Any]:
         """Put the timeline files into ``folder`` (a build's staged timeline folder); returns index.json."""
         if self._table is not None:
-            return write_index(self._result, folder, {"index": options.index.as_record()})
+            return write_index(self._result, folder, index_record_options(options.index))
         assert self._folder is not None
         folder.mkdir(parents=True, exist_ok=True)
         for name in ("timeline.parquet", "poses.parquet", "index.json"):
