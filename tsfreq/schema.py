@@ -74,7 +74,6 @@ TRAJECTORY_POINT = pa.struct(
 TRAJECTORY_FIELDS = ("dt_s", "x", "y", "heading", "vx", "vy", "ax", "ay")
 
 EGO_STATE_COLUMNS = ("speed", "vx", "vy", "ax", "ay")
-GLOBAL_POSE_COLUMNS = ("x", "y", "yaw")
 
 TIMELINE = pa.schema(
     [

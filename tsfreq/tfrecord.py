@@ -430,11 +430,6 @@ def as_int64(value: int) -> int:
     return value - (1 << 64) if value >> 63 else value
 
 
-def as_sint(value: int) -> int:
-    """A zigzag-encoded varint (sint32/sint64 fields)."""
-    return (value >> 1) ^ -(value & 1)
-
-
 def repeated_floats(buf: bytes | memoryview, fields: Iterable[WireField], kind: str = "f") -> np.ndarray:
     """Values of a repeated ``float`` (``kind="f"``) or ``double`` (``"d"``) field, as float64.
 

@@ -164,19 +164,6 @@ def generate(
     return out
 
 
-def generate_trainval(out: Path, *, seed: int = 0) -> Path:
-    """The benchmark's trainval-scale tables: 850 scenes of ~20 s, ~2.6 M sample_data, no JPEGs."""
-    return generate(
-        out,
-        scenes=850,
-        scene_seconds=20.5,
-        seed=seed,
-        images=False,
-        image_size=(1600, 900),
-        version="v1.0-trainval",
-    )
-
-
 @dataclass
 class _SceneTables:
     sample_data: pl.DataFrame

@@ -334,9 +334,3 @@ def _sweep() -> None:
         values = entry.release.numpy()
         if values[entry.index] < entry.generation:
             values[entry.index] = entry.generation
-
-
-def release_dead() -> None:
-    """Release every received buffer that is no longer referenced (also happens on each arrival)."""
-    with _received_lock:
-        _sweep()

@@ -55,7 +55,6 @@ MAP_KINDS = {3: "lane", 4: "road_line", 5: "road_edge", 7: "stop_sign", 8: "cros
 MAP_KIND_NUMBER = {v: k for k, v in MAP_KINDS.items()}
 POINTS_FIELD = {"lane": 8, "road_line": 2, "road_edge": 2, "crosswalk": 1, "speed_bump": 1, "driveway": 1}
 TYPE_FIELD = {"lane": 2, "road_line": 1, "road_edge": 1}
-OBJECT_TYPES = ("unset", "vehicle", "pedestrian", "cyclist", "other")
 
 
 @dataclass
