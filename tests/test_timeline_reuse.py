@@ -175,3 +175,29 @@ def test_fingerprint_changes_names_inputs() -> None:
     assert fingerprint_changes(shards, edited) == ["shards: s1"]
     assert fingerprint_changes({"a": 1}, {"a": 1}) == []
     assert fingerprint_changes(None, {"a": 1}) == ["the fingerprint"]
+
+
+def test_pose_interpolation_does_not_depend_on_which_scenes_share_a_chunk() -> None:
+    """Epoch-second times over hundreds of scenes: a scene's values are the same alone or in a big chunk.
+
+    (The per-segment search once offset times by segment for one float searchsorted, which
+    lost sub-millisecond precision at high segment numbers, so a build's trajectories
+    depended on ``chunk_frames``; the segmented cumulative sum had the same flaw.)
+    """
+    import numpy as np
+
+    from tsfreq.manifests.validity import _segment_interp, _segmented_cumsum
+
+    rng = np.random.default_rng(0)
+    scenes, per_scene = 900, 60
+    t = np.concatenate([1.53e9 + i * 0.7 + np.cumsum(rng.uniform(0.019, 0.021, per_scene)) for i in range(scenes)])
+    values = rng.normal(size=(len(t), 3))
+    starts = np.arange(scenes + 1) * per_scene
+    q_scene = scenes - 1
+    q = t[q_scene * per_scene + 5: q_scene * per_scene + 50] + 0.0123
+    big, _ = _segment_interp(t, values.copy(), starts, np.full(len(q), q_scene), q)
+    own = slice(q_scene * per_scene, (q_scene + 1) * per_scene)
+    alone, _ = _segment_interp(t[own], values[own].copy(), np.array([0, per_scene]), np.zeros(len(q), np.int64), q)
+    assert np.array_equal(big, alone)
+    sums = _segmented_cumsum(values[:, 0], starts)
+    assert np.array_equal(sums[own], np.cumsum(values[own, 0]))

@@ -93,11 +93,18 @@ def _segment_interp(
     t_last = key_t[np.clip(hi_bound - 1, 0, len(key_t) - 1)]
     covered = nonempty & (q >= t_first - COVERAGE_EPS_S) & (q <= t_last + COVERAGE_EPS_S)
     qc = np.clip(q, t_first, t_last)
-    # search within each segment: offset keys by segment so one global searchsorted works
-    span = float(np.max(np.abs(key_t))) * 2 + 10.0 if len(key_t) else 10.0
+    # search within each segment, exactly: sort keys and queries together by (segment, time,
+    # key before query) and count the keys before each query (searchsorted side="right").
+    # Offsetting times by segment for one float searchsorted loses precision as the segment
+    # number grows (epoch seconds x hundreds of scenes), so the result depended on which
+    # scenes shared a chunk; comparisons of the values themselves do not.
     seg_of_key = np.repeat(np.arange(len(starts) - 1), np.diff(starts))
-    global_key = seg_of_key * span + key_t
-    pos = np.searchsorted(global_key, seg * span + qc, side="right")
+    is_query = np.concatenate([np.zeros(len(key_t), np.int8), np.ones(len(q), np.int8)])
+    order = np.lexsort((is_query, np.concatenate([key_t, qc]), np.concatenate([seg_of_key, seg])))
+    keys_before = np.cumsum(order < len(key_t))
+    queries = order >= len(key_t)
+    pos = np.empty(len(q), np.int64)
+    pos[order[queries] - len(key_t)] = keys_before[queries]
     hi = np.clip(pos, lo_bound + 1, np.maximum(hi_bound - 1, lo_bound + 1))
     hi = np.minimum(hi, len(key_t) - 1)
     lo = np.maximum(hi - 1, 0)
@@ -245,12 +252,16 @@ def pose_points(
 
 
 def _segmented_cumsum(values: np.ndarray, starts: np.ndarray) -> np.ndarray:
-    total = np.cumsum(values)
+    """Cumulative sums restarting at each segment, each summed on its own.
+
+    (A global cumsum minus the sum before the segment rounds differently depending on the
+    segments before it, i.e. on how the scenes were chunked.)
+    """
     if not len(values):
-        return total
-    seg_start = np.repeat(starts[:-1], np.diff(starts))
-    base = np.where(seg_start > 0, total[np.clip(seg_start - 1, 0, None)], 0.0)
-    return total - base
+        return np.cumsum(values)
+    seg = np.repeat(np.arange(len(starts) - 1), np.diff(starts))
+    frame = pl.DataFrame({"seg": seg, "v": np.asarray(values, np.float64)})
+    return frame.select(pl.col("v").cum_sum().over("seg"))["v"].to_numpy()
 
 
 def consumed_finite(
