@@ -201,3 +201,30 @@ def test_pose_interpolation_does_not_depend_on_which_scenes_share_a_chunk() -> N
     assert np.array_equal(big, alone)
     sums = _segmented_cumsum(values[:, 0], starts)
     assert np.array_equal(sums[own], np.cumsum(values[own, 0]))
+
+
+def test_a_user_timeline_is_reused_with_its_own_rig(tmp_path: Path) -> None:
+    """A user timeline's rig (not in the registry) is recorded in index.json, so a reused build sees it."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from tsfreq.adapters import index_dataset
+    from tsfreq.timeline import write_index
+
+    export = tmp_path / "export"
+    write_index(index_dataset("pave", bundled_root("pave")), export, {})
+    table = pq.read_table(export / "timeline.parquet")
+    index = table.schema.get_field_index("dataset")
+    table = table.set_column(index, table.schema.field(index), pa.array(["mydata"] * table.num_rows, pa.string()))
+    user = tmp_path / "user"
+    user.mkdir()
+    pq.write_table(table, user / "timeline.parquet")
+    out = tmp_path / "m"
+    first = build_manifests(BuildOptions("timeline", [2.0], out, root=user))
+    record = json.loads((out / "timeline/dataset=timeline/index.json").read_text())
+    assert record["camera_roles"] == ["front", "front_left", "front_right", "front_tele"]
+    before = files_of(out)
+    second = build_manifests(BuildOptions("timeline", [2.0], out, root=user))
+    assert any(n.startswith("reusing timeline/dataset=timeline") for n in second.notes), second.notes
+    assert files_of(out) == before
+    assert [p.content_hash for p in first.partitions] == [p.content_hash for p in second.partitions]
