@@ -126,6 +126,8 @@ def index(
         from tsfreq.adapters import index_dataset
         from tsfreq.adapters.base import index_progress
         from tsfreq.io import replace_dir, staging_dir
+        from tsfreq.manifests.builder import index_record_options
+        from tsfreq.manifests.publish import locked
         from tsfreq.sample_data import bundled_root
         from tsfreq.timeline import timeline_dir, write_index
 
@@ -135,8 +137,8 @@ def index(
         dataset_root = root if root is not None else bundled_root(dataset)
         with build_progress(progress_enabled(quiet, as_json)) as shown, index_progress(shown.index_hook):
             result = index_dataset(dataset, dataset_root, options)
-        with staging_dir(out) as stage:
-            record = write_index(result, stage / "timeline", {"index": options.as_record()})
+        with locked(out), staging_dir(out) as stage:  # the same lock as build-manifest's
+            record = write_index(result, stage / "timeline", index_record_options(options))
             replace_dir(stage / "timeline", timeline_dir(out, dataset))
         return record
 
