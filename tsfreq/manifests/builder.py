@@ -409,8 +409,9 @@ class TimelineSource:
 
     :meth:`indexed` wraps a fresh adapter result; :meth:`stored` reads a timeline folder
     written by ``tsfreq index`` or an earlier build (index once, build many), streaming
-    the timeline row group by row group so memory is bounded by a chunk. Both give the
-    same chunks' content, and the partition writers' fixed row groups make the files
+    the timeline row group by row group and reading only the chunk's scenes of the dense
+    pose track (:meth:`poses_for`), so memory is bounded by a chunk. Both give the same
+    chunks' content, and the partition writers' fixed row groups make the files
     byte-identical either way.
     """
 
@@ -457,11 +458,26 @@ class TimelineSource:
             if not (folder / name).is_file() or file_sha256(folder / name) != digest:
                 raise InputError(f"{folder / name}: changed since it was indexed (sha256 differs from index.json); "
                                  "index the inputs again")
-        poses_path = folder / "poses.parquet"
-        poses = pq.read_table(poses_path).cast(POSES) if poses_path.is_file() else None
-        roles = record.get("camera_roles")
-        return cls(options.dataset, record, poses, float(record["native_rate_hz"]), dict(record.get("skipped", {})),
+        roles = record.get("camera_roles")  # poses are read per chunk (poses_for), never whole
+        return cls(options.dataset, record, None, float(record["native_rate_hz"]), dict(record.get("skipped", {})),
                    tuple(roles) if roles else None, _folder=folder)
+
+    def poses_for(self, chunk: pa.Table) -> pa.Table | None:
+        """The dense poses of ``chunk``'s scenes: all of them in memory, or from a stored file.
+
+        The stored track is sorted by (scene_id, t_us), so a range filter on scene_id
+        reads only the row groups that hold the chunk's scenes (Parquet statistics).
+        """
+        if self._folder is None:
+            return self.poses
+        path = self._folder / "poses.parquet"
+        if not path.is_file() or chunk.num_rows == 0:
+            return None
+        scenes = pc.unique(chunk["scene_id"])
+        bounds = pc.min_max(scenes)
+        lo, hi = bounds["min"].as_py(), bounds["max"].as_py()
+        table = pq.read_table(path, filters=[("scene_id", ">=", lo), ("scene_id", "<=", hi)])
+        return table.filter(pc.is_in(table["scene_id"], value_set=scenes)).cast(POSES)
 
     @property
     def frames(self) -> int:
@@ -514,10 +530,11 @@ def _build_into(
                     partitions.append((rel, contract, hz, split))
         for chunk in source.chunks(options.chunk_frames):
             split_column = chunk["split"]
+            poses = source.poses_for(chunk)
             for split, hz_list in plan.items():
                 part = chunk.filter(pc.equal(split_column, split))
                 if part.num_rows:
-                    _build_chunk(part, split, hz_list, contracts, options, rig, source.poses, writers)
+                    _build_chunk(part, split, hz_list, contracts, options, rig, poses, writers)
     finally:
         for manifest_writer, dropped_writer in writers.values():
             manifest_writer.close()
