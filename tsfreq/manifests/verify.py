@@ -32,7 +32,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from tsfreq.errors import InputError, OutputError
-from tsfreq.hashing import content_hash
+from tsfreq.hashing import content_hash, content_hash_parquet
 from tsfreq.io import canonical_json, file_sha256
 from tsfreq.manifests.builder import (
     TIMELINE_FILES,
@@ -217,29 +217,32 @@ def _check_timeline(out: Path, name: str, meta: dict[str, Any], bundle: bool,
     for file, digest in (index.get("files") or {}).items():
         if files.get(file) != digest:
             fail(f"index.json sha256 of {file} differs from release.json")
-    timeline_path = folder / "timeline.parquet"
-    if timeline_path.is_file():
-        try:
-            timeline = pq.read_table(timeline_path)
-        except Exception as exc:
-            fail(f"timeline.parquet cannot be read ({exc})")
-            return
-        if timeline.num_rows != index.get("frames"):
-            fail(f"timeline.parquet has {timeline.num_rows} frames, index.json says {index.get('frames')}")
-        scenes = len(pc.unique(timeline["scene_id"])) if "scene_id" in timeline.column_names else -1
+    timeline = _table_facts(folder / "timeline.parquet", fail)
+    if timeline is not None:
+        rows, scenes, digest = timeline
+        if rows != index.get("frames"):
+            fail(f"timeline.parquet has {rows} frames, index.json says {index.get('frames')}")
         if scenes != index.get("scenes"):
             fail(f"timeline.parquet has {scenes} scenes, index.json says {index.get('scenes')}")
-        if content_hash(timeline) != index.get("timeline_content_hash"):
+        if digest != index.get("timeline_content_hash"):
             fail("timeline.parquet content hash does not match index.json")
-    poses_path = folder / "poses.parquet"
-    if poses_path.is_file():
-        try:
-            poses = pq.read_table(poses_path)
-        except Exception as exc:
-            fail(f"poses.parquet cannot be read ({exc})")
-            return
-        if poses.num_rows != index.get("poses") or content_hash(poses) != index.get("poses_content_hash"):
-            fail("poses.parquet rows or content hash do not match index.json")
+    poses = _table_facts(folder / "poses.parquet", fail)
+    if poses is not None and (poses[0] != index.get("poses") or poses[2] != index.get("poses_content_hash")):
+        fail("poses.parquet rows or content hash do not match index.json")
+
+
+def _table_facts(path: Path, fail: Callable[[str], None]) -> tuple[int, int, str] | None:
+    """(rows, scenes, content hash) of a timeline file, read a column at a time; None if absent or unreadable."""
+    if not path.is_file():
+        return None
+    try:
+        parquet = pq.ParquetFile(path)
+        names = parquet.schema_arrow.names
+        scenes = len(pc.unique(parquet.read(columns=["scene_id"])["scene_id"])) if "scene_id" in names else -1
+        return parquet.metadata.num_rows, scenes, content_hash_parquet(path)
+    except (OSError, pa.ArrowException) as exc:
+        fail(f"{path.name} cannot be read ({exc})")
+        return None
 
 
 def _check_release_bytes(out: Path, release: dict[str, Any], bundle: bool, fail: Callable[[str], None]) -> None:
