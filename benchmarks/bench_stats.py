@@ -155,7 +155,7 @@ def build_folder(out: Path, scenes: int, chunk_scenes: int) -> dict[str, Any]:
 
     from tsfreq import __version__
     from tsfreq.adapters import ADAPTERS
-    from tsfreq.hashing import content_hash_parquet
+    from tsfreq.hashing import HASH_VERSION, content_hash_parquet
     from tsfreq.io import PartitionWriter, atomic_write_json, file_sha256
     from tsfreq.manifests.assemble import assemble
     from tsfreq.manifests.builder import write_release
@@ -204,7 +204,7 @@ def build_folder(out: Path, scenes: int, chunk_scenes: int) -> dict[str, Any]:
             "partition": {"dataset": "waymo", "model": contract.name, "split": "train", "hz": canonical_hz(hz)},
             "rows": writers[hz][0].rows, "dropped_rows": writers[hz][1].rows,
             "dropped_by_reason": {r["values"]: r["counts"] for r in sorted(reasons, key=lambda r: r["values"])},
-            "content_hash": content_hash_parquet(folder / MANIFEST_FILE),
+            "content_hash_version": HASH_VERSION, "content_hash": content_hash_parquet(folder / MANIFEST_FILE),
             "dropped_content_hash": content_hash_parquet(folder / DROPPED_FILE),
             "files": {name: file_sha256(folder / name) for name in PARQUET_FILES},
             "options": {"benchmark": "bench_stats"}, "contract": contract.as_record(), "inputs": inputs,

@@ -15,16 +15,20 @@ first build puts the timeline into OUT; then, in paired rounds (order rotating e
 
 Each side must write byte-identical partitions (their content hashes are compared). Figures:
 medians and [min-max] of wall time and peak RSS of the process tree, and per-round ratios
-reindex / reuse. "Bounded memory": the reuse build's peak RSS beside the timeline's frames
-and Parquet size at each scene count; with ``chunk_frames`` fixed, RSS grows far less than
-the timeline (what still grows with the dataset: the dense poses table, read whole, and the
-per-partition row counts).
+reindex / reuse. "Bounded memory": the ``timeline`` build's peak RSS beside the timeline's
+frames and Parquet size at each scene count, and beside a floor: the peak RSS of a process
+that only imports what a build imports (``import_floor``). A build streams whole-scene chunks
+of ``--chunk-frames`` frames (default 16,384) from the stored timeline and the chunk's scenes of
+poses, and hashes finished partitions a block of rows at a time, so once a dataset is a few
+chunks long its build RSS stops growing: the figures compare 425 and 850 scenes (both many
+chunks) and 85 (about one chunk). The ``reindex`` side also holds the adapter's whole index
+(nuScenes parses its JSON tables whole), which does grow with the dataset.
 
-    python benchmarks/bench_waist.py [--scenes 85,850] [--rounds 2] [--hz 2,4,12] [--model autovla]
+    python benchmarks/bench_waist.py [--scenes 85,425,850] [--rounds 2] [--hz 2,4,12] [--model autovla]
                                      [--work DIR] [--quick]
 
-Default: about 4-6 minutes on an idle 2-core machine once the tables exist (generating the
-850-scene tables takes 1-2 minutes more the first time); ``--quick``: 85 scenes, 1 round.
+Default: about 8-10 minutes on an idle 2-core machine once the tables exist (generating the
+425- and 850-scene tables takes 1-2 minutes each the first time); ``--quick``: 85 scenes, 1 round.
 """
 
 from __future__ import annotations
@@ -53,8 +57,13 @@ from _common import (  # noqa: E402
 )
 from bench_nuscenes_index import prepared_root  # noqa: E402  (the same generated tables)
 
+from tsfreq.manifests.builder import DEFAULT_CHUNK_FRAMES  # noqa: E402
+
 NAME = "bench_waist"
 TIMELINE = "timeline/dataset=nuscenes"
+IMPORT_FLOOR = ("import tsfreq.cli, tsfreq.manifests.builder, tsfreq.manifests.validity, tsfreq.adapters.nuscenes, "
+                "polars, pyarrow.parquet, duckdb")
+"""What a build process imports before it reads a byte: the floor under every build's peak RSS."""
 
 
 def build_argv(root: Path, out: Path, hz: str, model: str, *extra: str) -> list[str]:
@@ -84,9 +93,11 @@ def measure(root: Path, out: Path, rounds: int, hz: str, model: str) -> dict[str
         "reindex": lambda: side("--reindex", expect="re-indexing: --reindex"),
     }
     results = paired_rounds(sides, rounds, log=log_stderr)
+    floor = run_process([sys.executable, "-c", IMPORT_FLOOR], env=env).record()
     index = json.loads((out / TIMELINE / "index.json").read_text())
     return {
         "first_build": first.record(),
+        "import_floor_peak_rss_mib": floor["peak_rss_mib"],
         "sides": {name: {"process_seconds": field_spread(records, "process_seconds"),
                          "cpu_seconds": field_spread(records, "cpu_seconds"),
                          "peak_rss_mib": field_spread(records, "peak_rss_mib", 1)}
@@ -108,7 +119,7 @@ def measure(root: Path, out: Path, rounds: int, hz: str, model: str) -> dict[str
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=(__doc__ or "").splitlines()[0])
-    parser.add_argument("--scenes", default="85,850", help="comma-separated scene counts")
+    parser.add_argument("--scenes", default="85,425,850", help="comma-separated scene counts")
     parser.add_argument("--rounds", type=int, default=2)
     parser.add_argument("--hz", default="2,4,12")
     parser.add_argument("--model", default="autovla")
@@ -138,17 +149,31 @@ def main() -> None:
         print(f"{scenes:>7} reindex / reuse wall time: {ratio['median']}x {ratio['per_round']}")
     bounded: dict[str, Any] = {}
     if len(per_scale) >= 2:
-        small, large = (per_scale[k] for k in (min(per_scale, key=int), max(per_scale, key=int)))
+        def rss(figures: dict[str, Any], side: str) -> float:
+            return float(figures["sides"][side]["peak_rss_mib"]["median"])
+
+        ordered = sorted(per_scale, key=int)
+        small, large = per_scale[ordered[0]], per_scale[ordered[-1]]
         bounded = {
+            "compared": f"{ordered[-1]} vs {ordered[0]} scenes",
             "frames_ratio": round(large["timeline"]["frames"] / small["timeline"]["frames"], 2),
             "timeline_parquet_ratio": round(large["timeline"]["timeline_parquet_mib"]
                                             / max(small["timeline"]["timeline_parquet_mib"], 0.1), 2),
-            "reuse_peak_rss_ratio": round(large["sides"]["reuse"]["peak_rss_mib"]["median"]
-                                          / small["sides"]["reuse"]["peak_rss_mib"]["median"], 2),
+            "timeline_build_peak_rss_ratio": round(rss(large, "timeline") / rss(small, "timeline"), 2),
+            "reuse_peak_rss_ratio": round(rss(large, "reuse") / rss(small, "reuse"), 2),
+            "reindex_peak_rss_ratio": round(rss(large, "reindex") / rss(small, "reindex"), 2),
+            "timeline_build_peak_rss_mib": {k: rss(per_scale[k], "timeline") for k in ordered},
+            "timeline_build_above_import_floor_mib": {
+                k: round(rss(per_scale[k], "timeline") - per_scale[k]["import_floor_peak_rss_mib"], 1)
+                for k in ordered},
         }
-        print(f"bounded memory, {max(per_scale, key=int)} vs {min(per_scale, key=int)} scenes: {bounded}")
+        if len(ordered) >= 3:  # the two largest: both many chunks long
+            mid = per_scale[ordered[-2]]
+            bounded["timeline_build_peak_rss_ratio_two_largest"] = round(rss(large, "timeline") / rss(mid, "timeline"), 2)
+            bounded["frames_ratio_two_largest"] = round(large["timeline"]["frames"] / mid["timeline"]["frames"], 2)
+        print(f"bounded memory: {json.dumps(bounded)}")
     emit(NAME, {"scenes": per_scale, "bounded_memory": bounded, "rounds": rounds, "hz": args.hz,
-                "model": args.model, "chunk_frames": 50_000}, quick=args.quick)
+                "model": args.model, "chunk_frames": DEFAULT_CHUNK_FRAMES}, quick=args.quick)
 
 
 if __name__ == "__main__":

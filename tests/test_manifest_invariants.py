@@ -135,7 +135,10 @@ def test_verify_catches_a_single_changed_byte(pave_build, tmp_path: Path) -> Non
         data[pos] ^= 0x01
         victim.write_bytes(bytes(data))
         report = verify_hashes(out)
-        assert not report.ok and all("model=autovla/split=train/hz=8" in f for f in report.failures), name
+        assert not report.ok and any("model=autovla/split=train/hz=8" in f for f in report.failures), name
+        # a changed sidecar value that release.json copies also makes release.json disagree with it
+        assert all("model=autovla/split=train/hz=8" in f or f.startswith("release.json: differs from what")
+                   for f in report.failures), (name, report.failures)
         victim.write_bytes(original)
     assert verify_hashes(out).ok
 

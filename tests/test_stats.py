@@ -30,7 +30,7 @@ from typer.testing import CliRunner
 
 from tsfreq.cli import app
 from tsfreq.errors import InputError, OptionError, VerifyError
-from tsfreq.hashing import content_hash
+from tsfreq.hashing import HASH_VERSION, content_hash
 from tsfreq.io import atomic_write_json, file_sha256, write_parquet
 from tsfreq.manifests.builder import BuildOptions, build_manifests, partition_path, write_release
 from tsfreq.manifests.release_bundle import extract_bundle, opened_release, write_bundle
@@ -103,6 +103,7 @@ def write_partition(out: Path, split: str, hz: float, anchors: list[dict[str, An
         "partition": {"dataset": "toy", "model": "toy", "split": split, "hz": rel.rsplit("=", 1)[1]},
         "rows": manifest.num_rows, "dropped_rows": dropped_table.num_rows,
         "dropped_by_reason": dict(Counter(d["reason"] for d in dropped)),
+        "content_hash_version": HASH_VERSION,
         "content_hash": content_hash(manifest), "dropped_content_hash": content_hash(dropped_table),
         "files": {name: file_sha256(folder / name) for name in ("manifest.parquet", "_dropped.parquet")},
         "contract": CONTRACT, "inputs": {"dataset": "toy", "fingerprint": {"toy": "hand-made"}},

@@ -80,9 +80,15 @@ def test_the_cli_builds_from_the_output_of_tsfreq_index(tmp_path: Path) -> None:
     assert result.exit_code == 0, result.output
     direct = runner.invoke(app, ["build-manifest", "-d", "pave", "--hz", "2", "--model", "autovla", "--out",
                                  str(tmp_path / "d"), "--json"])
+    chunked = runner.invoke(app, ["build-manifest", "-d", "pave", "--hz", "2", "--model", "autovla", "--out",
+                                  str(tmp_path / "c"), "--chunk-frames", "7", "--json"])
     hashes = [[p["content_hash"] for p in json.loads(r.stdout[r.stdout.index("{"):])["partitions"]]
-              for r in (result, direct)]
-    assert hashes[0] == hashes[1]
+              for r in (result, direct, chunked)]
+    assert hashes[0] == hashes[1] == hashes[2]
+    bad = runner.invoke(app, ["build-manifest", "-d", "pave", "--hz", "2", "--out", str(tmp_path / "b"),
+                              "--chunk-frames", "0"])
+    assert bad.exit_code == 2 and "--chunk-frames: 0 must be a whole number" in bad.output
+    assert not (tmp_path / "b").exists()
 
 
 def test_a_build_can_reuse_the_timeline_already_in_its_out(tmp_path: Path) -> None:

@@ -1,3 +1,3 @@
 """tsfreq: temporal sampling frequency as an explicit, reproducible training-set variable."""
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"

@@ -177,6 +177,7 @@ def build_manifest(
     reindex: Annotated[bool, typer.Option("--reindex", help="Index the inputs even when OUT holds a current timeline of them")] = False,
     strict: Annotated[bool, typer.Option("--strict", help="An empty partition or a low kept share is an error")] = False,
     clean: Annotated[bool, typer.Option("--clean", help="Remove this dataset's partitions the build does not produce")] = False,
+    chunk_frames: Annotated[int, typer.Option("--chunk-frames", help="Frames per whole-scene chunk: bounds the build's memory; never changes the output")] = 16_384,
     quiet: QuietOpt = False,
     wide: WideOpt = False,
     as_json: JsonOpt = False,
@@ -199,7 +200,7 @@ def build_manifest(
             dataset=dataset, hz=[float(f) for f in freqs], out=out, root=root, models=models, phase_s=phase,
             phases=phases, val_hz=val_hz, tolerance_factor=tolerance, contracts_file=contracts,
             index=_index_options(split_file, val_fraction, workers, on_corrupt, gap_s, crc, option),
-            strict=strict, clean=clean, timeline=timeline, reindex=reindex,
+            strict=strict, clean=clean, timeline=timeline, reindex=reindex, chunk_frames=chunk_frames,
         )
         with build_progress(progress_enabled(quiet, as_json)) as shown, index_progress(shown.index_hook):
             return build_manifests(options, progress=shown.partition)

@@ -6,11 +6,17 @@ hash walks the logical values instead: the schema as text, the row count, and fo
 column its validity and values in a canonical little-endian layout (list lengths rather
 than offsets, values under nulls zeroed, NaN canonicalised), recursing into lists and
 structs. Equal logical tables give equal hashes whatever wrote them.
+
+Version 2 walks the rows in fixed logical blocks of :data:`HASH_BLOCK_ROWS` (every column
+of block 0, then every column of block 1, ...), so a Parquet file of any size is hashed
+one block at a time in bounded memory; the blocks are row ranges, not the file's row
+groups, so the hash still does not depend on how the file was written.
 """
 
 from __future__ import annotations
 
 import hashlib
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -18,7 +24,8 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
-HASH_VERSION = 1
+HASH_VERSION = 2
+HASH_BLOCK_ROWS = 16_384  # rows per hashed block (a logical unit, independent of row groups)
 
 
 def type_signature(kind: pa.DataType) -> str:
@@ -84,29 +91,48 @@ def _header(digest: Any, schema: pa.Schema, num_rows: int) -> None:
     digest.update(num_rows.to_bytes(8, "little"))
 
 
-def _update_column(digest: Any, column: pa.ChunkedArray) -> None:
-    if column.num_chunks == 0:
-        column = pa.chunked_array([pa.array([], column.type)])
-    _update_array(digest, column.combine_chunks() if column.num_chunks != 1 else column.chunk(0))
+def _update_block(digest: Any, block: pa.Table | pa.RecordBatch) -> None:
+    for column in block.columns:
+        if isinstance(column, pa.ChunkedArray):
+            if column.num_chunks == 0:
+                column = pa.chunked_array([pa.array([], column.type)])
+            column = column.combine_chunks() if column.num_chunks != 1 else column.chunk(0)
+        _update_array(digest, column)
 
 
 def content_hash(table: pa.Table) -> str:
     """sha256 over the logical contents of ``table`` (schema, rows, values)."""
     digest = hashlib.sha256()
     _header(digest, table.schema, table.num_rows)
-    for column in table.columns:
-        _update_column(digest, column)
+    for start in range(0, table.num_rows, HASH_BLOCK_ROWS):
+        _update_block(digest, table.slice(start, HASH_BLOCK_ROWS))
     return digest.hexdigest()
 
 
+def _blocks(batches: Iterator[pa.RecordBatch], schema: pa.Schema) -> Iterator[pa.Table]:
+    """Re-cut a stream of record batches into tables of exactly HASH_BLOCK_ROWS rows (the last shorter)."""
+    pending: list[pa.RecordBatch] = []
+    rows = 0
+    for batch in batches:
+        pending.append(batch)
+        rows += batch.num_rows
+        while rows >= HASH_BLOCK_ROWS:
+            buffered = pa.Table.from_batches(pending, schema)
+            yield buffered.slice(0, HASH_BLOCK_ROWS)
+            rest = buffered.slice(HASH_BLOCK_ROWS)
+            pending, rows = rest.to_batches(), rest.num_rows
+    if rows:
+        yield pa.Table.from_batches(pending, schema)
+
+
 def content_hash_parquet(path: str | Path) -> str:
-    """:func:`content_hash` of a Parquet file, reading one column at a time (bounded memory)."""
+    """:func:`content_hash` of a Parquet file, read one block of rows at a time (bounded memory)."""
     import pyarrow.parquet as pq
 
     parquet = pq.ParquetFile(path)
     schema = parquet.schema_arrow
     digest = hashlib.sha256()
     _header(digest, schema, parquet.metadata.num_rows)
-    for name in schema.names:
-        _update_column(digest, parquet.read(columns=[name])[name])
+    for block in _blocks(parquet.iter_batches(batch_size=HASH_BLOCK_ROWS, use_threads=False), schema):
+        _update_block(digest, block)
     return digest.hexdigest()

@@ -19,7 +19,7 @@ import pyarrow.compute as pc
 
 from tsfreq import __version__
 from tsfreq.errors import InputError
-from tsfreq.hashing import content_hash
+from tsfreq.hashing import HASH_VERSION, content_hash
 from tsfreq.io import atomic_write_json, file_sha256, write_parquet
 from tsfreq.schema import TIMELINE, TIMELINE_SCHEMA_VERSION, TRAJECTORY_FIELDS
 
@@ -138,6 +138,7 @@ def write_index(result: IndexResult, folder: Path, options: dict[str, Any]) -> d
         "frames": result.timeline.num_rows,
         "scenes": len(pc.unique(result.timeline["scene_id"])),
         "native_rate_hz": round(native_rate_hz(result.timeline), 6),
+        "content_hash_version": HASH_VERSION,
         "timeline_content_hash": content_hash(result.timeline),
         "fingerprint": result.fingerprint,
         "skipped": dict(sorted(result.skipped.items())),

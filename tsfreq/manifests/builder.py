@@ -35,7 +35,7 @@ import pyarrow.parquet as pq
 from tsfreq import __version__
 from tsfreq.adapters import IndexOptions, dataset_info, index_dataset, input_fingerprint
 from tsfreq.errors import InputError, OptionError
-from tsfreq.hashing import content_hash_parquet
+from tsfreq.hashing import HASH_VERSION, content_hash_parquet
 from tsfreq.io import PartitionWriter, atomic_write_json, file_sha256, output_errors
 from tsfreq.manifests.assemble import assemble
 from tsfreq.manifests.contracts import Contract, resolve_contracts
@@ -77,6 +77,10 @@ MAX_PHASES = 64
 """Most phase-shifted replicas (``phases``) of one build."""
 MAX_PARTITIONS = 2_048
 """Most partitions one build may write (each holds two open Parquet writers while building)."""
+DEFAULT_CHUNK_FRAMES = 16_384
+"""Frames per whole-scene chunk (about one timeline row group): a build's memory is bounded by a chunk."""
+MAX_CHUNK_FRAMES = 10_000_000
+"""Largest ``--chunk-frames``."""
 MIN_KEPT_SHARE = 0.05
 """A build that keeps fewer than this share of the anchors Valid_m judged (kept + Valid_m drops) warns."""
 SAMPLING_REASONS = frozenset({"no_native_frame", "duplicate_snap"})
@@ -136,7 +140,7 @@ class BuildOptions:
     tolerance_factor: float = DEFAULT_TOLERANCE_FACTOR
     contracts_file: Path | None = None
     index: IndexOptions = field(default_factory=IndexOptions)
-    chunk_frames: int = 50_000  # scenes are processed in chunks of about this many frames
+    chunk_frames: int = DEFAULT_CHUNK_FRAMES  # scenes are processed in chunks of about this many frames
     strict: bool = False  # an empty partition or a low kept share is an error, not a warning
     clean: bool = False  # remove every partition of the dataset this build does not produce
     timeline: Path | None = None  # a stored timeline folder to build from instead of indexing the inputs
@@ -162,8 +166,10 @@ class BuildOptions:
                 raise OptionError(f"{name}: {value!r} is out of range (a finite number; see --help)")
         if isinstance(self.phases, bool) or not 1 <= self.phases <= MAX_PHASES:
             raise OptionError(f"--phases: {self.phases} must be between 1 and {MAX_PHASES}")
-        if self.chunk_frames < 1:
-            raise OptionError(f"chunk_frames: {self.chunk_frames} must be at least 1")
+        if isinstance(self.chunk_frames, bool) or not isinstance(self.chunk_frames, int) \
+                or not 1 <= self.chunk_frames <= MAX_CHUNK_FRAMES:
+            raise OptionError(f"--chunk-frames: {self.chunk_frames!r} must be a whole number from 1 to "
+                              f"{MAX_CHUNK_FRAMES}")
         if self.reindex and self.timeline is not None:
             raise OptionError("--reindex and --timeline exclude each other (index the inputs, or read a timeline)")
 
@@ -296,6 +302,8 @@ def stale_reason(folder: Path, options: BuildOptions, root: Path) -> str | None:
         return f"the timeline in OUT is of {record.get('dataset')!r}"
     if record.get("timeline_schema_version") != TIMELINE_SCHEMA_VERSION:
         return f"timeline schema v{record.get('timeline_schema_version')}, this tsfreq writes v{TIMELINE_SCHEMA_VERSION}"
+    if record.get("content_hash_version", 1) != HASH_VERSION:
+        return f"content hashes v{record.get('content_hash_version', 1)}, this tsfreq computes v{HASH_VERSION}"
     if record.get("tsfreq_version") != __version__:
         return f"indexed by tsfreq {record.get('tsfreq_version')}, this is {__version__}"
     stored_options: dict[str, Any] = record["options"] if isinstance(record.get("options"), dict) else {}
@@ -387,6 +395,7 @@ def build_manifests(options: BuildOptions, progress: Any = None) -> BuildReport:
         with output_errors(out, "building into"):
             stage = new_stage(out)
             try:
+                source = source.materialize(stage / timeline_rel(options.dataset), options)
                 rig = source.camera_roles or info.camera_roles  # a user timeline names its rig
                 report = _build_into(stage, out, options, contracts, plan, source, rig, progress)
                 report.native_hz, report.notes = native, notes + report.notes
@@ -427,12 +436,29 @@ class TimelineSource:
 
     @classmethod
     def indexed(cls, result: Any, options: BuildOptions) -> TimelineSource:
-        from tsfreq.hashing import content_hash
-
-        record = {"timeline_content_hash": content_hash(result.timeline), "fingerprint": result.fingerprint,
-                  "frames": result.timeline.num_rows, "scenes": len(pc.unique(result.timeline["scene_id"]))}
+        record = {"frames": result.timeline.num_rows, "scenes": len(pc.unique(result.timeline["scene_id"]))}
         return cls(options.dataset, record, result.poses, native_rate_hz(result.timeline), dict(result.skipped),
                    result.camera_roles, _table=result.timeline, _result=result)
+
+    def materialize(self, folder: Path, options: BuildOptions) -> TimelineSource:
+        """The timeline written into ``folder`` (a build's staged timeline folder), read back from there.
+
+        A fresh adapter result is written once (timeline, poses, index.json) and then
+        dropped, so the build itself streams from the files in whole-scene chunks whatever
+        produced the timeline: a fresh index and a reused timeline take the same path,
+        and memory during the build is bounded by a chunk.
+        """
+        if self._table is not None:
+            record = write_index(self._result, folder, index_record_options(options.index))
+        else:
+            assert self._folder is not None
+            folder.mkdir(parents=True, exist_ok=True)
+            for name in ("timeline.parquet", "poses.parquet", "index.json"):
+                if (self._folder / name).is_file():
+                    shutil.copyfile(self._folder / name, folder / name)
+            record = self.index_record
+        return TimelineSource(self.dataset, record, None, self.native_hz, self.skipped, self.camera_roles,
+                              _folder=folder)
 
     @classmethod
     def stored(cls, folder: Path, options: BuildOptions) -> TimelineSource:
@@ -449,6 +475,9 @@ class TimelineSource:
         if record.get("timeline_schema_version") != TIMELINE_SCHEMA_VERSION:
             raise InputError(f"{index_path}: timeline schema v{record.get('timeline_schema_version')}, this tsfreq "
                              f"reads v{TIMELINE_SCHEMA_VERSION}; index the inputs again")
+        if record.get("content_hash_version", 1) != HASH_VERSION:
+            raise InputError(f"{index_path}: content hashes are v{record.get('content_hash_version', 1)}, this "
+                             f"tsfreq computes v{HASH_VERSION}; index the inputs again")
         wanted, recorded = options.index.as_record(), (record.get("options") or {}).get("index") or {}
         differ = sorted(k for k in set(wanted) | set(recorded) if wanted.get(k) != recorded.get(k))
         if differ:
@@ -489,27 +518,17 @@ class TimelineSource:
             yield from scene_chunks(self._table, max_frames)
             return
         assert self._folder is not None
+        pool = pa.default_memory_pool()
         for chunk in iter_scene_chunks_parquet(self._folder / "timeline.parquet", max_frames):
             yield chunk.cast(TIMELINE)
-
-    def write(self, folder: Path, options: BuildOptions) -> dict[str, Any]:
-        """Put the timeline files into ``folder`` (a build's staged timeline folder); returns index.json."""
-        if self._table is not None:
-            return write_index(self._result, folder, index_record_options(options.index))
-        assert self._folder is not None
-        folder.mkdir(parents=True, exist_ok=True)
-        for name in ("timeline.parquet", "poses.parquet", "index.json"):
-            if (self._folder / name).is_file():
-                shutil.copyfile(self._folder / name, folder / name)
-        return self.index_record
-
+            pool.release_unused()  # hand the finished chunk's pages back, so RSS follows the chunk, not history
 
 def _build_into(
     stage: Path, out: Path, options: BuildOptions, contracts: list[Contract], plan: dict[str, list[float]],
     source: TimelineSource, rig: tuple[str, ...], progress: Any,
 ) -> _StagedBuild:
     """Write every partition, the timeline and the final release.json into ``stage``."""
-    index_record = source.write(stage / timeline_rel(options.dataset), options)
+    index_record = source.index_record
     atomic_write_json(stage / timeline_rel(options.dataset) / "build.json", build_record(options))
     inputs = {
         "dataset": options.dataset,
@@ -717,10 +736,8 @@ def _build_chunk(
 def _finish_partition(
     folder: Path, rel: str, options: BuildOptions, contract: Contract, hz: float, split: str, inputs: dict[str, Any],
 ) -> PartitionSummary:
-    dropped = pq.read_table(folder / DROPPED_FILE, columns=["reason"])
-    reasons = pl.from_arrow(dropped)
-    assert isinstance(reasons, pl.DataFrame)
-    by_reason = {r: int(c) for r, c in reasons.group_by("reason").len().sort("reason").iter_rows()}
+    dropped = pq.ParquetFile(folder / DROPPED_FILE)
+    by_reason = reason_counts(dropped)
     rows = pq.ParquetFile(folder / MANIFEST_FILE).metadata.num_rows
     mhash = content_hash_parquet(folder / MANIFEST_FILE)
     record = {
@@ -729,8 +746,9 @@ def _finish_partition(
         "timeline_schema_version": TIMELINE_SCHEMA_VERSION,
         "partition": {"dataset": options.dataset, "model": contract.name, "split": split, "hz": canonical_hz(hz)},
         "rows": rows,
-        "dropped_rows": dropped.num_rows,
+        "dropped_rows": dropped.metadata.num_rows,
         "dropped_by_reason": by_reason,
+        "content_hash_version": HASH_VERSION,
         "content_hash": mhash,
         "dropped_content_hash": content_hash_parquet(folder / DROPPED_FILE),
         "files": {name: file_sha256(folder / name) for name in (MANIFEST_FILE, DROPPED_FILE)},
@@ -740,7 +758,17 @@ def _finish_partition(
     }
     atomic_write_json(folder / SIDECAR_FILE, record)
     return PartitionSummary(rel, options.dataset, contract.name, split, canonical_hz(hz), rows,
-                            dropped.num_rows, mhash, by_reason)
+                            dropped.metadata.num_rows, mhash, by_reason)
+
+
+def reason_counts(dropped: pq.ParquetFile) -> dict[str, int]:
+    """Dropped rows per reason, sorted by reason, read a row group of one column at a time."""
+    counts: dict[str, int] = {}
+    for group in range(dropped.num_row_groups):
+        column = dropped.read_row_group(group, columns=["reason"])["reason"]
+        for item in pc.value_counts(column).to_pylist():
+            counts[item["values"]] = counts.get(item["values"], 0) + int(item["counts"])
+    return dict(sorted(counts.items()))
 
 
 def release_record(sources: dict[str, Path], timelines: dict[str, Path]) -> dict[str, Any]:

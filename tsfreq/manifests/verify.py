@@ -32,7 +32,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from tsfreq.errors import InputError, OutputError
-from tsfreq.hashing import content_hash, content_hash_parquet
+from tsfreq.hashing import HASH_VERSION, content_hash_parquet
 from tsfreq.io import canonical_json, file_sha256
 from tsfreq.manifests.builder import (
     TIMELINE_FILES,
@@ -40,6 +40,7 @@ from tsfreq.manifests.builder import (
     BuildOptions,
     build_manifests,
     list_partitions,
+    reason_counts,
     release_record,
 )
 from tsfreq.manifests.layout import (
@@ -103,8 +104,11 @@ def recover_before_reading(out: Path) -> list[str]:
         return [*lock.notes, *recover(out)]
 
 
-def _in_file_values(table: pa.Table, column: str) -> list[Any]:
-    return pc.unique(table[column]).to_pylist() if column in table.column_names else []
+def _in_file_values(parquet: pq.ParquetFile, column: str) -> list[Any]:
+    """The distinct values of ``column`` where the file has it (one column read, not the table)."""
+    if column not in parquet.schema_arrow.names:
+        return []
+    return pc.unique(parquet.read(columns=[column])[column]).to_pylist()
 
 
 def _check_partition(out: Path, rel: str, entry: dict[str, Any], release: dict[str, Any],
@@ -127,7 +131,10 @@ def _check_partition(out: Path, rel: str, entry: dict[str, Any], release: dict[s
         expected = keys[key] if key in keys else sidecar.get(key)
         if entry.get(key) != expected:
             fail(f"release.json {key} = {entry.get(key)!r}, the partition has {expected!r}")
-    tables: dict[str, pa.Table] = {}
+    if sidecar.get("content_hash_version", 1) != HASH_VERSION:
+        fail(f"content hashes were computed with content-hash v{sidecar.get('content_hash_version', 1)}, this "
+             f"tsfreq computes v{HASH_VERSION}; rebuild the partition with this tsfreq")
+    files: dict[str, pq.ParquetFile] = {}
     for name in PARQUET_FILES:
         path = folder / name
         if not path.is_file():
@@ -137,18 +144,18 @@ def _check_partition(out: Path, rel: str, entry: dict[str, Any], release: dict[s
         if digest != sidecar.get("files", {}).get(name) or digest != entry.get("files", {}).get(name):
             fail(f"{name} sha256 does not match its sidecar / release.json")
             continue
-        try:
-            tables[name] = pq.read_table(path)
-        except Exception as exc:  # a corrupt file is a verify failure, reported by name
-            fail(f"{name} cannot be read ({exc})")
-            continue
         hash_key = "content_hash" if name == MANIFEST_FILE else "dropped_content_hash"
-        if content_hash(tables[name]) != sidecar.get(hash_key):
-            fail(f"{name} content hash does not match")
-    if MANIFEST_FILE in tables:
-        manifest = tables[MANIFEST_FILE]
-        if manifest.num_rows != sidecar.get("rows"):
-            fail(f"manifest.parquet has {manifest.num_rows} rows, the sidecar says {sidecar.get('rows')}")
+        try:  # streamed: a block of rows or one column at a time, never the whole file
+            files[name] = pq.ParquetFile(path)
+            if content_hash_parquet(path) != sidecar.get(hash_key):
+                fail(f"{name} content hash does not match")
+        except Exception as exc:  # a corrupt file is a verify failure, reported by name
+            files.pop(name, None)
+            fail(f"{name} cannot be read ({exc})")
+    if MANIFEST_FILE in files:
+        manifest = files[MANIFEST_FILE]
+        if manifest.metadata.num_rows != sidecar.get("rows"):
+            fail(f"manifest.parquet has {manifest.metadata.num_rows} rows, the sidecar says {sidecar.get('rows')}")
         for column in ("dataset", "model", "split"):
             values = _in_file_values(manifest, column)
             if values and values != [keys[column]]:
@@ -156,12 +163,12 @@ def _check_partition(out: Path, rel: str, entry: dict[str, Any], release: dict[s
         hz_values = sorted({canonical_hz(v) for v in _in_file_values(manifest, "hz")})
         if hz_values and hz_values != [keys["hz"]]:
             fail(f"manifest.parquet column hz holds {hz_values}, the partition is {keys['hz']!r}")
-    if DROPPED_FILE in tables:
-        dropped = tables[DROPPED_FILE]
-        if dropped.num_rows != sidecar.get("dropped_rows"):
-            fail(f"dropped.parquet has {dropped.num_rows} rows, the sidecar says {sidecar.get('dropped_rows')}")
-        counts = pc.value_counts(dropped["reason"]).to_pylist() if dropped.num_rows else []
-        by_reason = {c["values"]: c["counts"] for c in sorted(counts, key=lambda c: c["values"])}
+    if DROPPED_FILE in files:
+        dropped = files[DROPPED_FILE]
+        if dropped.metadata.num_rows != sidecar.get("dropped_rows"):
+            fail(f"dropped.parquet has {dropped.metadata.num_rows} rows, the sidecar says "
+                 f"{sidecar.get('dropped_rows')}")
+        by_reason = reason_counts(dropped)
         if by_reason != sidecar.get("dropped_by_reason"):
             fail(f"dropped_by_reason {sidecar.get('dropped_by_reason')} in the sidecar, the rows give {by_reason}")
     contract = sidecar.get("contract", {})
@@ -210,6 +217,9 @@ def _check_timeline(out: Path, name: str, meta: dict[str, Any], bundle: bool,
         fail(f"index.json unreadable ({exc})")
         return
     inputs = meta.get("inputs", {})
+    if index.get("content_hash_version", 1) != HASH_VERSION:
+        fail(f"index.json content hashes are content-hash v{index.get('content_hash_version', 1)}, this tsfreq "
+             f"computes v{HASH_VERSION}; index and build again with this tsfreq")
     if index.get("timeline_content_hash") != inputs.get("timeline_content_hash"):
         fail("index.json timeline content hash differs from the inputs in release.json")
     if index.get("fingerprint") != inputs.get("fingerprint"):

@@ -1,0 +1,81 @@
+"""The content hash (v2) is computed a block of rows at a time and does not depend on storage.
+
+A build hashes each finished partition from its Parquet file, streaming blocks of
+HASH_BLOCK_ROWS rows, so memory does not grow with the partition; the hash of the
+in-memory table must be the same whatever row groups or chunks the data came in.
+Outputs written with the older whole-column hash (v1) are named as such, never
+reported as tampered.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+from tsfreq.errors import InputError
+from tsfreq.hashing import HASH_BLOCK_ROWS, HASH_VERSION, content_hash, content_hash_parquet
+from tsfreq.manifests.builder import BuildOptions, build_manifests
+from tsfreq.manifests.verify import verify_hashes
+
+
+def _table(rows: int) -> pa.Table:
+    rng = np.random.default_rng(rows)
+    values = rng.normal(size=rows)
+    values[::11] = np.nan
+    return pa.table({
+        "i": pa.array(np.arange(rows), pa.int64()),
+        "f": pa.array(values, mask=np.arange(rows) % 13 == 0),
+        "s": pa.array([None if i % 7 == 0 else f"scene-{i % 97}" for i in range(rows)]),
+        "l": pa.array([None if i % 5 == 0 else [float(i)] * (i % 4) for i in range(rows)], pa.list_(pa.float64())),
+        "st": pa.array([{"a": i, "b": str(i)} for i in range(rows)]),
+        "b": pa.array([i % 3 == 0 for i in range(rows)]),
+    })
+
+
+@pytest.mark.parametrize("rows", [0, 1, HASH_BLOCK_ROWS - 1, HASH_BLOCK_ROWS, 2 * HASH_BLOCK_ROWS + 17])
+def test_the_hash_of_a_file_is_the_hash_of_its_table_whatever_its_row_groups(tmp_path: Path, rows: int) -> None:
+    table = _table(rows)
+    expected = content_hash(table)
+    for group in (1_000, 7_777, HASH_BLOCK_ROWS, 100_000):
+        pq.write_table(table, tmp_path / "t.parquet", row_group_size=group)
+        assert content_hash_parquet(tmp_path / "t.parquet") == expected, group
+    pieces = [table.slice(0, rows // 3), table.slice(rows // 3)]
+    assert content_hash(pa.concat_tables(pieces)) == expected  # chunked in memory: the same
+
+
+def test_the_hash_sees_a_changed_value_row_order_and_schema() -> None:
+    table = _table(HASH_BLOCK_ROWS + 5)
+    base = content_hash(table)
+    changed = table.set_column(0, "i", pa.array(np.r_[np.arange(HASH_BLOCK_ROWS + 4), 0], pa.int64()))
+    assert content_hash(changed) != base
+    assert content_hash(table.take(np.r_[1, 0, np.arange(2, table.num_rows)])) != base
+    assert content_hash(table.rename_columns(["j", "f", "s", "l", "st", "b"])) != base
+    assert content_hash(table.slice(0, table.num_rows - 1)) != base
+
+
+def test_outputs_of_the_older_hash_are_named_as_such(tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    build_manifests(BuildOptions("pave", [2.0], out, models=["autovla"]))
+    sidecar = out / "dataset=pave/model=autovla/split=train/hz=2/_manifest.json"
+    record = json.loads(sidecar.read_text())
+    assert record["content_hash_version"] == HASH_VERSION
+    record.pop("content_hash_version")
+    sidecar.write_text(json.dumps(record))
+    failures = verify_hashes(out).failures
+    assert any("content-hash v1, this tsfreq computes v2" in f for f in failures), failures
+
+    folder = out / "timeline/dataset=pave"
+    index = json.loads((folder / "index.json").read_text())
+    assert index["content_hash_version"] == HASH_VERSION
+    index.pop("content_hash_version")
+    (folder / "index.json").write_text(json.dumps(index))
+    with pytest.raises(InputError, match="content hashes are v1, this tsfreq computes v2; index the inputs again"):
+        build_manifests(BuildOptions("pave", [2.0], tmp_path / "m", models=["autovla"], timeline=folder))
+    report = build_manifests(BuildOptions("pave", [2.0], out, models=["autovla"]))  # OUT's own: re-indexed
+    assert any("re-indexing: content hashes v1" in n for n in report.notes), report.notes
+    assert verify_hashes(out).ok
