@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import importlib
 import sys
+from contextlib import nullcontext
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -81,6 +82,13 @@ def _index_options(split_file: Path | None, val_fraction: float, workers: int | 
                         extra={k: v for k, v in extra.items() if v is not None})
 
 
+def storage_location(path: Path) -> Path | str:
+    """``path`` as the user gave it: a URL again where Path folded its ``//`` (see tsfreq.storage)."""
+    from tsfreq.storage import location
+
+    return location(path)
+
+
 DatasetOpt = Annotated[str, typer.Option("--dataset", "-d", help="pave, nuscenes, waymo, or timeline (a user-written timeline)")]
 RootOpt = Annotated[Path | None, typer.Option("--root", help="Dataset root (default: the bundled sample)")]
 SplitFileOpt = Annotated[Path | None, typer.Option("--split-file", help="JSON/TOML {split: [scene, ...]}")]
@@ -123,6 +131,7 @@ def index(
     """Read a native dataset into OUT/timeline/dataset=<d>/ (timeline, poses, index.json)."""
 
     def work() -> dict[str, Any]:
+        from tsfreq import storage
         from tsfreq.adapters import index_dataset
         from tsfreq.adapters.base import index_progress
         from tsfreq.io import replace_dir, staging_dir
@@ -134,12 +143,15 @@ def index(
         check_out_folder(out)
         options = _index_options(split_file, val_fraction, workers, on_corrupt, gap_s, crc, option)
         options.follow_symlinks = follow_symlinks
-        dataset_root = root if root is not None else bundled_root(dataset)
+        given_root = storage.check_root(dataset, root)  # a URL root: WOD-E2E shards read by byte ranges
+        dataset_root = Path(given_root) if given_root is not None else bundled_root(dataset)
         with build_progress(progress_enabled(quiet, as_json)) as shown, index_progress(shown.index_hook):
             result = index_dataset(dataset, dataset_root, options)
-        with locked(out), staging_dir(out) as stage:  # the same lock as build-manifest's
+        # a URL OUT: written in a local work folder, then uploaded; the same lock as build-manifest's
+        with storage.writable_out(out, "index", [dataset]) as target, locked(target.folder), \
+                staging_dir(target.folder) as stage:
             record = write_index(result, stage / "timeline", index_record_options(options))
-            replace_dir(stage / "timeline", timeline_dir(out, dataset))
+            replace_dir(stage / "timeline", timeline_dir(target.folder, dataset))
         return record
 
     record = run_guarded(work)
@@ -187,6 +199,7 @@ def build_manifest(
     """
 
     def work() -> Any:
+        from tsfreq import storage
         from tsfreq.adapters import dataset_info
         from tsfreq.adapters.base import index_progress
         from tsfreq.manifests.builder import BuildOptions, build_manifests
@@ -195,14 +208,28 @@ def build_manifest(
         info = dataset_info(dataset)
         freqs = parse_hz_text(hz) if hz is not None else list(info.default_sweep_hz)
         models = [m.strip() for item in (model or []) for m in item.split(",") if m.strip()] or None
-        options = BuildOptions(
-            dataset=dataset, hz=[float(f) for f in freqs], out=out, root=root, models=models, phase_s=phase,
-            phases=phases, val_hz=val_hz, tolerance_factor=tolerance, contracts_file=contracts,
-            index=_index_options(split_file, val_fraction, workers, on_corrupt, gap_s, crc, option),
-            strict=strict, clean=clean, timeline=timeline, reindex=reindex,
-        )
-        with build_progress(progress_enabled(quiet, as_json)) as shown, index_progress(shown.index_hook):
-            return build_manifests(options, progress=shown.partition)
+        given_root = storage.check_root(dataset, root)  # a URL root: WOD-E2E shards read by byte ranges
+        # a URL OUT (or --timeline) is mirrored into a local work folder, built there, then uploaded
+        with storage.writable_out(out, "build-manifest") as target, \
+                storage.local_timeline(timeline) if timeline is not None else nullcontext() as stored:
+            options = BuildOptions(
+                dataset=dataset, hz=[float(f) for f in freqs], out=target.folder,
+                root=Path(given_root) if given_root is not None else None, models=models, phase_s=phase,
+                phases=phases, val_hz=val_hz, tolerance_factor=tolerance, contracts_file=contracts,
+                index=_index_options(split_file, val_fraction, workers, on_corrupt, gap_s, crc, option),
+                strict=strict, clean=clean, timeline=stored, reindex=reindex,
+            )
+            with build_progress(progress_enabled(quiet, as_json)) as shown, index_progress(shown.index_hook):
+                report = build_manifests(options, progress=shown.partition)
+            if isinstance(given_root, str):
+                from tsfreq.manifests.publish import locked
+                from tsfreq.manifests.roots import record_url_root
+
+                with locked(target.folder):
+                    record_url_root(target.folder, dataset, given_root)
+            report.notes[:0] = target.notes
+            report.out = Path(target.url) if storage.is_url(target.url) else report.out
+        return report
 
     report = run_guarded(work)
     for note in report.notes:
@@ -211,7 +238,7 @@ def build_manifest(
         console.print(f"[bold yellow]warning:[/] {warning}", highlight=False, soft_wrap=True)
     if as_json:
         emit_json({
-            "out": str(report.out), "dataset": report.dataset, "native_hz": report.native_hz,
+            "out": str(storage_location(report.out)), "dataset": report.dataset, "native_hz": report.native_hz,
             "frames": report.frames, "scenes": report.scenes, "skipped": report.skipped,
             "partitions": [p.__dict__ for p in report.partitions], "warnings": report.warnings,
             "notes": report.notes,
@@ -232,7 +259,7 @@ def build_manifest(
     out_console.print(table)
     if report.skipped:
         out_console.print("skipped while indexing: " + ", ".join(f"{k}={v}" for k, v in sorted(report.skipped.items())))
-    out_console.print(f"wrote {len(report.partitions)} partitions and release.json to {report.out}")
+    out_console.print(f"wrote {len(report.partitions)} partitions and release.json to {storage_location(report.out)}")
 
 
 @app.command()
@@ -248,9 +275,10 @@ def verify(
     def work() -> Any:
         from tsfreq.manifests.release_bundle import verify_release
         from tsfreq.manifests.roots import parse_roots
+        from tsfreq.storage import verify_location
 
-        # a manifest folder or a `tsfreq release` bundle; roots default to the ones the build recorded
-        return verify_release(out, rebuild, parse_roots(root), reindex)
+        # a manifest folder or a `tsfreq release` bundle (local or a URL); roots default to the recorded ones
+        return verify_location(out, lambda folder: verify_release(folder, rebuild, parse_roots(root), reindex))
 
     report = run_guarded(work)
     for note in report.notes:

@@ -34,3 +34,7 @@ class VerifyError(TsfreqError):
 
 class OutputError(TsfreqError):
     """The output folder cannot be written (disk full, read-only, not a folder, locked by another build)."""
+
+
+class StorageError(TsfreqError):
+    """A storage URL is malformed, names an unknown protocol, needs a missing backend, or cannot be read or written."""

@@ -137,7 +137,7 @@ class BufferSource:
 
 
 class ShardFile:
-    """A file read only through ``os.pread`` with a small read-ahead window.
+    """A file read only through ``os.pread`` (a URL: byte-range requests) with a small read-ahead window.
 
     A read inside the current window costs nothing; any other read fetches
     ``max(n, readahead)`` bytes at ``pos``. Sequential small reads (tags, headers) are thus
@@ -145,14 +145,23 @@ class ShardFile:
     count what really came from the file.
     """
 
-    def __init__(self, path: Path, readahead: int = DEFAULT_READAHEAD) -> None:
+    def __init__(self, path: Path | str, readahead: int = DEFAULT_READAHEAD) -> None:
+        from tsfreq.storage import REMOTE_READAHEAD, RangeFile, is_url, location
+
         self.path = Path(path)
         self.readahead = readahead
-        try:
-            self._fd = open_regular(os.fspath(self.path))  # never blocks on a FIFO
-        except ValueError as exc:
-            raise InputError(f"{self.path}: {exc}") from None
-        self.size = os.fstat(self._fd).st_size
+        self._fd = -1
+        self._remote: RangeFile | None = None
+        if is_url(path):  # a shard in object storage: byte-range requests, in windows worth a request
+            self._remote = RangeFile(str(location(path)))
+            self.readahead = max(readahead, REMOTE_READAHEAD)
+            self.size = self._remote.size
+        else:
+            try:
+                self._fd = open_regular(os.fspath(self.path))  # never blocks on a FIFO
+            except ValueError as exc:
+                raise InputError(f"{self.path}: {exc}") from None
+            self.size = os.fstat(self._fd).st_size
         self.bytes_read = 0
         self.reads = 0
         self._window = memoryview(b"")
@@ -170,7 +179,7 @@ class ShardFile:
         if pos < 0 or n < 0 or pos + n > self.size:
             raise WireFormatError(pos, f"read of {n} bytes runs past the end of the file ({self.size} bytes)")
         want = min(max(n, readahead), self.size - pos)
-        data = os.pread(self._fd, want, pos)
+        data = self._remote.pread(want, pos) if self._remote is not None else os.pread(self._fd, want, pos)
         self.bytes_read += len(data)
         self.reads += 1
         if len(data) < n:

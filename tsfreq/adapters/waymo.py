@@ -62,9 +62,10 @@ import pyarrow.compute as pc
 from tsfreq.adapters import IndexOptions, IndexResult
 from tsfreq.adapters.base import Adapter, Frames, Skips, report_progress
 from tsfreq.adapters.options import SPLIT_MODES, AdapterOptions, option
-from tsfreq.errors import InputError
+from tsfreq.errors import InputError, TsfreqError
 from tsfreq.paths import Confinement, open_regular
 from tsfreq.schema import CALIBRATION, CAMERA, TRAJECTORY_POINT
+from tsfreq.storage import RangeFile, find_files, is_url, location, url_join
 from tsfreq.tfrecord import (
     CRC_MODES,
     DEFAULT_READAHEAD,
@@ -636,7 +637,7 @@ def index_shard(task: ShardTask) -> ShardIndex:
     """Index one shard: framing checks, E2EDFrame structure, JPEG byte ranges (never the JPEGs)."""
     decoder = _Decoder()
     rows = _ShardRows(task.uri)
-    with ShardFile(Path(task.path), task.readahead) as shard:
+    with ShardFile(task.path, task.readahead) as shard:
         reader = TFRecordReader(shard, task.uri, crc=task.crc, on_corrupt=task.on_corrupt)
         for record in reader:
             try:
@@ -673,6 +674,8 @@ def find_shards(root: Path, follow_symlinks: bool = False) -> list[Path]:
     Each must be a regular file inside the root (symbolic links only with ``follow_symlinks``
     and only to targets inside the root); anything else at a shard name is a named error.
     """
+    if is_url(root):
+        return [Path(url) for _, url in _remote_shards(root)]
     if not root.is_dir():
         raise InputError(f"{root}: not a directory (expected WOD-E2E *.tfrecord* shards)")
     confinement = Confinement(root, follow_symlinks)
@@ -693,6 +696,29 @@ def find_shards(root: Path, follow_symlinks: bool = False) -> list[Path]:
         if shard.name.endswith(_COMPRESSED_SUFFIXES):
             raise InputError(f"{shard}: compressed TFRecord shards are not supported; decompress them first")
     return shards
+
+
+def _remote_shards(root: Path | str) -> list[tuple[str, str]]:
+    """``(relative path, URL)`` of every shard under a URL root (object stores hold no links to confine)."""
+    url = str(location(root))
+    shards = find_files(url, SHARD_GLOB)
+    if not shards:
+        raise InputError(f"{url}: no {SHARD_GLOB} shards found")
+    for rel, _ in shards:
+        if rel.endswith(_COMPRESSED_SUFFIXES):
+            raise InputError(f"{url_join(url, rel)}: compressed TFRecord shards are not supported; decompress them first")
+    return shards
+
+
+def _shard_tasks(root: Path, options: IndexOptions, settings: Any) -> list[ShardTask]:
+    """One task per shard; a URL root gives tasks whose ``path`` is the shard's URL."""
+    if is_url(root):
+        return [ShardTask(url, rel, settings.crc, settings.readahead, options.on_corrupt)
+                for rel, url in _remote_shards(root)]
+    return [
+        ShardTask(str(path), path.relative_to(root).as_posix(), settings.crc, settings.readahead, options.on_corrupt)
+        for path in find_shards(root, options.follow_symlinks)
+    ]
 
 
 @dataclass(frozen=True)
@@ -751,6 +777,13 @@ def auto_workers(tasks: list[ShardTask], cpus: int | None = None) -> tuple[int, 
 
 
 def _estimated_records(task: ShardTask) -> int:
+    if is_url(task.path):
+        try:
+            remote = RangeFile(str(location(task.path)))
+            size, header = remote.size, remote.pread(8, 0)
+        except (TsfreqError, OSError):
+            return 0
+        return max(1, size // max(int.from_bytes(header, "little") + 16, 16)) if len(header) == 8 else 0
     try:
         fd = open_regular(task.path)
     except (OSError, ValueError):
@@ -878,11 +911,7 @@ class WaymoAdapter(Adapter):
     options_class = WaymoOptions
 
     def discover(self, root: Path, options: IndexOptions, settings: Any) -> tuple[Path, list[ShardTask]]:
-        return root, [
-            ShardTask(str(path), path.relative_to(root).as_posix(), settings.crc, settings.readahead,
-                      options.on_corrupt)
-            for path in find_shards(root, options.follow_symlinks)
-        ]
+        return root, _shard_tasks(root, options, settings)
 
     def read(
         self, inputs: tuple[Path, list[ShardTask]], options: IndexOptions, settings: Any, skip: Skips
@@ -930,7 +959,7 @@ class WaymoAdapter(Adapter):
 
 def _framing(task: ShardTask) -> ShardIndex:
     """A shard's framing digest and record count only (what the fingerprint needs; nothing decoded)."""
-    with ShardFile(Path(task.path), task.readahead) as shard:
+    with ShardFile(task.path, task.readahead) as shard:
         reader = TFRecordReader(shard, task.uri, crc=task.crc, on_corrupt=task.on_corrupt)
         for _ in reader:
             pass

@@ -22,6 +22,21 @@ JsonOpt = Annotated[bool, typer.Option("--json", help="Print machine-readable JS
 CsvOpt = Annotated[Path | None, typer.Option("--csv", help="Also write the table to this CSV file")]
 
 
+def readable_out(out: Path) -> Path:
+    """OUT as a local folder: itself, or the cached mirror of a URL (see tsfreq.storage)."""
+    from tsfreq.storage import readable_out as mirrored
+
+    return mirrored(out)
+
+
+def _shown(given: Path, written: Path) -> Path | str:
+    """Where a file went, as the user named it: the URL for a URL (the local file was a temp copy)."""
+    from tsfreq.storage import location
+
+    where = location(given)
+    return where if isinstance(where, str) else written
+
+
 def json_rows(table: pa.Table) -> list[dict[str, Any]]:
     """Rows as JSON-ready dicts: maps become objects, NaN becomes null."""
     maps = [f.name for f in table.schema if pa.types.is_map(f.type)]
@@ -136,7 +151,7 @@ def _session_table(out: Path, compute: Callable[[Any], pa.Table], csv: Path | No
     from tsfreq.manifests.stats import stats_session, write_csv
 
     def work() -> pa.Table:
-        with stats_session(out, allow_files=allow_files) as con:
+        with stats_session(readable_out(out), allow_files=allow_files) as con:  # a URL: its cached mirror
             table = compute(con)
             if csv is not None:
                 write_csv(con, table, csv)
@@ -222,7 +237,7 @@ def plan_iterations_command(
     from tsfreq.manifests.stats import plan_iterations, stats_session, write_csv
 
     def work() -> pa.Table:
-        with stats_session(out) as con:
+        with stats_session(readable_out(out)) as con:  # a URL: its cached mirror
             table = plan_iterations(con, reference_hz, epochs, batch_size)
             if csv is not None:
                 write_csv(con, table, csv)
@@ -255,7 +270,7 @@ def plot_command(
     from tsfreq.manifests.stats import plot_stats, stats_session
 
     def work() -> list[Path]:
-        with stats_session(out) as con:
+        with stats_session(readable_out(out)) as con:  # a URL: its cached mirror
             return plot_stats(con, to)
 
     paths = shell.run_guarded(work)
@@ -275,13 +290,19 @@ def release_command(
     from tsfreq.commands import shell
     from tsfreq.manifests.release_bundle import write_bundle
 
-    summary = shell.run_guarded(lambda: write_bundle(out, to))
+    def bundle() -> Any:
+        from tsfreq.storage import local_file_for
+
+        with local_file_for(to) as target:  # --to a URL: written here, then uploaded in one PUT
+            return write_bundle(readable_out(out), target)
+
+    summary = shell.run_guarded(bundle)
     if as_json:
-        shell.emit_json({"path": str(summary.path), "members": summary.members, "partitions": summary.partitions,
+        shell.emit_json({"path": str(_shown(to, summary.path)), "members": summary.members, "partitions": summary.partitions,
                        "bytes": summary.bytes, "sha256": summary.sha256})
         return
     shell.out_console.print(
-        f"wrote {summary.path}: {summary.partitions} partitions, {summary.members} files, "
+        f"wrote {_shown(to, summary.path)}: {summary.partitions} partitions, {summary.members} files, "
         f"{summary.bytes / 1e6:.1f} MB, sha256 {summary.sha256}",
         highlight=False,
     )

@@ -91,7 +91,13 @@ def register(app: typer.Typer) -> None:
         from tsfreq.commands.shell import emit_json, out_console, run_guarded
         from tsfreq.training.report import write_report
 
-        files = run_guarded(lambda: write_report(results, to, metric))
+        def work() -> Any:
+            from tsfreq.storage import local_copy
+
+            with local_copy(results) as local:  # a URL: a temporary download
+                return write_report(local, to, metric)
+
+        files = run_guarded(work)
         if as_json:
             emit_json(report_record(files))
             return

@@ -28,17 +28,21 @@ def register(app: typer.Typer) -> None:
             from tsfreq.errors import InputError
             from tsfreq.manifests.layout import MANIFEST_FILE, list_partitions, parse_partition
             from tsfreq.manifests.roots import parse_roots
+            from tsfreq.storage import location, readable_out, readable_partition
             from tsfreq.training.export import export_autovla
 
-            if (out / MANIFEST_FILE).is_file():
-                targets = [(out, to)]
+            where = location(out)  # a URL: its cached mirror (a partition URL: that partition's)
+            folder = where if isinstance(where, Path) else readable_partition(where) if (
+                where.rstrip("/").rsplit("/", 1)[-1] in (MANIFEST_FILE,) or "/hz=" in where) else readable_out(where)
+            if (folder / MANIFEST_FILE).is_file():
+                targets = [(folder, to)]
             else:
-                if not out.is_dir():
+                if not folder.is_dir():
                     raise InputError(f"{out}: not a manifest folder")
-                rels = [r for r in list_partitions(out) if parse_partition(r).model == "autovla"]
+                rels = [r for r in list_partitions(folder) if parse_partition(r).model == "autovla"]
                 if not rels:
                     raise InputError(f"{out}: no autovla partitions (build them with --model autovla)")
-                targets = [(out / r, to / r) for r in rels]
+                targets = [(folder / r, to / r) for r in rels]
             done = []
             roots = parse_roots(root)
             for partition, target in targets:

@@ -17,6 +17,7 @@ from pathlib import Path
 
 from tsfreq.errors import InputError, OptionError
 from tsfreq.manifests.layout import timeline_rel
+from tsfreq.storage import is_url
 
 RootsLike = Path | str | Mapping[str, Path | str] | None
 """A root for every dataset (a path), one per dataset (a mapping), or None (the recorded ones)."""
@@ -69,6 +70,8 @@ def dataset_root(out: Path | None, dataset: str, root: RootsLike = None, what: s
     where = f"{what}: " if what else ""
     if build is not None:
         recorded = build.get("root")
+        if isinstance(recorded, str) and is_url(recorded):  # a WOD-E2E root in object storage
+            return Path(recorded)  # Path folds the '//'; tsfreq.storage.location() reads it back as the URL
         if isinstance(recorded, str):
             if not Path(recorded).is_dir():
                 raise InputError(f"{where}dataset {dataset} was built from {recorded}, which is not there now; "
@@ -80,3 +83,25 @@ def dataset_root(out: Path | None, dataset: str, root: RootsLike = None, what: s
             return bundled_root(dataset)
     raise InputError(f"{where}no recorded root for dataset {dataset}; pass the dataset root: --root {dataset}=DIR "
                      f"(root={{{dataset!r}: DIR}} in Python); uris are relative to it")
+
+
+def record_url_root(out: Path, dataset: str, root: str) -> None:
+    """Put the URL ``root`` into ``OUT/timeline/dataset=<d>/build.json`` and rewrite release.json to match.
+
+    The builder records ``Path(root).resolve()``, which turns a URL into a local-looking
+    path; this restores the URL so ``verify --rebuild`` and the training datasets find the
+    shards again. Nothing is written when the record already holds the URL. Call it with
+    OUT locked (a remote OUT: on the local work folder, before the upload).
+    """
+    from tsfreq.io import atomic_write_json
+    from tsfreq.manifests.builder import write_release
+    from tsfreq.manifests.layout import RELEASE_FILE
+
+    path = Path(out) / timeline_rel(dataset) / "build.json"
+    record = recorded_build(out, dataset)
+    if record is None or record.get("root") == root:
+        return
+    record["root"] = root
+    atomic_write_json(path, record)
+    if (Path(out) / RELEASE_FILE).is_file():
+        write_release(Path(out))

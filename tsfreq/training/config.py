@@ -65,6 +65,7 @@ from typing import Any
 
 from tsfreq.errors import InputError, OptionError
 from tsfreq.manifests.sampling import canonical_hz
+from tsfreq.storage import is_url
 from tsfreq.training import registry
 
 try:
@@ -290,6 +291,8 @@ class SweepConfig:
 def _path(value: Any, base: Path, key: str, source: Path) -> Path:
     if not isinstance(value, str) or not value:
         raise OptionError(f"{source}: {key}: expected a path string, got {value!r}")
+    if is_url(value):  # e.g. results = "s3://bucket/runs/results.parquet" (tsfreq.storage reads it as the URL)
+        return Path(value)
     path = Path(value).expanduser()
     return path if path.is_absolute() else base / path
 

@@ -29,6 +29,7 @@ from torch.utils.data import Dataset, IterableDataset, get_worker_info
 from torch.utils.data._utils.collate import default_collate
 
 from tsfreq.manifests.roots import RootsLike
+from tsfreq.storage import RemoteFrameSource, is_url, location, readable_partition
 from tsfreq.training.anchors import Anchor, AnchorTable, open_partition, resolve_root
 from tsfreq.training.buffers import DEFAULT_MAX_SLOTS
 from tsfreq.training.cache import DEFAULT_CACHE_BYTES, FrameCache
@@ -63,13 +64,16 @@ class _PartitionSamples:
     def __init__(self, partition: Path | str, root: RootsLike, spec: ImageSpec | None, image_dtype: str,
                  on_error: str, cache_bytes: int | str, decoder: str, builder: str | None,
                  reuse_buffers: int, verify: bool = True) -> None:
-        self.partition = open_partition(partition, verify)
+        # a URL partition is read from its cached copy (checked against the sidecar's sha256)
+        self.partition = open_partition(readable_partition(partition), verify)
         self.root = resolve_root(self.partition, root)
         contract = self.partition.contract
         self.builder = make_builder(contract, builder)
         self.spec = spec or IMAGE_SPECS[self.builder.name]
         cache = cache_for(contract.context_offsets_s, contract.recon_offset_s, cache_bytes)
         self.loader = FrameLoader(self.root, JpegDecoder(decoder), cache)
+        if is_url(self.root):  # a root in object storage: one ranged request per JPEG
+            self.loader.source = RemoteFrameSource(str(location(self.root)))  # type: ignore[assignment]
         self.assembler = SampleAssembler(self.builder, self.spec, self.loader, image_dtype, on_error, reuse_buffers)
 
     def __repr__(self) -> str:

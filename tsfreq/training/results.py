@@ -28,6 +28,8 @@ import torch
 from tsfreq import __version__
 from tsfreq.io import canonical_json, write_parquet
 from tsfreq.manifests.sampling import canonical_hz
+from tsfreq.storage import exists as storage_exists
+from tsfreq.storage import is_url, local_file_for, read_bytes
 from tsfreq.training.config import HORIZONS_S, METRIC_COLUMNS, TrainProtocol
 
 if TYPE_CHECKING:
@@ -88,6 +90,11 @@ RESULTS = pa.schema(
 
 def read_results(path: Path) -> list[dict[str, Any]]:
     """The rows of a results file (empty if it does not exist)."""
+    if is_url(path):  # a results file in object storage (tsfreq.storage)
+        if not storage_exists(path):
+            return []
+        remote: list[dict[str, Any]] = pq.read_table(pa.BufferReader(read_bytes(path))).to_pylist()
+        return remote
     path = Path(path)
     if not path.is_file():
         return []
@@ -106,7 +113,8 @@ def write_results(path: Path, rows: list[dict[str, Any]]) -> None:
     ordered = sorted(rows, key=lambda r: (r["dataset"], r["model"], str(r.get("contract")), r["schedule"], r["hz"],
                                           r["seed"]))
     table = pa.Table.from_pylist([{f.name: r.get(f.name) for f in RESULTS} for r in ordered], schema=RESULTS)
-    write_parquet(Path(path), table)
+    with local_file_for(path) as target:  # a URL: written locally, then uploaded in one PUT (old or new, never part)
+        write_parquet(Path(target), table)
 
 
 def config_record(plan: RunPlan, protocol: TrainProtocol, device: torch.device) -> dict[str, Any]:
