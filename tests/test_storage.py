@@ -93,8 +93,7 @@ def test_a_second_build_reuses_the_remote_timeline_and_clean_removes_remote_part
         assert again.exit_code == 0, again.output
         assert "reusing timeline/dataset=pave" in again.output
     assert remote_files(memory, "/bucket/out") == local_files(local)
-    assert not memory.exists("/bucket/out/dataset=pave/model=tiny-ssr")  or not memory.find(
-        "/bucket/out/dataset=pave/model=tiny-ssr")
+    assert not memory.find("/bucket/out/dataset=pave/model=tiny-ssr")  # --clean removed them remotely too
     assert invoke("verify", "memory://bucket/out").exit_code == 0
 
 
@@ -265,3 +264,38 @@ def test_s3_without_s3fs_names_the_package() -> None:
         pytest.skip("s3fs is installed")
     result = invoke("verify", "s3://bucket/out")
     assert result.exit_code == 2 and "s3fs" in result.output
+
+
+def test_index_into_memory_then_build_from_the_remote_timeline(tmp_path: Path, memory: Any) -> None:
+    indexed = invoke("index", "--dataset", "pave", "--out", "memory://bucket/t", "-q")
+    assert indexed.exit_code == 0, indexed.output
+    assert invoke("index", "--dataset", "pave", "--out", str(tmp_path / "t"), "-q").exit_code == 0
+    assert remote_files(memory, "/bucket/t") == local_files(tmp_path / "t")
+    for timeline, out in (("memory://bucket/t/timeline/dataset=pave", "memory://bucket/m"),
+                          (str(tmp_path / "t/timeline/dataset=pave"), str(tmp_path / "m"))):
+        built = invoke("build-manifest", *BUILD, "--timeline", timeline, "--out", out)
+        assert built.exit_code == 0, built.output
+    assert remote_files(memory, "/bucket/m") == local_files(tmp_path / "m")
+
+
+def test_verify_does_not_roll_forward_beside_a_live_writer(memory: Any, monkeypatch: pytest.MonkeyPatch) -> None:
+    assert invoke("build-manifest", *BUILD, "--out", "memory://bucket/out").exit_code == 0
+    monkeypatch.setenv(FAULT_ENV, "copied")
+    assert isinstance(invoke("build-manifest", *BUILD, "--phase", "0.1", "--out", "memory://bucket/out").exception,
+                      InjectedFault)
+    monkeypatch.delenv(FAULT_ENV)
+    memory.pipe_file(f"/bucket/out/{LOCK_NAME}", json.dumps(
+        {"pid": 1, "host": "elsewhere", "command": "build-manifest", "started": "now"}).encode())
+    refused = invoke("verify", "memory://bucket/out")
+    assert refused.exit_code == 2 and "is writing to it" in refused.output
+    assert memory.exists(f"/bucket/out/{JOURNAL_NAME}")  # left for the writer (or a later verify) to finish
+
+
+def test_export_reads_a_partition_url(tmp_path: Path, memory: Any) -> None:
+    pytest.importorskip("torch")
+    args = ("--dataset", "pave", "--hz", "2", "--model", "autovla", "--quiet")
+    assert invoke("build-manifest", *args, "--out", "memory://bucket/out").exit_code == 0
+    rel = "dataset=pave/model=autovla/split=train/hz=2"
+    exported = invoke("export", "autovla", f"memory://bucket/out/{rel}", "--to", str(tmp_path / "json"), "--json")
+    assert exported.exit_code == 0, exported.output
+    assert json.loads(exported.stdout)[0]["samples"] > 0

@@ -296,10 +296,21 @@ class RemoteFrameSource:
 
 
 def _download(fs: Any, path: str, dest: Path) -> None:
+    """``path`` into ``dest`` through a temp name of this process, so concurrent readers never see a part."""
     dest.parent.mkdir(parents=True, exist_ok=True)
-    part = dest.with_name(dest.name + ".part")
-    fs.get_file(path, str(part))
-    os.replace(part, dest)
+    part = dest.with_name(f".{dest.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.part")
+    try:
+        fs.get_file(path, str(part))
+        os.replace(part, dest)
+    finally:
+        with contextlib.suppress(FileNotFoundError):
+            part.unlink()
+
+
+def _write_state(path: Path, state: dict[str, str]) -> None:
+    temp = path.with_name(f"{path.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}")
+    temp.write_text(json.dumps(state, sort_keys=True))
+    os.replace(temp, path)
 
 
 def _release_files(release: dict[str, Any]) -> dict[str, str]:
@@ -334,7 +345,7 @@ def _sync(fs: Any, root: str, url: str, want: dict[str, str], folder: Path) -> N
             raise StorageError(f"{url_join(url, rel)}: sha256 {got[:12]} is not the {digest[:12]} release.json "
                                f"records; the remote OUT is inconsistent: run `tsfreq verify {url}`")
         state[rel] = digest
-        state_path.write_text(json.dumps(state, sort_keys=True))
+        _write_state(state_path, state)
 
 
 def readable_out(out: Path | str) -> Path:
@@ -437,7 +448,9 @@ def verified_copy(url: str, dest: Path) -> Downloaded:
             return result
         if not fs.isdir(root):
             raise InputError(f"{url}: manifest folder or release bundle not found")
-        result.notes += finish_upload(fs, root, url)
+        if _unfinished(fs, root):  # roll forward under the lock, never beside a writer that is uploading
+            with _remote_lock(fs, root, url, "verify") as lock_notes:
+                result.notes += [*lock_notes, *finish_upload(fs, root, url)]
         for rel, path in _listing(fs, root).items():
             _download(fs, path, dest / rel)
             result.files += 1
@@ -460,6 +473,13 @@ def _listing(fs: Any, root: str) -> dict[str, str]:
 
 
 # --------------------------------------------------------------------------- writing a remote OUT
+
+
+def _unfinished(fs: Any, root: str) -> bool:
+    """A journal or a staging prefix in the remote OUT ``root``."""
+    if fs.isfile(f"{root}/{JOURNAL_NAME}"):
+        return True
+    return any(str(e).rstrip("/").rsplit("/", 1)[-1].startswith(UPLOAD_PREFIX) for e in fs.ls(root, detail=False))
 
 
 def _refuse_unfinished(fs: Any, root: str, url: str) -> None:
@@ -536,6 +556,17 @@ def _pid_alive(pid: int) -> bool:
 @contextlib.contextmanager
 def _remote_lock(fs: Any, root: str, url: str, command: str) -> Iterator[list[str]]:
     """The best-effort lock object of a remote OUT (see the module docstring); yields notes."""
+    with storage_errors(url, "taking the lock"):
+        notes, path, me = _acquire(fs, root, url, command)
+    try:
+        yield notes
+    finally:
+        with contextlib.suppress(OSError, ValueError):
+            if json.loads(fs.cat_file(path)).get("token") == me["token"]:
+                fs.rm_file(path)
+
+
+def _acquire(fs: Any, root: str, url: str, command: str) -> tuple[list[str], str, dict[str, Any]]:
     path = f"{root}/{LOCK_NAME}"
     notes: list[str] = []
     if fs.isfile(path):
@@ -554,12 +585,7 @@ def _remote_lock(fs: Any, root: str, url: str, command: str) -> Iterator[list[st
     fs.pipe_file(path, json.dumps(me).encode())
     if json.loads(fs.cat_file(path)).get("token") != me["token"]:
         raise OutputError(f"{url}: another tsfreq command took the lock at the same time; try again")
-    try:
-        yield notes
-    finally:
-        with contextlib.suppress(OSError, ValueError):
-            if json.loads(fs.cat_file(path)).get("token") == me["token"]:
-                fs.rm_file(path)
+    return notes, path, me
 
 
 def _wanted_remote(listing: dict[str, str], timelines: Iterable[str] | None) -> list[str]:
@@ -568,8 +594,10 @@ def _wanted_remote(listing: dict[str, str], timelines: Iterable[str] | None) -> 
     wanted = []
     for rel in listing:
         parts = rel.split("/")
-        if rel == RELEASE_FILE or (parts[-1] == SIDECAR_FILE and _PARTITION.match("/".join(parts[:-1]))) or (len(parts) == 3 and parts[0] == "timeline" and parts[1].startswith("dataset=")
-              and (keep is None or parts[1][len("dataset="):] in keep)):
+        sidecar = parts[-1] == SIDECAR_FILE and _PARTITION.match("/".join(parts[:-1])) is not None
+        timeline = (len(parts) == 3 and parts[0] == "timeline" and parts[1].startswith("dataset=")
+                    and (keep is None or parts[1][len("dataset="):] in keep))
+        if rel == RELEASE_FILE or sidecar or timeline:
             wanted.append(rel)
     return sorted(wanted)
 
@@ -598,10 +626,10 @@ def remote_out(url: str, command: str = "build-manifest", timelines: Iterable[st
     fs, root = filesystem(url)
     work = Path(tempfile.mkdtemp(prefix="tsfreq-remote-"))
     try:
-        with storage_errors(url, "preparing the upload"):
-            notes = finish_upload(fs, root, url)
         with _remote_lock(fs, root, url, command) as lock_notes:
-            state = RemoteOut(url, work / "out", [*notes, *lock_notes])
+            with storage_errors(url, "completing an earlier upload"):
+                notes = finish_upload(fs, root, url)
+            state = RemoteOut(url, work / "out", [*lock_notes, *notes])
             state.folder.mkdir()
             with storage_errors(url, "mirroring the remote OUT"):
                 listing = _listing(fs, root)
