@@ -189,6 +189,8 @@ def test_a_wod_root_in_memory_indexes_to_the_local_timeline_and_trains_from_byte
     assert "reusing" in built.output  # the fingerprint read through byte ranges matches the stored one
     assert json.loads((remote / folder / "build.json").read_text())["root"] == "memory://wod/root"
     assert invoke("verify", str(remote)).exit_code == 0
+    rebuilt = invoke("verify", str(remote), "--rebuild", "--reindex")  # re-reads the shards from the recorded URL
+    assert rebuilt.exit_code == 0, rebuilt.output
     rel = "dataset=waymo/model=e2edriver/split=train/hz=2"
     from_memory = ManifestDataset(remote / rel, image_dtype="uint8")  # the recorded root: the URL
     from_disk = ManifestDataset(remote / rel, root=root, image_dtype="uint8")
