@@ -307,10 +307,16 @@ def _download(fs: Any, path: str, dest: Path) -> None:
             part.unlink()
 
 
-def _write_state(path: Path, state: dict[str, str]) -> None:
-    temp = path.with_name(f"{path.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}")
-    temp.write_text(json.dumps(state, sort_keys=True))
+def _write_local(path: Path, data: bytes) -> None:
+    """``data`` at ``path`` through a temp name of this process (readers in other processes see old or new)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    temp = path.with_name(f".{path.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.part")
+    temp.write_bytes(data)
     os.replace(temp, path)
+
+
+def _write_state(path: Path, state: dict[str, str]) -> None:
+    _write_local(path, json.dumps(state, sort_keys=True).encode())
 
 
 def _release_files(release: dict[str, Any]) -> dict[str, str]:
@@ -378,11 +384,12 @@ def readable_out(out: Path | str) -> Path:
     _sync(fs, root, where, want, folder)
     for path in sorted(folder.rglob("*"), reverse=True):  # files the release no longer names
         rel = path.relative_to(folder).as_posix()
-        if path.is_file() and rel not in want and not rel.startswith(".tsfreq-") and rel != RELEASE_FILE:
+        hidden = any(part.startswith(".") for part in rel.split("/"))  # the state, other processes' downloads
+        if path.is_file() and rel not in want and not hidden and rel != RELEASE_FILE:
             path.unlink()
         elif path.is_dir() and not any(path.iterdir()):
             path.rmdir()
-    (folder / RELEASE_FILE).write_bytes(release_bytes)
+    _write_local(folder / RELEASE_FILE, release_bytes)
     return folder
 
 
@@ -415,12 +422,11 @@ def readable_partition(partition: Path | str) -> Path:
     except (ValueError, KeyError, TypeError) as exc:
         raise InputError(f"{url_join(out_url, rel, SIDECAR_FILE)}: unreadable partition sidecar ({exc})") from None
     _sync(fs, root, out_url, {f"{rel}/{MANIFEST_FILE}": digest}, folder)
-    (folder / rel / SIDECAR_FILE).write_bytes(sidecar_bytes)
+    _write_local(folder / rel / SIDECAR_FILE, sidecar_bytes)
     build = f"timeline/dataset={dataset}/build.json"
     with storage_errors(url_join(out_url, build), "reading"):
         if fs.isfile(f"{root}/{build}"):
-            (folder / build).parent.mkdir(parents=True, exist_ok=True)
-            (folder / build).write_bytes(fs.cat_file(f"{root}/{build}"))
+            _write_local(folder / build, fs.cat_file(f"{root}/{build}"))
     return folder / rel
 
 
