@@ -301,3 +301,18 @@ def test_export_reads_a_partition_url(tmp_path: Path, memory: Any) -> None:
     exported = invoke("export", "autovla", f"memory://bucket/out/{rel}", "--to", str(tmp_path / "json"), "--json")
     assert exported.exit_code == 0, exported.output
     assert json.loads(exported.stdout)[0]["samples"] > 0
+
+
+def test_a_lock_left_by_a_dead_process_of_this_host_is_taken_over(memory: Any) -> None:
+    import socket
+    import subprocess
+    import sys
+
+    gone = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True,
+                          check=True)
+    memory.pipe_file(f"/bucket/out/{LOCK_NAME}", json.dumps(
+        {"pid": int(gone.stdout), "host": socket.gethostname(), "command": "build-manifest", "started": "then"}).encode())
+    result = invoke("build-manifest", *BUILD, "--out", "memory://bucket/out")
+    assert result.exit_code == 0, result.output
+    assert "took over the lock" in result.output
+    assert not memory.exists(f"/bucket/out/{LOCK_NAME}")
