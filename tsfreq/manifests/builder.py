@@ -586,7 +586,10 @@ def build_record(options: BuildOptions) -> dict[str, Any]:
     (:mod:`tsfreq.manifests.roots`). It is kept out of the sidecars, whose options stay
     free of machine-specific paths.
     """
-    return {**options.as_record(), "root": str(Path(options.root).resolve()) if options.root is not None else None}
+    from tsfreq.storage import location
+
+    root = None if options.root is None else location(options.root)  # a URL root stays a URL
+    return {**options.as_record(), "root": root if isinstance(root, str) else str(Path(root).resolve()) if root else None}
 
 
 def yield_warnings(summaries: list[PartitionSummary]) -> list[str]:
