@@ -34,3 +34,7 @@ class VerifyError(TsfreqError):
 
 class OutputError(TsfreqError):
     """The output folder cannot be written (disk full, read-only, not a folder, locked by another build)."""
+
+
+class RunError(TsfreqError):
+    """Sweep runs executed as remote tasks (``--executor ray``) failed; the finished runs' rows are written."""

@@ -61,18 +61,33 @@ def register(app: typer.Typer) -> None:
         quiet: Annotated[bool, typer.Option("--quiet", help="No progress bars")] = False,
         rerun_diverged: Annotated[bool, typer.Option(
             "--rerun-diverged", help="Run again the runs a previous call marked diverged")] = False,
+        executor: Annotated[str, typer.Option(
+            "--executor", help="local (default; data-parallel under torchrun) or ray: one Ray task per run "
+                               "(needs the 'scale' extra; RAY_ADDRESS or a local Ray)")] = "local",
+        cpus_per_run: Annotated[float | None, typer.Option(
+            "--cpus-per-run", help="Ray: CPUs each run requests (default: the config's threads, else 1)")] = None,
+        gpus_per_run: Annotated[float | None, typer.Option(
+            "--gpus-per-run", help="Ray: GPUs each run requests (default: 1 on a CUDA device, else 0)")] = None,
         as_json: JsonOpt = False,
     ) -> None:
-        """Train every (dataset, model, hz, seed) of CONFIG and append one row per run to its results file."""
+        """Train every (dataset, model, hz, seed) of CONFIG and append one row per run to its results file.
+
+        Under ``torchrun --nproc_per_node N -m tsfreq sweep CONFIG`` every run is trained
+        data-parallel over the N processes and rank 0 writes the results (docs/scale-training.md).
+        """
         from tsfreq.commands.shell import console, emit_json, out_console, run_guarded
 
         def work():
             from tsfreq.training.sweep import run_sweep
 
+            resources = {k: v for k, v in (("num_cpus", cpus_per_run), ("num_gpus", gpus_per_run)) if v is not None}
             return run_sweep(config, console=console, show_progress=not quiet and not as_json,
-                             rerun_diverged=True if rerun_diverged else None)
+                             rerun_diverged=True if rerun_diverged else None, executor=executor,
+                             resources=resources or None)
 
         summary = run_guarded(work)
+        if summary.rank:  # torchrun: rank 0 reports for all
+            return
         if as_json:
             emit_json({**asdict(summary), "results": str(summary.results)})
             return

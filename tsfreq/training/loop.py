@@ -19,6 +19,14 @@ Early stopping (``protocol.early_stopping`` > 0 with ``eval_every``): every
 ``eval_every`` updates the model is scored on the data's *holdout* batches (a part of
 train, never val); the run stops after ``early_stopping`` evaluations without a new
 best, and the best weights are restored before the val evaluation.
+
+Distributed (``torchrun``, :mod:`tsfreq.training.distributed`): ``batch_size`` stays the
+global micro-batch; each rank trains on its share of every global batch, micro-batch
+losses are weighted by their share of the *global* update's samples (times the world size,
+which DDP's gradient average divides out again), so the update equals the single-process
+one up to float summation order. The training loss, sample counts and every stop decision
+are reduced across ranks, so all ranks take the same path. Rank 0 alone scores the holdout
+and val sets and broadcasts the numbers.
 """
 
 from __future__ import annotations
@@ -38,7 +46,7 @@ import numpy as np
 import torch
 
 from tsfreq.errors import InputError, OptionError
-from tsfreq.training import registry
+from tsfreq.training import distributed, registry
 from tsfreq.training.config import TrainProtocol
 from tsfreq.training.evaluation import autocast, batch_size_of, evaluate, to_device
 
@@ -214,30 +222,64 @@ def run_length(rows: int, protocol: TrainProtocol, epochs: float | None, steps: 
 
 def accumulate_gradients(model: torch.nn.Module, loss: Callable[[dict[str, Any], dict[str, Any]], torch.Tensor],
                          micro: list[dict[str, Any]], device: torch.device, precision: str = "fp32",
-                         scaler: Any = None) -> float:
+                         scaler: Any = None, weights: list[float] | None = None, grad_scale: float = 1.0,
+                         no_sync: Callable[[], Any] | None = None) -> float:
     """Forward and backward over the micro-batches of one update; returns the update's sample-weighted loss.
 
     Gradients are accumulated into ``.grad`` (the caller zeroes them before and steps after).
+    ``weights`` (default: each micro-batch's share of the update's samples) weight the
+    losses; the backward pass uses ``weight * grad_scale`` (DDP: the world size, undoing
+    its average). ``no_sync`` (DDP's) wraps every backward but the last, so gradients are
+    reduced across ranks once per update.
     """
-    sizes = [batch_size_of(b) for b in micro]
-    total = sum(sizes)
+    if weights is None:
+        sizes = [batch_size_of(b) for b in micro]
+        total = sum(sizes)
+        weights = [n / total for n in sizes]
     value = 0.0
-    for batch, n in zip(micro, sizes, strict=True):
+    for i, (batch, w) in enumerate(zip(micro, weights, strict=True)):
         batch = to_device(batch, device)
-        with autocast(device, precision):
-            output = model(batch)
-            part = loss(batch, output)
-        weighted = part.float() * (n / total)
-        (scaler.scale(weighted) if scaler is not None else weighted).backward()
-        value += float(part.detach()) * (n / total)
+        sync = no_sync() if no_sync is not None and i < len(micro) - 1 else contextlib.nullcontext()
+        with sync:
+            with autocast(device, precision):
+                output = model(batch)
+                part = loss(batch, output)
+            weighted = part.float() * (w * grad_scale)
+            (scaler.scale(weighted) if scaler is not None else weighted).backward()
+        value += float(part.detach()) * w
     return value
 
 
 def _holdout_loss(spec: registry.ModelSpec, model: torch.nn.Module, data: RunData, protocol: TrainProtocol,
-                  device: torch.device) -> float:
-    batches = data.holdout_batches(protocol.eval_batch_size, protocol.num_workers)  # type: ignore[attr-defined]
-    value, _, _ = evaluate(spec.loss, model, data, batches, device, protocol.precision)
-    return value
+                  device: torch.device, ctx: distributed.DistContext | None = None) -> float:
+    """The holdout loss (under DDP: computed by rank 0, the same value returned on every rank)."""
+    value = math.nan
+    if ctx is None or ctx.is_main:
+        batches = data.holdout_batches(protocol.eval_batch_size, protocol.num_workers)  # type: ignore[attr-defined]
+        value, _, _ = evaluate(spec.loss, model, data, batches, device, protocol.precision)
+    return value if ctx is None else float(distributed.broadcast(value, ctx))
+
+
+def _train_batches(data: RunData, epoch: int, protocol: TrainProtocol, seed: int,
+                   ctx: distributed.DistContext | None) -> Iterable[dict[str, Any]]:
+    """One epoch's batches; under DDP this rank's share of each global batch (one item per global batch)."""
+    if ctx is None:
+        return data.train_batches(epoch, protocol.batch_size, seed, protocol.num_workers)
+    if getattr(data, "shards_batches", False):
+        return data.train_batches(epoch, protocol.batch_size, seed, protocol.num_workers,  # type: ignore[call-arg]
+                                  rank=ctx.rank, world_size=ctx.world_size)
+    return distributed.shard_batches(data.train_batches(epoch, protocol.batch_size, seed, protocol.num_workers), ctx)
+
+
+def _wrap_ddp(model: torch.nn.Module, device: torch.device, seed: int,
+              ctx: distributed.DistContext) -> torch.nn.Module:
+    """``model`` in DistributedDataParallel; ranks other than 0 get their own stream for training randomness."""
+    from torch.nn.parallel import DistributedDataParallel
+
+    wrapped = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
+    if ctx.rank:  # dropout / augmentation noise must not repeat rank 0's draws
+        torch.manual_seed(int(np.random.SeedSequence([int(seed), ctx.rank]).generate_state(1)[0]))
+    return wrapped
 
 
 def train_and_evaluate(spec: registry.ModelSpec, params: dict[str, Any], data: RunData, protocol: TrainProtocol,
@@ -247,6 +289,11 @@ def train_and_evaluate(spec: registry.ModelSpec, params: dict[str, Any], data: R
 
     Length: ``steps`` if given, else ``ceil(epochs * updates_per_epoch)``; a fractional
     epoch count ends inside an epoch. ``on_step(done, total)`` reports progress.
+
+    Under a distributed launch (:mod:`tsfreq.training.distributed`) the model is wrapped in
+    DistributedDataParallel, each rank trains on its share of every global batch of
+    ``protocol.batch_size`` (which must divide by the world size), and rank 0 evaluates;
+    every rank returns the same outcome.
     """
     if data.train_rows == 0:
         raise InputError("the training partition has no anchors")
@@ -255,6 +302,11 @@ def train_and_evaluate(spec: registry.ModelSpec, params: dict[str, Any], data: R
     early = protocol.early_stopping > 0 and protocol.eval_every > 0
     if early and not hasattr(data, "holdout_batches"):
         raise OptionError("protocol.early_stopping needs a holdout part of train; this data has none")
+    ctx = distributed.active()
+    if ctx is None and distributed.launched():
+        ctx, device = distributed.init_from_env(device)
+    if ctx is not None:
+        distributed.per_rank_batch(protocol.batch_size, ctx.world_size)
     per_epoch = _steps_per_epoch(data.train_rows, protocol)
     total = run_length(data.train_rows, protocol, epochs, steps)
     with deterministic_mode(device, protocol.num_workers) as notes:
@@ -265,6 +317,9 @@ def train_and_evaluate(spec: registry.ModelSpec, params: dict[str, Any], data: R
         scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lr_lambda(protocol, total))
         scaler = torch.amp.GradScaler("cuda") if protocol.precision == "fp16" else None
         trainable = [p for p in model.parameters() if p.requires_grad]
+        train_model = model if ctx is None else _wrap_ddp(model, device, seed, ctx)
+        if ctx is not None:
+            notes.append(ctx.note())
         step = samples = epoch = 0
         compute_s = 0.0
         loss_value = math.nan
@@ -273,28 +328,38 @@ def train_and_evaluate(spec: registry.ModelSpec, params: dict[str, Any], data: R
         holdout_loss: float | None = None
         since_best = 0
         start = time.perf_counter()
-        model.train()
+        train_model.train()
         micro: list[dict[str, Any]] = []
+        sizes: list[tuple[int, int]] = []  # (this rank's samples, the global batch's samples) per micro-batch
         stop = False
         if early:  # the untrained model is a candidate too: early stopping never keeps worse weights
-            best = (_holdout_loss(spec, model, data, protocol, device), 0, copy.deepcopy(model.state_dict()))
+            best = (_holdout_loss(spec, model, data, protocol, device, ctx), 0, copy.deepcopy(model.state_dict()))
         while step < total and not stop:
             produced = 0
-            for batch in data.train_batches(epoch, protocol.batch_size, seed, protocol.num_workers):
+            for batch in _train_batches(data, epoch, protocol, seed, ctx):
                 if step >= total or stop:
                     break
-                n = batch_size_of(batch)
-                if n == 0:
+                n = 0 if batch.get(distributed.PAD_KEY) else batch_size_of(batch)
+                n_global = n if ctx is None else round(distributed.all_reduce_sum([float(n)], ctx)[0])
+                if n_global == 0:
                     continue
                 produced += 1
                 micro.append(batch)
+                sizes.append((n, n_global))
                 if len(micro) < protocol.accumulate:
                     continue
                 tick = time.perf_counter()
                 optimizer.zero_grad(set_to_none=True)
-                loss_value = accumulate_gradients(model, spec.loss, micro, device, protocol.precision, scaler)
-                samples += sum(batch_size_of(b) for b in micro)
-                micro = []
+                update_samples = sum(g for _, g in sizes)
+                if ctx is None:
+                    loss_value = accumulate_gradients(model, spec.loss, micro, device, protocol.precision, scaler)
+                else:
+                    local = accumulate_gradients(train_model, spec.loss, micro, device, protocol.precision, scaler,
+                                                 [k / update_samples for k, _ in sizes], float(ctx.world_size),
+                                                 train_model.no_sync)  # type: ignore[arg-type]
+                    loss_value = distributed.all_reduce_sum([local], ctx)[0]
+                samples += update_samples
+                micro, sizes = [], []
                 if not math.isfinite(loss_value) or loss_value > protocol.max_loss:
                     diverged, reason = True, (f"training loss {loss_value:.6g} at update {step + 1} "
                                               f"(bound {protocol.max_loss:g})")
@@ -316,7 +381,7 @@ def train_and_evaluate(spec: registry.ModelSpec, params: dict[str, Any], data: R
                 if on_step is not None:
                     on_step(step, total)
                 if early and step % protocol.eval_every == 0:
-                    value = _holdout_loss(spec, model, data, protocol, device)
+                    value = _holdout_loss(spec, model, data, protocol, device, ctx)
                     holdout_loss = value
                     if best is None or value < best[0]:
                         best = (value, step, copy.deepcopy(model.state_dict()))
@@ -331,7 +396,7 @@ def train_and_evaluate(spec: registry.ModelSpec, params: dict[str, Any], data: R
         best_step = None
         if early and not diverged:
             if step % protocol.eval_every:  # the last weights were not scored yet
-                value = _holdout_loss(spec, model, data, protocol, device)
+                value = _holdout_loss(spec, model, data, protocol, device, ctx)
                 if best is None or value < best[0]:
                     best = (value, step, copy.deepcopy(model.state_dict()))
             assert best is not None
@@ -341,11 +406,14 @@ def train_and_evaluate(spec: registry.ModelSpec, params: dict[str, Any], data: R
         metrics: dict[str, float] = {}
         val_loss, val_samples = math.nan, 0
         counts: dict[str, int] = {}
-        if not diverged:
+        if not diverged and (ctx is None or ctx.is_main):
             val_loss, acc, counts = evaluate(spec.loss, model, data,
                                              data.val_batches(protocol.eval_batch_size, protocol.num_workers),
                                              device, protocol.precision)
             metrics, val_samples = acc.result(), acc.samples
+        if ctx is not None and not diverged:  # rank 0 evaluated: every rank returns its numbers
+            val_loss, metrics, val_samples, counts = distributed.broadcast((val_loss, metrics, val_samples, counts),
+                                                                          ctx)
         eval_s = time.perf_counter() - tick
     deterministic = not any(n.startswith(("nondeterministic op", "CUDA without")) for n in notes)
     return RunOutcome(metrics, val_loss, loss_value, step / per_epoch, step, samples, val_samples, n_params,

@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from tsfreq.errors import InputError
+from tsfreq.errors import InputError, OptionError
 from tsfreq.manifests.sampling import canonical_hz
 from tsfreq.training.config import (
     SCHEDULE_EPOCHS,
@@ -175,16 +175,63 @@ class ManifestRunData:
                           num_workers=num_workers, worker_init_fn=_seed_worker,
                           generator=torch.Generator().manual_seed(seed))
 
-    def train_batches(self, epoch: int, batch_size: int, seed: int, num_workers: int) -> Iterable[dict[str, Any]]:
+    shards_batches = True
+    """``train_batches`` takes ``rank`` / ``world_size`` and loads only that rank's share of each batch."""
+
+    def train_batches(self, epoch: int, batch_size: int, seed: int, num_workers: int, rank: int = 0,
+                      world_size: int = 1) -> Iterable[dict[str, Any]]:
+        """The epoch's batches of ``batch_size``; with ``world_size > 1``, ``rank``'s share of each
+        (:class:`~tsfreq.training.distributed.GlobalBatchShards`, one item per global batch)."""
         train = self.datasets()[0]
-        sampler = train.sampler(rank=0, world_size=1, seed=seed)
-        sampler.set_epoch(epoch)
-        return self._loader(train, sampler, batch_size, seed, num_workers)
+        if world_size == 1:
+            sampler = train.sampler(rank=0, world_size=1, seed=seed)
+            sampler.set_epoch(epoch)
+            return self._loader(train, sampler, batch_size, seed, num_workers)
+        from torch.utils.data import DataLoader
+
+        from tsfreq.training.datasets import collate
+        from tsfreq.training.distributed import GlobalBatchShards, mark_padding
+
+        shards = GlobalBatchShards(len(train), batch_size, rank, world_size, seed, epoch)
+        loader = DataLoader(train, batch_sampler=shards, collate_fn=self.collate or collate, num_workers=num_workers,
+                            worker_init_fn=_seed_worker, generator=torch.Generator().manual_seed(seed + rank))
+        return mark_padding(loader, shards.padded)
 
     def val_batches(self, batch_size: int, num_workers: int) -> Iterable[dict[str, Any]]:
         val = self.datasets()[1]
         sampler = val.sampler(rank=0, world_size=1, shuffle=False)
         return self._loader(val, sampler, batch_size, 0, num_workers)
+
+
+class PartitionLoader:
+    """A run's data, opened on first call: (dataset, model, hz) -> :class:`ManifestRunData`.
+
+    Loaders of one sweep share a one-entry cache (one train partition held at a time; the
+    val set is re-read per hz). Picklable without the cache, so a plan travels to a Ray
+    task without any data in it.
+    """
+
+    def __init__(self, entry: DatasetEntry, model: ModelEntry, hz: float,
+                 cache: dict[tuple[str, str, str], ManifestRunData] | None = None) -> None:
+        self.entry, self.model, self.hz = entry, model, hz
+        self.cache: dict[tuple[str, str, str], ManifestRunData] = {} if cache is None else cache
+
+    def __getstate__(self) -> dict[str, Any]:
+        return {**self.__dict__, "cache": {}}
+
+    def __call__(self) -> RunData:
+        from tsfreq.manifests.builder import partition_path
+
+        entry, model = self.entry, self.model
+        contract = model.partition_contract
+        key = (entry.name, partition_path(entry.name, contract, "train", self.hz), model.display)
+        if key not in self.cache:
+            self.cache.clear()
+            family = contract_family(contract, entry.contracts)
+            self.cache[key] = ManifestRunData(entry.manifests / key[1],
+                                              val_partition(entry.manifests, entry.name, contract), entry.root,
+                                              _collate_for(model), family if family != contract else None)
+        return self.cache[key]
 
 
 @dataclass
@@ -195,6 +242,12 @@ class SweepSummary:
     diverged: list[str] = field(default_factory=list)
     baselines: int = 0  # baseline rows written by this call
     rows: int = 0
+    rank: int = 0  # under torchrun: this process's rank (only rank 0 writes results)
+
+
+EXECUTORS = ("local", "ray")
+"""``local``: runs one after the other in this process (or, under torchrun, data-parallel across its ranks);
+``ray``: one Ray task per run, results written by this driver as tasks finish."""
 
 
 def _collate_for(model: ModelEntry) -> Callable[[Any], dict[str, Any]] | None:
@@ -203,19 +256,54 @@ def _collate_for(model: ModelEntry) -> Callable[[Any], dict[str, Any]] | None:
     return None if make is None else make(model.resolved_params())
 
 
+def _plan_label(plan: RunPlan) -> str:
+    return f"{plan.dataset} {plan.model.display} {canonical_hz(plan.hz)} Hz seed {plan.seed}"
+
+
 def execute(plans: list[RunPlan], protocol: TrainProtocol, results: Path, device_name: str = "cpu",
-            console: Any = None, show_progress: bool = True, rerun_diverged: bool = False) -> SweepSummary:
-    """Run every plan not already finished in ``results``, appending one row per run (see module docstring)."""
+            console: Any = None, show_progress: bool = True, rerun_diverged: bool = False,
+            executor: str = "local", threads: int | None = None,
+            resources: dict[str, float] | None = None) -> SweepSummary:
+    """Run every plan not already finished in ``results``, appending one row per run (see module docstring).
+
+    ``executor``: see :data:`EXECUTORS`; ``threads`` and ``resources`` (``num_cpus``,
+    ``num_gpus`` per run) matter to the Ray executor only. Under torchrun (the local
+    executor) every rank executes the same plans in step; rank 0 alone writes the results.
+    """
+    if executor not in EXECUTORS:
+        raise OptionError(f"executor: {executor!r} is not one of {', '.join(EXECUTORS)}")
+    if executor == "ray":
+        return _execute_ray(plans, protocol, Path(results), device_name, console, show_progress, rerun_diverged,
+                            threads, resources)
+    from tsfreq.training import distributed
+
+    ctx, device = distributed.init_from_env(resolve_device(device_name))
+    ok = False
+    try:
+        summary = _execute_local(plans, protocol, Path(results), device, console, show_progress, rerun_diverged, ctx)
+        ok = True
+    finally:
+        distributed.finish(ctx, ok)
+    return summary
+
+
+def _execute_local(plans: list[RunPlan], protocol: TrainProtocol, results: Path, device: torch.device,
+                   console: Any, show_progress: bool, rerun_diverged: bool, ctx: Any) -> SweepSummary:
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-    device = resolve_device(device_name)
-    results = Path(results)
-    rows = read_results(results)
+    from tsfreq.training import distributed
+
+    main = ctx is None or ctx.is_main
+    if ctx is not None:  # refused before anything is written
+        distributed.per_rank_batch(protocol.batch_size, ctx.world_size)
+    rows = read_results(results) if main else []
     diverged_ids = {r["run_id"] for r in rows if r.get("diverged")}
     done = {r["run_id"] for r in rows} - (diverged_ids if rerun_diverged else set())
-    summary = SweepSummary(results)
+    if ctx is not None:  # every rank must run the same plans: rank 0's view of the results decides
+        done = distributed.broadcast(done, ctx)
+    summary = SweepSummary(results, rank=0 if ctx is None else ctx.rank)
     columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
-    with Progress(*columns, console=console, disable=not show_progress, transient=False) as progress:
+    with Progress(*columns, console=console, disable=not (show_progress and main), transient=False) as progress:
         runs_task = progress.add_task("sweep", total=len(plans))
         steps_task = progress.add_task("", total=None, visible=False)
         for plan in plans:
@@ -225,17 +313,18 @@ def execute(plans: list[RunPlan], protocol: TrainProtocol, results: Path, device
             run_id = run_identity(plan, data.train_hash, data.val_hash, config_hash)
             spec = plan.model.spec()
             contract = plan.model.partition_contract
-            rows, added = _ensure_baselines(rows, plan.dataset, contract, data, protocol)
-            if added:
-                summary.baselines += added
-                write_results(results, rows)
-            label = f"{plan.dataset} {plan.model.display} {canonical_hz(plan.hz)} Hz seed {plan.seed}"
+            if main:
+                rows, added = _ensure_baselines(rows, plan.dataset, contract, data, protocol)
+                if added:
+                    summary.baselines += added
+                    write_results(results, rows)
             if run_id in done:
-                rows = _update_pairs(rows, run_id, plan.pairs, results)
+                if main:
+                    rows = _update_pairs(rows, run_id, plan.pairs, results)
                 summary.skipped.append(run_id)
                 progress.advance(runs_task)
                 continue
-            progress.update(steps_task, description=f"  {label}", completed=0, total=None, visible=True)
+            progress.update(steps_task, description=f"  {_plan_label(plan)}", completed=0, total=None, visible=True)
 
             def on_step(step: int, total: int) -> None:
                 progress.update(steps_task, completed=step, total=total)
@@ -243,18 +332,153 @@ def execute(plans: list[RunPlan], protocol: TrainProtocol, results: Path, device
             wall = time.perf_counter()
             outcome = train_and_evaluate(spec, plan.model.resolved_params(), data, protocol, plan.seed, device,
                                          plan.epochs, plan.steps, on_step)
-            row = result_row(plan, contract, data, outcome, run_id, config_hash, record, device,
-                             time.perf_counter() - wall)
-            rows = [r for r in rows if row_key(r) != row_key(row)] + [row]
-            write_results(results, rows)
+            if main:
+                row = result_row(plan, contract, data, outcome, run_id, config_hash, record, device,
+                                 time.perf_counter() - wall)
+                rows = [r for r in rows if row_key(r) != row_key(row)] + [row]
+                write_results(results, rows)
             done.add(run_id)
             summary.ran.append(run_id)
             if outcome.diverged:
                 summary.diverged.append(run_id)
             progress.advance(runs_task)
         progress.update(steps_task, visible=False)
-    summary.rows = len(rows)
+    summary.rows = len(rows) if main else 0
     return summary
+
+
+# --------------------------------------------------------------------------- the Ray executor
+
+
+def run_plan(plan: RunPlan, protocol: TrainProtocol, device_name: str, spec: Any = None,
+             threads: int | None = None) -> dict[str, Any]:
+    """One run from its plan to its results row (what a Ray task executes; writes nothing).
+
+    ``spec``: the model spec, registered here when this process does not know the name
+    (a model registered in the driver only).
+    """
+    from tsfreq.training import registry
+
+    if spec is not None:
+        try:
+            registry.get(spec.name)
+        except OptionError:
+            registry.register(spec)
+    if threads is not None:
+        torch.set_num_threads(threads)
+    device = resolve_device(device_name)
+    data = plan.data()
+    record = config_record(plan, protocol, device)
+    config_hash = sha256(record)
+    run_id = run_identity(plan, data.train_hash, data.val_hash, config_hash)
+    wall = time.perf_counter()
+    outcome = train_and_evaluate(plan.model.spec(), plan.model.resolved_params(), data, protocol, plan.seed, device,
+                                 plan.epochs, plan.steps)
+    return result_row(plan, plan.model.partition_contract, data, outcome, run_id, config_hash, record, device,
+                      time.perf_counter() - wall)
+
+
+def _ray_device(device_name: str, cluster_gpus: float) -> tuple[str, torch.device]:
+    """(the device name a task resolves, the device the run identity records) for a Ray run.
+
+    A task sees only the GPU Ray gave it, so any CUDA device is ``cuda`` there; ``auto`` is
+    CUDA when the cluster has GPUs. The driver itself needs no GPU.
+    """
+    name = device_name.strip().lower()
+    if name == "auto":
+        name = "cuda" if cluster_gpus > 0 else "cpu"
+    if name.startswith("cuda"):
+        if cluster_gpus <= 0:
+            raise OptionError(f"device: {device_name!r} but the Ray cluster has no GPU")
+        return "cuda", torch.device("cuda")
+    return name, resolve_device(name)
+
+
+def _start_ray() -> tuple[Any, bool]:
+    """The ray module, connected to RAY_ADDRESS when set, else to a local Ray started here (owned: True)."""
+    import os
+
+    import ray
+
+    if ray.is_initialized():
+        return ray, False
+    address = os.environ.get("RAY_ADDRESS") or None
+    ray.init(address=address, include_dashboard=False, log_to_driver=True)
+    return ray, True
+
+
+def _execute_ray(plans: list[RunPlan], protocol: TrainProtocol, results: Path, device_name: str, console: Any,
+                 show_progress: bool, rerun_diverged: bool, threads: int | None,
+                 resources: dict[str, float] | None) -> SweepSummary:
+    """Every unfinished plan as one Ray task; each finished task's row is written at once, by this driver."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from tsfreq.errors import RunError
+    from tsfreq.training import distributed
+
+    if distributed.launched():
+        raise OptionError("--executor ray fans runs out as Ray tasks: do not launch it under torchrun")
+    ray, owned = _start_ray()
+    pending: dict[Any, tuple[RunPlan, str]] = {}
+    try:
+        gpus = float(ray.cluster_resources().get("GPU", 0))
+        task_device, device = _ray_device(device_name, gpus)
+        wanted = {"num_cpus": float(threads or 1), "num_gpus": 1.0 if device.type == "cuda" else 0.0,
+                  **(resources or {})}
+        remote = ray.remote(run_plan).options(max_retries=2, retry_exceptions=False, **wanted)
+        rows = read_results(results)
+        diverged_ids = {r["run_id"] for r in rows if r.get("diverged")}
+        done = {r["run_id"] for r in rows} - (diverged_ids if rerun_diverged else set())
+        summary = SweepSummary(results)
+        failures: list[tuple[str, BaseException]] = []
+        columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
+        with Progress(*columns, console=console, disable=not show_progress, transient=False) as progress:
+            runs_task = progress.add_task("sweep (ray)", total=len(plans))
+            submitted: set[str] = set()
+            for plan in plans:
+                data = plan.data()
+                run_id = run_identity(plan, data.train_hash, data.val_hash,
+                                      sha256(config_record(plan, protocol, device)))
+                rows, added = _ensure_baselines(rows, plan.dataset, plan.model.partition_contract, data, protocol)
+                if added:
+                    summary.baselines += added
+                    write_results(results, rows)
+                if run_id in done or run_id in submitted:
+                    rows = _update_pairs(rows, run_id, plan.pairs, results)
+                    summary.skipped.append(run_id)
+                    progress.advance(runs_task)
+                    continue
+                submitted.add(run_id)
+                ref = remote.remote(plan, protocol, task_device, plan.model.spec(), threads)
+                pending[ref] = (plan, run_id)
+            while pending:
+                ready, _ = ray.wait(list(pending), num_returns=1)
+                plan, run_id = pending.pop(ready[0])
+                progress.advance(runs_task)
+                try:
+                    row: dict[str, Any] = ray.get(ready[0])
+                except Exception as exc:  # the task's own error (RayTaskError wraps the cause)
+                    failures.append((_plan_label(plan), exc))
+                    continue
+                rows = [r for r in rows if row_key(r) != row_key(row)] + [row]
+                write_results(results, rows)
+                summary.ran.append(run_id)
+                if row.get("diverged"):
+                    summary.diverged.append(run_id)
+        summary.rows = len(rows)
+        if failures:
+            label, first = failures[0]
+            cause = getattr(first, "cause", None) or first
+            raise RunError(f"{len(failures)} of {len(failures) + len(summary.ran)} sweep run(s) failed "
+                           f"({summary.rows} row(s) in {results}; run the sweep again to redo only the failed "
+                           f"ones); first: {label}: {type(cause).__name__}: {(str(cause).splitlines() or [''])[0][:300]}"
+                           ) from first
+        return summary
+    finally:
+        for ref in pending:  # interrupted: in-flight runs are lost, finished ones are already written
+            ray.cancel(ref, force=True)
+        if owned:
+            ray.shutdown()
 
 
 def _ensure_baselines(rows: list[dict[str, Any]], dataset: str, contract: str, data: RunData,
@@ -330,20 +554,7 @@ def plan_sweep(config: SweepConfig) -> list[RunPlan]:
     cache: dict[tuple[str, str, str], ManifestRunData] = {}
 
     def loader(entry: DatasetEntry, model: ModelEntry, hz: float) -> Callable[[], RunData]:
-        def load() -> RunData:
-            from tsfreq.manifests.builder import partition_path
-
-            contract = model.partition_contract
-            key = (entry.name, partition_path(entry.name, contract, "train", hz), model.display)
-            if key not in cache:
-                cache.clear()  # one train partition held at a time; the val set is re-read per hz
-                family = contract_family(contract, entry.contracts)
-                cache[key] = ManifestRunData(entry.manifests / key[1],
-                                             val_partition(entry.manifests, entry.name, contract), entry.root,
-                                             _collate_for(model), family if family != contract else None)
-            return cache[key]
-
-        return load
+        return PartitionLoader(entry, model, hz, cache)
 
     protocol = config.protocol
     im = config.iteration_matched
@@ -388,15 +599,37 @@ def plan_sweep(config: SweepConfig) -> list[RunPlan]:
 
 
 def run_sweep(config: SweepConfig | Path, console: Any = None, show_progress: bool = True,
-              rerun_diverged: bool | None = None) -> SweepSummary:
-    """``tsfreq sweep``: plan every run of the config, skip finished ones, train and evaluate the rest."""
+              rerun_diverged: bool | None = None, executor: str = "local",
+              resources: dict[str, float] | None = None) -> SweepSummary:
+    """``tsfreq sweep``: plan every run of the config, skip finished ones, train and evaluate the rest.
+
+    ``executor`` and ``resources``: see :func:`execute`.
+    """
     if not isinstance(config, SweepConfig):
         config = load_config(Path(config))
     if config.threads is not None:
         torch.set_num_threads(config.threads)  # spinning thread pools are slow on shared cores
-    plans = plan_sweep(config)
     rerun = config.rerun_diverged if rerun_diverged is None else rerun_diverged
-    return execute(plans, config.protocol, config.results, config.device, console, show_progress, rerun)
+    if executor == "ray":
+        import ray  # noqa: F401  (a missing 'scale' extra fails here, before any manifest is built)
+    if executor != "local":
+        return execute(plan_sweep(config), config.protocol, config.results, config.device, console, show_progress,
+                       rerun, executor, config.threads, resources)
+    from tsfreq.training import distributed
+
+    ctx, _ = distributed.init_from_env(resolve_device(config.device))
+    ok = False
+    try:
+        if ctx is not None and not ctx.is_main:
+            distributed.barrier(ctx)  # rank 0 builds missing manifests first; the others then find them
+        plans = plan_sweep(config)
+        if ctx is not None and ctx.is_main:
+            distributed.barrier(ctx)
+        summary = execute(plans, config.protocol, config.results, config.device, console, show_progress, rerun)
+        ok = True
+    finally:
+        distributed.finish(ctx, ok)
+    return summary
 
 
 def with_protocol(config: SweepConfig, **changes: Any) -> SweepConfig:
