@@ -610,6 +610,8 @@ def run_sweep(config: SweepConfig | Path, console: Any = None, show_progress: bo
     if config.threads is not None:
         torch.set_num_threads(config.threads)  # spinning thread pools are slow on shared cores
     rerun = config.rerun_diverged if rerun_diverged is None else rerun_diverged
+    if executor not in EXECUTORS:
+        raise OptionError(f"executor: {executor!r} is not one of {', '.join(EXECUTORS)}")
     if executor == "ray":
         import ray  # noqa: F401  (a missing 'scale' extra fails here, before any manifest is built)
     if executor != "local":
