@@ -94,6 +94,17 @@ def test_launch_detection_needs_a_world_of_several() -> None:
     assert distributed.launched({"WORLD_SIZE": "2", "RANK": "1", "MASTER_ADDR": "x"})
 
 
+def test_batch_norm_under_cpu_ddp_is_noted_and_left_per_rank() -> None:
+    from tsfreq.training.loop import _sync_batch_norm
+
+    notes: list[str] = []
+    bn = torch.nn.Sequential(torch.nn.Linear(3, 4), torch.nn.BatchNorm1d(4))
+    assert _sync_batch_norm(bn, torch.device("cpu"), notes) is bn  # torch has no CPU SyncBatchNorm
+    assert len(notes) == 1 and notes[0].startswith("batch norm on the CPU under DDP")
+    plain = torch.nn.Sequential(torch.nn.Linear(3, 4), torch.nn.LayerNorm(4))
+    assert _sync_batch_norm(plain, torch.device("cpu"), notes) is plain and len(notes) == 1
+
+
 # --------------------------------------------------------------------------- the loop, 2 processes
 
 

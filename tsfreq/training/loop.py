@@ -271,6 +271,21 @@ def _train_batches(data: RunData, epoch: int, protocol: TrainProtocol, seed: int
     return distributed.shard_batches(data.train_batches(epoch, protocol.batch_size, seed, protocol.num_workers), ctx)
 
 
+def _sync_batch_norm(model: torch.nn.Module, device: torch.device, notes: list[str]) -> torch.nn.Module:
+    """On CUDA, batch norm layers become SyncBatchNorm (statistics over the global batch, as on one process).
+
+    torch has no CPU SyncBatchNorm: under gloo each rank normalises with its own share's
+    statistics, and the run's notes say so.
+    """
+    if not any(isinstance(m, torch.nn.modules.batchnorm._BatchNorm) for m in model.modules()):
+        return model
+    if device.type == "cuda":
+        return torch.nn.SyncBatchNorm.convert_sync_batchnorm(model)
+    notes.append("batch norm on the CPU under DDP: statistics per rank share (batch_size / world_size), "
+                 "not per global batch; metrics differ from one process beyond float rounding")
+    return model
+
+
 def _wrap_ddp(model: torch.nn.Module, device: torch.device, seed: int,
               ctx: distributed.DistContext) -> torch.nn.Module:
     """``model`` in DistributedDataParallel; ranks other than 0 get their own stream for training randomness."""
@@ -312,6 +327,8 @@ def train_and_evaluate(spec: registry.ModelSpec, params: dict[str, Any], data: R
     with deterministic_mode(device, protocol.num_workers) as notes:
         seed_everything(seed)
         model = spec.factory(**params).to(device)
+        if ctx is not None:
+            model = _sync_batch_norm(model, device, notes)
         n_params = sum(p.numel() for p in model.parameters())
         optimizer = build_optimizer(model, protocol)
         scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lr_lambda(protocol, total))
