@@ -120,7 +120,8 @@ class ArrayData:
         rows = train + val
         self.history = torch.randn(rows, 16, 6, generator=g)
         self.command = torch.randn(rows, 4, generator=g)
-        self.future = torch.cumsum(torch.randn(rows, 20, 2, generator=g), 1)
+        steps = self.command[:, None, :2] + 0.5 * torch.randn(rows, 20, 2, generator=g)  # learnable, noisy
+        self.future = torch.cumsum(steps, 1)
         self.train_rows, self.val_rows = train, val
 
     def _batches(self, idx: np.ndarray, size: int) -> Iterator[dict[str, Any]]:
@@ -135,22 +136,26 @@ class ArrayData:
     def val_batches(self, batch_size: int, num_workers: int) -> Iterable[dict[str, Any]]:
         return self._batches(np.arange(self.train_rows, self.train_rows + self.val_rows), batch_size)
 
+    def holdout_batches(self, batch_size: int, num_workers: int) -> Iterable[dict[str, Any]]:
+        return self._batches(np.arange(self.train_rows, self.train_rows + 6), batch_size)  # a stand-in
+
 
 PROTOCOL = TrainProtocol(lr=1e-2, batch_size=4, accumulate=2, epochs=3, lr_schedule="cosine", warmup_steps=2,
                          grad_clip=1.0, eval_batch_size=5)
+EARLY = TrainProtocol(lr=3e-2, batch_size=6, epochs=30, early_stopping=2, eval_every=3, eval_batch_size=4)
 
 
-def _one_run() -> Any:
+def _one_run(protocol: TrainProtocol = PROTOCOL) -> Any:
     from tsfreq.training.loop import train_and_evaluate
 
-    return train_and_evaluate(SPEC, {"hidden": 8}, ArrayData(), PROTOCOL, seed=7, device=torch.device("cpu"))
+    return train_and_evaluate(SPEC, {"hidden": 8}, ArrayData(), protocol, seed=7, device=torch.device("cpu"))
 
 
 def _spawned(rank: int, world: int, port: int, out: str) -> None:
     os.environ.update({"RANK": str(rank), "WORLD_SIZE": str(world), "LOCAL_RANK": str(rank),
                        "MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(port)})
     torch.set_num_threads(1)
-    outcome = _one_run()
+    outcome = _one_run(), _one_run(EARLY)
     from tsfreq.training.loop import train_and_evaluate
 
     try:  # a global batch the 2 ranks cannot split is refused, on every rank
@@ -173,17 +178,27 @@ def test_two_gloo_processes_train_like_one_with_the_same_global_batch(tmp_path: 
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        single = _one_run()
+        singles = _one_run(), _one_run(EARLY)
     finally:
         torch.set_num_threads(threads)
     # 29 anchors in global batches of 4: the last batch has 1 sample, so rank 1 runs a zero-weight pad
     torch.multiprocessing.spawn(_spawned, args=(2, _free_port(), str(tmp_path)), nprocs=2, join=True)
     ranks = [pickle.loads(Path(tmp_path, f"rank{r}.pkl").read_bytes()) for r in range(2)]
     assert all("batch_size = 5 is the global batch and must be divisible by the 2 ranks" in r for _, r in ranks)
-    ranks = [outcome for outcome, _ in ranks]
+    for single, ranks_outcomes in zip(singles, zip(*(outcome for outcome, _ in ranks), strict=True), strict=True):
+        _assert_same_outcome(single, list(ranks_outcomes))
+    assert 0 < singles[1].best_step < singles[1].steps < 150  # early stopping stopped the run, on every rank alike
+
+
+def _assert_same_outcome(single: Any, ranks: list[Any]) -> None:
     for outcome in ranks:
         assert outcome.steps == single.steps and outcome.samples_seen == single.samples_seen
         assert outcome.val_samples == single.val_samples == 11
+        assert outcome.best_step == single.best_step
+        if single.holdout_loss is None:
+            assert outcome.holdout_loss is None
+        else:
+            assert outcome.holdout_loss == pytest.approx(single.holdout_loss, rel=REL, abs=ABS)
         assert outcome.metrics.keys() == single.metrics.keys()
         for key, value in single.metrics.items():
             assert outcome.metrics[key] == pytest.approx(value, rel=REL, abs=ABS), key
