@@ -180,6 +180,8 @@ def register(app: typer.Typer) -> None:
             return summary, data
 
         summary, data = run_guarded(work)
+        if summary.rank:  # torchrun: rank 0 reports for all
+            return
         if as_json:
             emit_json({"dataset": data.dataset, "sequences": dict(data.sequences), "val_anchors": len(data.val),
                        "sweep": {**asdict(summary), "results": str(summary.results)},

@@ -400,7 +400,7 @@ def run_toy(options: ToyOptions, console: Any = None, show_progress: bool = True
     data = prepare(options)
     summary = execute(plans(options, data), run_protocol(options), Path(options.out) / "results.parquet",
                       options.device, console, show_progress)
-    if report:
+    if report and summary.rank == 0:  # under torchrun only rank 0 writes (the results and the report)
         from tsfreq.training.report import write_report
 
         files = write_report(summary.results, Path(options.out) / "report")
