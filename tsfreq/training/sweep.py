@@ -402,8 +402,11 @@ def _start_ray() -> tuple[Any, bool]:
 
     if ray.is_initialized():
         return ray, False
-    address = os.environ.get("RAY_ADDRESS") or None
-    ray.init(address=address, include_dashboard=False, log_to_driver=True)
+    address = os.environ.get("RAY_ADDRESS")
+    if address:  # an existing cluster (or a ray:// client address): connect only
+        ray.init(address=address)
+    else:
+        ray.init(include_dashboard=False)
     return ray, True
 
 
