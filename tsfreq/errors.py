@@ -38,3 +38,7 @@ class OutputError(TsfreqError):
 
 class StorageError(TsfreqError):
     """A storage URL is malformed, names an unknown protocol, needs a missing backend, or cannot be read or written."""
+
+
+class RunError(TsfreqError):
+    """Sweep runs executed as remote tasks (``--executor ray``) failed; the finished runs' rows are written."""

@@ -40,6 +40,7 @@ OPTIONAL_EXTRAS: dict[str, str] = {
     "peft": "vla",
     "accelerate": "vla",
     "fsspec": "scale",
+    "ray": "scale",
 }
 """Top-level module -> the tsfreq extra that installs it."""
 
