@@ -22,6 +22,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from tsfreq.adapters import IndexOptions, IndexResult, nuscenes, nuscenes_fixture
+from tsfreq.adapters.base import digest_name, file_digest
 from tsfreq.errors import InputError, OptionError
 from tsfreq.hashing import content_hash
 from tsfreq.schema import POSES, TIMELINE
@@ -363,7 +364,10 @@ def test_fingerprint_names_sizes_and_hashes_without_absolute_paths(indexed: Inde
     assert str(root) not in json.dumps(fingerprint)
     table = fingerprint["tables"]["v1.0-mini/sample_data.json"]
     assert table["bytes"] == (root / "v1.0-mini" / "sample_data.json").stat().st_size
-    assert len(table["sha256"]) == 64
+    algorithm = digest_name()
+    assert set(table) == {"bytes", algorithm}
+    assert table[algorithm] == file_digest(root / "v1.0-mini" / "sample_data.json")
+    assert len(table[algorithm]) == 64
     assert fingerprint["can_bus"]["files"] == 2
 
 

@@ -126,31 +126,47 @@ def timeline_dir(out: Path, dataset: str) -> Path:
 
 
 def write_index(result: IndexResult, folder: Path, options: dict[str, Any]) -> dict[str, Any]:
-    """Write timeline.parquet, poses.parquet (if any) and index.json into ``folder``."""
+    """Write timeline.parquet, poses.parquet (if any) and index.json into ``folder``.
+
+    The Parquet writes and the content hashes of the timeline and the poses are four
+    independent jobs over tables that are only read; they run on two threads (Parquet
+    encoding, compression and hashing release the GIL), so on a trainval-scale index the
+    serial tail costs the longest pair rather than the sum of all four.
+    """
+    from concurrent.futures import ThreadPoolExecutor
 
     folder.mkdir(parents=True, exist_ok=True)
-    write_parquet(folder / "timeline.parquet", result.timeline)
-    files = {"timeline.parquet": file_sha256(folder / "timeline.parquet")}
-    record: dict[str, Any] = {
-        "tsfreq_version": __version__,
-        "timeline_schema_version": TIMELINE_SCHEMA_VERSION,
-        "dataset": result.dataset,
-        "frames": result.timeline.num_rows,
-        "scenes": len(pc.unique(result.timeline["scene_id"])),
-        "native_rate_hz": round(native_rate_hz(result.timeline), 6),
-        "timeline_content_hash": content_hash(result.timeline),
-        "fingerprint": result.fingerprint,
-        "skipped": dict(sorted(result.skipped.items())),
-        "notes": result.notes,
-        "options": options,
-    }
-    if result.camera_roles is not None:  # a user timeline's rig, so a build from this folder sees it too
-        record["camera_roles"] = list(result.camera_roles)
+    tables = {"timeline.parquet": result.timeline}
     if result.poses is not None:
-        write_parquet(folder / "poses.parquet", result.poses)
-        files["poses.parquet"] = file_sha256(folder / "poses.parquet")
-        record["poses"] = result.poses.num_rows
-        record["poses_content_hash"] = content_hash(result.poses)
+        tables["poses.parquet"] = result.poses
+
+    def write(name: str) -> str:
+        write_parquet(folder / name, tables[name])
+        return file_sha256(folder / name)
+
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        # the biggest jobs first: each thread then takes the next job as it frees up
+        written = {name: pool.submit(write, name) for name in tables}
+        hashed = {name: pool.submit(content_hash, table) for name, table in tables.items()}
+        record: dict[str, Any] = {
+            "tsfreq_version": __version__,
+            "timeline_schema_version": TIMELINE_SCHEMA_VERSION,
+            "dataset": result.dataset,
+            "frames": result.timeline.num_rows,
+            "scenes": len(pc.unique(result.timeline["scene_id"])),
+            "native_rate_hz": round(native_rate_hz(result.timeline), 6),
+            "timeline_content_hash": hashed["timeline.parquet"].result(),
+            "fingerprint": result.fingerprint,
+            "skipped": dict(sorted(result.skipped.items())),
+            "notes": result.notes,
+            "options": options,
+        }
+        if result.camera_roles is not None:  # a user timeline's rig, so a build from this folder sees it too
+            record["camera_roles"] = list(result.camera_roles)
+        if result.poses is not None:
+            record["poses"] = result.poses.num_rows
+            record["poses_content_hash"] = hashed["poses.parquet"].result()
+        files = {name: future.result() for name, future in written.items()}
     record["files"] = files
     atomic_write_json(folder / "index.json", record)
     return record

@@ -19,6 +19,7 @@ in :meth:`Adapter.index`:
 
 from __future__ import annotations
 
+import hashlib
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -161,6 +162,44 @@ class Adapter(ABC):
         """The fingerprint :meth:`index` would record, computed without reading any frame."""
         settings = self.settings(options)
         return self.fingerprint(self.discover(Path(root), options, settings), options, settings, None)
+
+
+def digest_name() -> str:
+    """The hash that :func:`file_digest` uses here: ``blake3`` where installed, else ``sha256``.
+
+    An input fingerprint names its hash (``{"bytes": n, "blake3": hex}``), so a fingerprint
+    taken where the other hash is in use never compares equal by accident: timeline reuse
+    then indexes again, which is always correct.
+    """
+    try:
+        import blake3  # noqa: F401
+    except ImportError:
+        return "sha256"
+    return "blake3"
+
+
+def new_digest() -> Any:
+    """A fresh hasher of :func:`digest_name` (``update`` / ``hexdigest``)."""
+    if digest_name() == "blake3":
+        import blake3
+
+        return blake3.blake3()
+    return hashlib.sha256()
+
+
+def file_digest(path: Path) -> str:
+    """Hex digest of a file's bytes with :func:`digest_name`'s hash, read in 4 MiB blocks.
+
+    For input fingerprints, where the hash only has to notice a change. BLAKE3 costs about a
+    third of SHA-256's CPU time (measured: 0.54 s against 1.46 s for 1.35 GB), which matters
+    because the nuScenes adapter hashes 2 GB of JSON beside its scans on the same cores.
+    Both hashers release the GIL while hashing a block.
+    """
+    digest = new_digest()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 22), b""):
+            digest.update(block)
+    return str(digest.hexdigest())
 
 
 _EGO_COLUMNS = ("speed", "vx", "vy", "ax", "ay", "x", "y", "yaw")

@@ -52,7 +52,6 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
-import hashlib
 import os
 import sys
 from collections.abc import Iterator
@@ -69,11 +68,10 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from tsfreq.adapters import ADAPTERS, IndexOptions, IndexResult
-from tsfreq.adapters.base import Adapter, Frames, Skips
+from tsfreq.adapters.base import Adapter, Frames, Skips, digest_name, file_digest, new_digest
 from tsfreq.adapters.nuscenes_splits import official_splits
 from tsfreq.adapters.options import SPLIT_MODES, AdapterOptions, option
 from tsfreq.errors import InputError
-from tsfreq.io import file_sha256
 from tsfreq.paths import Confinement
 from tsfreq.schema import CALIBRATION, CAMERA, COMMANDS, POSES, TIMELINE, TRAJECTORY_POINT
 from tsfreq.timeline import finalize_timeline
@@ -208,7 +206,7 @@ class NuScenesAdapter(Adapter):
             return dict(frames.state)
         files = [*inputs.paths.values(), *inputs.can_files]
         with ThreadPoolExecutor(max_workers=2) as pool:
-            digests = dict(zip(files, pool.map(file_sha256, files), strict=True))
+            digests = dict(zip(files, pool.map(file_digest, files), strict=True))
         return _fingerprint(inputs.root, inputs.folder, inputs.paths, inputs.can_files, digests)
 
     def finalize(self, table: pa.Table, origin: str) -> pa.Table:
@@ -373,7 +371,7 @@ def _read_inputs(found: _Found, hashed: bool) -> _Inputs:
             _scan, paths["sample_data"], "sample_data", hashed, camera_cs["token"].to_arrow()
         )
         ego_pose = pool.submit(_scan, paths["ego_pose"], "ego_pose", hashed)
-        digests = {path: pool.submit(file_sha256, path) for path in [*paths.values(), *can_files]}
+        digests = {path: pool.submit(file_digest, path) for path in [*paths.values(), *can_files]}
         sample = _scan(paths["sample"], "sample", hashed)
         can = _read_can(can_files)
         hashes = {path: future.result() for path, future in digests.items()}
@@ -561,12 +559,17 @@ def _read_can(files: list[Path]) -> pa.Table:
 def _fingerprint(
     root: Path, folder: Path, paths: dict[str, Path], can_files: list[Path], digests: dict[Path, str]
 ) -> dict[str, Any]:
-    """Names (relative to the root), sizes and sha256 of every file the output depends on."""
+    """Names (relative to the root), sizes and digests of every file the output depends on.
+
+    The digest is :func:`~tsfreq.adapters.base.file_digest`'s (BLAKE3 where installed, else
+    SHA-256), under the hash's name.
+    """
+    algorithm = digest_name()
     tables = {
-        f"{folder.name}/{path.name}": {"bytes": path.stat().st_size, "sha256": digests[path]}
+        f"{folder.name}/{path.name}": {"bytes": path.stat().st_size, algorithm: digests[path]}
         for path in paths.values()
     }
-    listing = hashlib.sha256()
+    listing = new_digest()
     total = 0
     for path in can_files:
         size = path.stat().st_size
@@ -576,7 +579,7 @@ def _fingerprint(
         "dataset": DATASET,
         "version": folder.name,
         "tables": tables,
-        "can_bus": {"files": len(can_files), "bytes": total, "sha256": listing.hexdigest()},
+        "can_bus": {"files": len(can_files), "bytes": total, algorithm: listing.hexdigest()},
     }
 
 
