@@ -7,7 +7,7 @@ process) and reused from ``--work``. Every side is a whole process, from interpr
 exit, run in paired rounds (order rotating each round; see ``_common.paired_rounds``):
 
 * ``tsfreq``: ``tsfreq index --dataset nuscenes --root R --out O`` (imports, JSON scans,
-  timeline and poses, their Parquet write, content hashes, input sha256, index.json);
+  timeline and poses, their Parquet write, content hashes, input digest, index.json);
 * ``devkit``: ``NuScenes(version, dataroot)`` loading the tables, then a walk of every scene's
   six camera sweep chains from the first sample through ``next``, fetching each record's ego
   pose and calibrated sensor: what a user of the devkit runs to collect camera sweeps;
@@ -18,8 +18,8 @@ exit, run in paired rounds (order rotating each round; see ``_common.paired_roun
 Figures: medians and [min-max] over rounds of the whole-process wall time, CPU time and peak
 RSS of the process tree; speed and memory ratios are medians of per-round ratios. Each child
 also reports its in-process time (after imports). Then one further in-process run breaks the
-tsfreq command down (imports, read phase = JSON scans with the input sha256 beside them,
-compute, timeline + poses Parquet write, content hashing, output sha256, and the input sha256
+tsfreq command down (imports, read phase = JSON scans with the input digest beside them,
+compute, timeline + poses Parquet write, content hashing, output sha256, and the input digest
 alone on one core) by timing the library functions it calls (``_common.CallTimer``).
 
 Targets (issue 14): tsfreq at least 5x faster than the devkit's load + walk and at most a
@@ -71,6 +71,7 @@ CAMERAS = ("CAM_FRONT", "CAM_FRONT_LEFT", "CAM_FRONT_RIGHT", "CAM_BACK_LEFT", "C
 TARGET_SPEEDUP = 5.0
 TARGET_MEMORY_RATIO = 1 / 3
 GENERATOR_VERSION = 1
+READ_PHASE = "read: JSON scans, small tables, CAN, input digest beside"
 FLOOR_COLUMNS = {
     "sample_data": (
         "token: 'VARCHAR', sample_token: 'VARCHAR', ego_pose_token: 'VARCHAR', "
@@ -168,18 +169,19 @@ def child_breakdown(root: Path, out: Path) -> dict[str, Any]:
     import tsfreq.hashing
     import tsfreq.io
     import tsfreq.timeline
+    from tsfreq.adapters.base import digest_name, file_digest
 
     imported = time.perf_counter()
     timer = (
         CallTimer()
         .wrap("tsfreq.adapters.nuscenes", "index_dataset", "index_dataset (read + compute)")
-        .wrap("tsfreq.adapters.nuscenes", "_read_inputs", "read: JSON scans, small tables, CAN, input sha256 beside")
+        .wrap("tsfreq.adapters.nuscenes", "_read_inputs", READ_PHASE)
         .wrap("tsfreq.adapters.nuscenes", "_scan", "JSON scans, summed over tables (the two big ones run at once)")
         .wrap("tsfreq.adapters.nuscenes", "_read_can", "CAN-bus files")
-        .wrap("tsfreq.adapters.nuscenes", "file_sha256", "input sha256, summed over files (beside the scans)")
-        .wrap("tsfreq.timeline", "write_index", "write step (all of it)")
-        .wrap("tsfreq.timeline", "write_parquet", "timeline + poses Parquet write")
-        .wrap("tsfreq.timeline", "content_hash", "content hashing (timeline + poses)")
+        .wrap("tsfreq.adapters.nuscenes", "file_digest", "input digest, summed over files (beside the scans)")
+        .wrap("tsfreq.timeline", "write_index", "write step (all of it, wall)")
+        .wrap("tsfreq.timeline", "write_parquet", "timeline + poses Parquet write (summed over 2 threads)")
+        .wrap("tsfreq.timeline", "content_hash", "content hashing, timeline + poses (summed over 2 threads)")
         .wrap("tsfreq.timeline", "file_sha256", "output file sha256")
     )
     with timer.active():
@@ -189,10 +191,10 @@ def child_breakdown(root: Path, out: Path) -> dict[str, Any]:
     inputs = sorted((root / VERSION).glob("*.json")) + sorted((root / "can_bus").glob("*.json"))
     hash_start = time.perf_counter()
     for path in inputs:
-        tsfreq.io.file_sha256(path)
+        file_digest(path)
     alone = time.perf_counter() - hash_start
     return {"import_seconds": imported - start, "command_seconds": command, "phases": timer.record(),
-            "input_sha256_alone_seconds": alone, "input_bytes": sum(p.stat().st_size for p in inputs),
+            "input_digest": digest_name(), "input_digest_alone_seconds": alone, "input_bytes": sum(p.stat().st_size for p in inputs),
             "peak_rss_mib": peak_rss_mib()}
 
 
@@ -354,13 +356,13 @@ def report(figures: dict[str, Any]) -> None:
         print(f"  {label:70}{seconds:8.2f} s")
     phases = b["phases"]["seconds"]
     index_s = phases.get("index_dataset (read + compute)")
-    read_s = phases.get("read: JSON scans, small tables, CAN, input sha256 beside")
+    read_s = phases.get(READ_PHASE)
     if index_s is not None and read_s is not None:
         print(f"  {'compute (index_dataset - read)':70}{index_s - read_s:8.2f} s")
     rest = b["process_seconds"] - b["import_seconds"] - b["command_seconds"]
     print(f"  {'interpreter start + exit (process - imports - command)':70}{rest:8.2f} s")
-    label = f"input sha256 alone, one core ({b['input_bytes'] / 1e9:.2f} GB)"
-    print(f"  {label:70}{b['input_sha256_alone_seconds']:8.2f} s")
+    label = f"input digest ({b['input_digest']}) alone, one core ({b['input_bytes'] / 1e9:.2f} GB)"
+    print(f"  {label:70}{b['input_digest_alone_seconds']:8.2f} s")
     if b["phases"]["missing_hooks"]:
         print(f"  not timed (functions no longer there): {', '.join(b['phases']['missing_hooks'])}")
     if b["phases"].get("uncalled_hooks"):

@@ -39,6 +39,9 @@ def test_file_digest_is_blake3_where_installed_else_sha256(tmp_path: Path, monke
     else:
         assert adapter_base.digest_name() == "blake3"
         assert adapter_base.file_digest(path) == blake3.blake3(data).hexdigest()
+        empty = tmp_path / "empty"
+        empty.write_bytes(b"")
+        assert adapter_base.file_digest(empty) == blake3.blake3(b"").hexdigest()
     monkeypatch.setitem(sys.modules, "blake3", None)  # as if not installed
     assert adapter_base.digest_name() == "sha256"
     assert adapter_base.file_digest(path) == hashlib.sha256(data).hexdigest()

@@ -130,8 +130,9 @@ def write_index(result: IndexResult, folder: Path, options: dict[str, Any]) -> d
 
     The Parquet writes and the content hashes of the timeline and the poses are four
     independent jobs over tables that are only read; they run on two threads (Parquet
-    encoding, compression and hashing release the GIL), so on a trainval-scale index the
-    serial tail costs the longest pair rather than the sum of all four.
+    encoding, compression and hashing release the GIL), so with two free cores the tail
+    takes about half as long as the four jobs one after another. Bytes and hashes are the
+    same either way.
     """
     from concurrent.futures import ThreadPoolExecutor
 
@@ -145,9 +146,12 @@ def write_index(result: IndexResult, folder: Path, options: dict[str, Any]) -> d
         return file_sha256(folder / name)
 
     with ThreadPoolExecutor(max_workers=2) as pool:
-        # the biggest jobs first: each thread then takes the next job as it frees up
+        # longest first (measured at trainval scale: timeline hash, timeline write, poses write,
+        # poses hash), so that each thread takes the next job as it frees up and both end together
+        hashed = {"timeline.parquet": pool.submit(content_hash, result.timeline)}
         written = {name: pool.submit(write, name) for name in tables}
-        hashed = {name: pool.submit(content_hash, table) for name, table in tables.items()}
+        if result.poses is not None:
+            hashed["poses.parquet"] = pool.submit(content_hash, result.poses)
         record: dict[str, Any] = {
             "tsfreq_version": __version__,
             "timeline_schema_version": TIMELINE_SCHEMA_VERSION,

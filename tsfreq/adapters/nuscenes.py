@@ -176,7 +176,9 @@ class NuScenesAdapter(Adapter):
 
     def index(self, root: Path, options: IndexOptions) -> IndexResult:
         with _without_transparent_huge_pages():
-            return super().index(root, options)
+            result = super().index(root, options)
+        _trim_heap()
+        return result
 
     def discover(self, root: Path, options: IndexOptions, settings: Any) -> _Found:
         folder = _version_folder(root, settings.version)
@@ -256,6 +258,22 @@ def _without_transparent_huge_pages() -> Iterator[None]:
         prctl(_PR_SET_THP_DISABLE, previous, 0, 0, 0)
 
 
+def _trim_heap() -> None:
+    """Hand the C heap's free memory back to the system (glibc ``malloc_trim``), where there is one.
+
+    Indexing frees hundreds of megabytes of NumPy and DuckDB temporaries; glibc keeps much of
+    that mapped, and the Parquet write that follows would stack its own buffers on top. Measured
+    at 85 scenes: 42 MiB returned in a few milliseconds. Changes nothing but the process's RSS.
+    """
+    if not sys.platform.startswith("linux"):
+        return
+    try:
+        trim = ctypes.CDLL(None).malloc_trim
+    except (OSError, AttributeError):  # not glibc (e.g. musl)
+        return
+    trim(0)
+
+
 def _prctl() -> Any:
     if not sys.platform.startswith("linux"):
         return None
@@ -272,6 +290,7 @@ def _read(found: _Found, options: IndexOptions, settings: NuScenesOptions, skip:
     except _HashCollision:  # two distinct tokens share a 64-bit hash: join on the strings instead
         inputs = _read_inputs(found, hashed=False)
         records = _resolve_records(inputs)
+    _trim_heap()  # the scans' buffers
     skipped: dict[str, int] = {}
     pose_skipped: dict[str, int] = {}
     cameras = _camera_records(records, inputs, skipped)
@@ -285,6 +304,7 @@ def _read(found: _Found, options: IndexOptions, settings: NuScenesOptions, skip:
     skipped.update(pose_skipped)
     skip.update(skipped)
     inputs.release_big_tables()
+    _trim_heap()
     table = _timeline(inputs, records, cameras, frames, lists, poses, pose_state, settings)
 
     notes = [
