@@ -376,10 +376,18 @@ def _version_folder(root: Path, version: str | None) -> Path:
 
 def _read_inputs(found: _Found, hashed: bool) -> _Inputs:
     """All inputs; the two big scans run concurrently with the hashes, small tables and CAN files."""
+    small = _connect()  # one instance for the small tables and CAN (opening one costs 20-50 ms)
+    try:
+        return _read_all(found, hashed, small)
+    finally:
+        small.close()
+
+
+def _read_all(found: _Found, hashed: bool, small: duckdb.DuckDBPyConnection) -> _Inputs:
     root, folder, paths, can_files = found.root, found.folder, found.paths, found.can_files
-    sensor = _scan(paths["sensor"], "sensor", hashed)
-    calibrated_sensor = _scan(paths["calibrated_sensor"], "calibrated_sensor", hashed)
-    scene = _scan(paths["scene"], "scene", hashed)
+    sensor = _scan(paths["sensor"], "sensor", hashed, con=small)
+    calibrated_sensor = _scan(paths["calibrated_sensor"], "calibrated_sensor", hashed, con=small)
+    scene = _scan(paths["scene"], "scene", hashed, con=small)
     cameras = pl.DataFrame(pl.from_arrow(sensor.select(["token", "channel"]))).filter(
         pl.col("channel").is_in(list(CHANNEL_ROLES))
     )
@@ -392,8 +400,8 @@ def _read_inputs(found: _Found, hashed: bool) -> _Inputs:
         )
         ego_pose = pool.submit(_scan, paths["ego_pose"], "ego_pose", hashed)
         digests = {path: pool.submit(file_digest, path) for path in [*paths.values(), *can_files]}
-        sample = _scan(paths["sample"], "sample", hashed)
-        can = _read_can(can_files)
+        sample = _scan(paths["sample"], "sample", hashed, con=small)
+        can = _read_can(can_files, small)
         hashes = {path: future.result() for path, future in digests.items()}
         return _Inputs(
             sensor=sensor,
@@ -434,8 +442,17 @@ def _key(column: str, hashed: bool, alias: str) -> str:
     return f"{column} AS {alias}"
 
 
-def _scan(path: Path, table: str, hashed: bool, camera_cs: pa.Array | None = None) -> pa.Table:
-    """The used columns of one table as Arrow, in file order; join keys and pose angles computed in the scan."""
+def _scan(
+    path: Path,
+    table: str,
+    hashed: bool,
+    camera_cs: pa.Array | None = None,
+    con: duckdb.DuckDBPyConnection | None = None,
+) -> pa.Table:
+    """The used columns of one table as Arrow, in file order; join keys and pose angles computed in the scan.
+
+    ``con``: a connection to use (and leave open); by default a private instance of its own.
+    """
     source = _source(path, table)
     if table == "sample_data":
         camera = "calibrated_sensor_token IN (SELECT token FROM camera_cs)"
@@ -460,7 +477,8 @@ def _scan(path: Path, table: str, hashed: bool, camera_cs: pa.Array | None = Non
         )
     else:
         select = f"SELECT *, {_key('token', hashed, 'key')} FROM {source}"
-    con = _connect()
+    own = con is None
+    con = _connect() if con is None else con
     try:
         if camera_cs is not None:
             con.register("camera_cs", pa.table({"token": camera_cs}))
@@ -469,7 +487,8 @@ def _scan(path: Path, table: str, hashed: bool, camera_cs: pa.Array | None = Non
     except duckdb.Error as exc:
         raise InputError(f"{path}: cannot read as a nuScenes table ({_first_line(exc)})") from None
     finally:
-        con.close()
+        if own:
+            con.close()
     _require_fields(result, path, table)
     _check_values(result, path, table)
     return result
@@ -540,7 +559,7 @@ def _require_fields(table: pa.Table, path: Path, name: str) -> None:
         raise InputError(f"{path}: {record} {problem} ({nulls} record(s) affected)")
 
 
-def _read_can(files: list[Path]) -> pa.Table:
+def _read_can(files: list[Path], con: duckdb.DuckDBPyConnection | None = None) -> pa.Table:
     """vel and accel (ego frame) of every CAN-bus pose message, tagged with its scene name.
 
     Messages without a time or with short vel/accel vectors come out with ``ok`` false, to be
@@ -557,7 +576,8 @@ def _read_can(files: list[Path]) -> pa.Table:
     if not files:
         return schema.empty_table()
     listing = ", ".join(_sql_string(f) for f in files)
-    con = _connect()
+    own = con is None
+    con = _connect() if con is None else con
     try:
         table = con.sql(
             "SELECT regexp_extract(filename, '(scene-[^/\\\\]*)_pose\\.json$', 1) AS scene, utime, "
@@ -572,7 +592,8 @@ def _read_can(files: list[Path]) -> pa.Table:
             f"{files[0].parent}: cannot read the CAN-bus pose files ({_first_line(exc)})"
         ) from None
     finally:
-        con.close()
+        if own:
+            con.close()
     return table.cast(schema)
 
 
