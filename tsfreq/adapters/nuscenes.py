@@ -52,7 +52,6 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
-import hashlib
 import os
 import sys
 from collections.abc import Iterator
@@ -69,11 +68,10 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from tsfreq.adapters import ADAPTERS, IndexOptions, IndexResult
-from tsfreq.adapters.base import Adapter, Frames, Skips
+from tsfreq.adapters.base import Adapter, Frames, Skips, digest_name, file_digest, new_digest
 from tsfreq.adapters.nuscenes_splits import official_splits
 from tsfreq.adapters.options import SPLIT_MODES, AdapterOptions, option
 from tsfreq.errors import InputError
-from tsfreq.io import file_sha256
 from tsfreq.paths import Confinement
 from tsfreq.schema import CALIBRATION, CAMERA, COMMANDS, POSES, TIMELINE, TRAJECTORY_POINT
 from tsfreq.timeline import finalize_timeline
@@ -178,7 +176,9 @@ class NuScenesAdapter(Adapter):
 
     def index(self, root: Path, options: IndexOptions) -> IndexResult:
         with _without_transparent_huge_pages():
-            return super().index(root, options)
+            result = super().index(root, options)
+        _trim_heap()
+        return result
 
     def discover(self, root: Path, options: IndexOptions, settings: Any) -> _Found:
         folder = _version_folder(root, settings.version)
@@ -208,7 +208,7 @@ class NuScenesAdapter(Adapter):
             return dict(frames.state)
         files = [*inputs.paths.values(), *inputs.can_files]
         with ThreadPoolExecutor(max_workers=2) as pool:
-            digests = dict(zip(files, pool.map(file_sha256, files), strict=True))
+            digests = dict(zip(files, pool.map(file_digest, files), strict=True))
         return _fingerprint(inputs.root, inputs.folder, inputs.paths, inputs.can_files, digests)
 
     def finalize(self, table: pa.Table, origin: str) -> pa.Table:
@@ -258,6 +258,22 @@ def _without_transparent_huge_pages() -> Iterator[None]:
         prctl(_PR_SET_THP_DISABLE, previous, 0, 0, 0)
 
 
+def _trim_heap() -> None:
+    """Hand the C heap's free memory back to the system (glibc ``malloc_trim``), where there is one.
+
+    Indexing frees hundreds of megabytes of NumPy and DuckDB temporaries; glibc keeps much of
+    that mapped, and the Parquet write that follows would stack its own buffers on top. Measured
+    at 85 scenes: 42 MiB returned in a few milliseconds. Changes nothing but the process's RSS.
+    """
+    if not sys.platform.startswith("linux"):
+        return
+    try:
+        trim = ctypes.CDLL(None).malloc_trim
+    except (OSError, AttributeError):  # not glibc (e.g. musl)
+        return
+    trim(0)
+
+
 def _prctl() -> Any:
     if not sys.platform.startswith("linux"):
         return None
@@ -274,6 +290,7 @@ def _read(found: _Found, options: IndexOptions, settings: NuScenesOptions, skip:
     except _HashCollision:  # two distinct tokens share a 64-bit hash: join on the strings instead
         inputs = _read_inputs(found, hashed=False)
         records = _resolve_records(inputs)
+    _trim_heap()  # the scans' buffers
     skipped: dict[str, int] = {}
     pose_skipped: dict[str, int] = {}
     cameras = _camera_records(records, inputs, skipped)
@@ -287,6 +304,7 @@ def _read(found: _Found, options: IndexOptions, settings: NuScenesOptions, skip:
     skipped.update(pose_skipped)
     skip.update(skipped)
     inputs.release_big_tables()
+    _trim_heap()
     table = _timeline(inputs, records, cameras, frames, lists, poses, pose_state, settings)
 
     notes = [
@@ -358,10 +376,18 @@ def _version_folder(root: Path, version: str | None) -> Path:
 
 def _read_inputs(found: _Found, hashed: bool) -> _Inputs:
     """All inputs; the two big scans run concurrently with the hashes, small tables and CAN files."""
+    small = _connect()  # one instance for the small tables and CAN (opening one costs 20-50 ms)
+    try:
+        return _read_all(found, hashed, small)
+    finally:
+        small.close()
+
+
+def _read_all(found: _Found, hashed: bool, small: duckdb.DuckDBPyConnection) -> _Inputs:
     root, folder, paths, can_files = found.root, found.folder, found.paths, found.can_files
-    sensor = _scan(paths["sensor"], "sensor", hashed)
-    calibrated_sensor = _scan(paths["calibrated_sensor"], "calibrated_sensor", hashed)
-    scene = _scan(paths["scene"], "scene", hashed)
+    sensor = _scan(paths["sensor"], "sensor", hashed, con=small)
+    calibrated_sensor = _scan(paths["calibrated_sensor"], "calibrated_sensor", hashed, con=small)
+    scene = _scan(paths["scene"], "scene", hashed, con=small)
     cameras = pl.DataFrame(pl.from_arrow(sensor.select(["token", "channel"]))).filter(
         pl.col("channel").is_in(list(CHANNEL_ROLES))
     )
@@ -373,9 +399,9 @@ def _read_inputs(found: _Found, hashed: bool) -> _Inputs:
             _scan, paths["sample_data"], "sample_data", hashed, camera_cs["token"].to_arrow()
         )
         ego_pose = pool.submit(_scan, paths["ego_pose"], "ego_pose", hashed)
-        digests = {path: pool.submit(file_sha256, path) for path in [*paths.values(), *can_files]}
-        sample = _scan(paths["sample"], "sample", hashed)
-        can = _read_can(can_files)
+        digests = {path: pool.submit(file_digest, path) for path in [*paths.values(), *can_files]}
+        sample = _scan(paths["sample"], "sample", hashed, con=small)
+        can = _read_can(can_files, small)
         hashes = {path: future.result() for path, future in digests.items()}
         return _Inputs(
             sensor=sensor,
@@ -416,8 +442,17 @@ def _key(column: str, hashed: bool, alias: str) -> str:
     return f"{column} AS {alias}"
 
 
-def _scan(path: Path, table: str, hashed: bool, camera_cs: pa.Array | None = None) -> pa.Table:
-    """The used columns of one table as Arrow, in file order; join keys and pose angles computed in the scan."""
+def _scan(
+    path: Path,
+    table: str,
+    hashed: bool,
+    camera_cs: pa.Array | None = None,
+    con: duckdb.DuckDBPyConnection | None = None,
+) -> pa.Table:
+    """The used columns of one table as Arrow, in file order; join keys and pose angles computed in the scan.
+
+    ``con``: a connection to use (and leave open); by default a private instance of its own.
+    """
     source = _source(path, table)
     if table == "sample_data":
         camera = "calibrated_sensor_token IN (SELECT token FROM camera_cs)"
@@ -442,7 +477,8 @@ def _scan(path: Path, table: str, hashed: bool, camera_cs: pa.Array | None = Non
         )
     else:
         select = f"SELECT *, {_key('token', hashed, 'key')} FROM {source}"
-    con = _connect()
+    own = con is None
+    con = _connect() if con is None else con
     try:
         if camera_cs is not None:
             con.register("camera_cs", pa.table({"token": camera_cs}))
@@ -451,7 +487,8 @@ def _scan(path: Path, table: str, hashed: bool, camera_cs: pa.Array | None = Non
     except duckdb.Error as exc:
         raise InputError(f"{path}: cannot read as a nuScenes table ({_first_line(exc)})") from None
     finally:
-        con.close()
+        if own:
+            con.close()
     _require_fields(result, path, table)
     _check_values(result, path, table)
     return result
@@ -522,7 +559,7 @@ def _require_fields(table: pa.Table, path: Path, name: str) -> None:
         raise InputError(f"{path}: {record} {problem} ({nulls} record(s) affected)")
 
 
-def _read_can(files: list[Path]) -> pa.Table:
+def _read_can(files: list[Path], con: duckdb.DuckDBPyConnection | None = None) -> pa.Table:
     """vel and accel (ego frame) of every CAN-bus pose message, tagged with its scene name.
 
     Messages without a time or with short vel/accel vectors come out with ``ok`` false, to be
@@ -539,7 +576,8 @@ def _read_can(files: list[Path]) -> pa.Table:
     if not files:
         return schema.empty_table()
     listing = ", ".join(_sql_string(f) for f in files)
-    con = _connect()
+    own = con is None
+    con = _connect() if con is None else con
     try:
         table = con.sql(
             "SELECT regexp_extract(filename, '(scene-[^/\\\\]*)_pose\\.json$', 1) AS scene, utime, "
@@ -554,19 +592,25 @@ def _read_can(files: list[Path]) -> pa.Table:
             f"{files[0].parent}: cannot read the CAN-bus pose files ({_first_line(exc)})"
         ) from None
     finally:
-        con.close()
+        if own:
+            con.close()
     return table.cast(schema)
 
 
 def _fingerprint(
     root: Path, folder: Path, paths: dict[str, Path], can_files: list[Path], digests: dict[Path, str]
 ) -> dict[str, Any]:
-    """Names (relative to the root), sizes and sha256 of every file the output depends on."""
+    """Names (relative to the root), sizes and digests of every file the output depends on.
+
+    The digest is :func:`~tsfreq.adapters.base.file_digest`'s (BLAKE3 where installed, else
+    SHA-256), under the hash's name.
+    """
+    algorithm = digest_name()
     tables = {
-        f"{folder.name}/{path.name}": {"bytes": path.stat().st_size, "sha256": digests[path]}
+        f"{folder.name}/{path.name}": {"bytes": path.stat().st_size, algorithm: digests[path]}
         for path in paths.values()
     }
-    listing = hashlib.sha256()
+    listing = new_digest()
     total = 0
     for path in can_files:
         size = path.stat().st_size
@@ -576,7 +620,7 @@ def _fingerprint(
         "dataset": DATASET,
         "version": folder.name,
         "tables": tables,
-        "can_bus": {"files": len(can_files), "bytes": total, "sha256": listing.hexdigest()},
+        "can_bus": {"files": len(can_files), "bytes": total, algorithm: listing.hexdigest()},
     }
 
 
