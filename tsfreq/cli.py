@@ -102,6 +102,19 @@ WideOpt = Annotated[bool, typer.Option("--wide", help="All columns (the default 
 FollowSymlinksOpt = Annotated[
     bool, typer.Option("--follow-symlinks", help="Allow symbolic links below the root that stay inside it")
 ]
+ExecutorOpt = Annotated[
+    str, typer.Option("--executor", help="local (default) or ray: shards/chunks as Ray tasks (RAY_ADDRESS, else a local Ray)")
+]
+RayCpusOpt = Annotated[
+    int | None, typer.Option("--ray-cpus", help="CPUs of a local Ray started for --executor ray (default: all)")
+]
+
+
+def _executor_spec(executor: str, ray_cpus: int | None) -> Any:
+    """The ExecutorSpec of ``--executor`` and ``--ray-cpus`` (OptionError for a bad value)."""
+    from tsfreq.executors import ExecutorSpec
+
+    return ExecutorSpec(executor.strip().lower(), ray_cpus)
 
 
 @app.command()
@@ -117,6 +130,8 @@ def index(
     crc: CrcOpt = None,
     option: OptionOpt = None,
     follow_symlinks: FollowSymlinksOpt = False,
+    executor: ExecutorOpt = "local",
+    ray_cpus: RayCpusOpt = None,
     quiet: QuietOpt = False,
     as_json: JsonOpt = False,
 ) -> None:
@@ -125,6 +140,7 @@ def index(
     def work() -> dict[str, Any]:
         from tsfreq.adapters import index_dataset
         from tsfreq.adapters.base import index_progress
+        from tsfreq.executors import open_executor
         from tsfreq.io import replace_dir, staging_dir
         from tsfreq.manifests.builder import index_record_options
         from tsfreq.manifests.publish import locked
@@ -134,8 +150,10 @@ def index(
         check_out_folder(out)
         options = _index_options(split_file, val_fraction, workers, on_corrupt, gap_s, crc, option)
         options.follow_symlinks = follow_symlinks
+        spec = _executor_spec(executor, ray_cpus)
         dataset_root = root if root is not None else bundled_root(dataset)
-        with build_progress(progress_enabled(quiet, as_json)) as shown, index_progress(shown.index_hook):
+        with build_progress(progress_enabled(quiet, as_json)) as shown, index_progress(shown.index_hook), \
+                open_executor(spec):
             result = index_dataset(dataset, dataset_root, options)
         with locked(out), staging_dir(out) as stage:  # the same lock as build-manifest's
             record = write_index(result, stage / "timeline", index_record_options(options))
@@ -177,6 +195,8 @@ def build_manifest(
     reindex: Annotated[bool, typer.Option("--reindex", help="Index the inputs even when OUT holds a current timeline of them")] = False,
     strict: Annotated[bool, typer.Option("--strict", help="An empty partition or a low kept share is an error")] = False,
     clean: Annotated[bool, typer.Option("--clean", help="Remove this dataset's partitions the build does not produce")] = False,
+    executor: ExecutorOpt = "local",
+    ray_cpus: RayCpusOpt = None,
     quiet: QuietOpt = False,
     wide: WideOpt = False,
     as_json: JsonOpt = False,
@@ -200,6 +220,7 @@ def build_manifest(
             phases=phases, val_hz=val_hz, tolerance_factor=tolerance, contracts_file=contracts,
             index=_index_options(split_file, val_fraction, workers, on_corrupt, gap_s, crc, option),
             strict=strict, clean=clean, timeline=timeline, reindex=reindex,
+            executor=_executor_spec(executor, ray_cpus),
         )
         with build_progress(progress_enabled(quiet, as_json)) as shown, index_progress(shown.index_hook):
             return build_manifests(options, progress=shown.partition)

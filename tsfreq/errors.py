@@ -34,3 +34,7 @@ class VerifyError(TsfreqError):
 
 class OutputError(TsfreqError):
     """The output folder cannot be written (disk full, read-only, not a folder, locked by another build)."""
+
+
+class ExecutorError(TsfreqError):
+    """A distributed executor (Ray) could not start or be reached, or lost a task more often than it retries."""

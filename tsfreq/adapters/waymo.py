@@ -63,6 +63,7 @@ from tsfreq.adapters import IndexOptions, IndexResult
 from tsfreq.adapters.base import Adapter, Frames, Skips, report_progress
 from tsfreq.adapters.options import SPLIT_MODES, AdapterOptions, option
 from tsfreq.errors import InputError
+from tsfreq.executors import current_executor
 from tsfreq.paths import Confinement, open_regular
 from tsfreq.schema import CALIBRATION, CAMERA, TRAJECTORY_POINT
 from tsfreq.tfrecord import (
@@ -767,7 +768,12 @@ def _estimated_records(task: ShardTask) -> int:
 
 
 def index_shards(tasks: list[ShardTask], workers: int) -> list[ShardIndex]:
-    """Index shards serially (one worker) or in a process pool, results in task order."""
+    """Index shards serially (one worker), in a process pool, or as Ray tasks; results in task order.
+
+    Under ``--executor ray`` (:func:`tsfreq.executors.current_executor`) each shard is one
+    Ray task and ``workers`` is not used: the cluster's CPUs set the parallelism. Every
+    worker must read the shards at the same path (a shared filesystem).
+    """
     done: list[ShardIndex] = []
     frames = 0
 
@@ -778,6 +784,11 @@ def index_shards(tasks: list[ShardTask], workers: int) -> list[ShardIndex]:
         report_progress("reading shards", len(done), len(tasks), frames)
 
     report_progress("reading shards", 0, len(tasks), 0)
+    executor = current_executor()
+    if executor.distributed:
+        for shard in executor.map_ordered(index_shard, ((task,) for task in tasks), kind="shard"):
+            step(shard)
+        return done
     if workers == 1 or len(tasks) == 1:
         for task in tasks:
             step(index_shard(task))

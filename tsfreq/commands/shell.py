@@ -39,6 +39,7 @@ OPTIONAL_EXTRAS: dict[str, str] = {
     "tokenizers": "vla",
     "peft": "vla",
     "accelerate": "vla",
+    "ray": "scale",
 }
 """Top-level module -> the tsfreq extra that installs it."""
 

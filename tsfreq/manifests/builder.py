@@ -21,7 +21,7 @@ from __future__ import annotations
 import json
 import math
 import shutil
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -35,6 +35,7 @@ import pyarrow.parquet as pq
 from tsfreq import __version__
 from tsfreq.adapters import IndexOptions, dataset_info, index_dataset, input_fingerprint
 from tsfreq.errors import InputError, OptionError
+from tsfreq.executors import ExecutorSpec, current_executor, open_executor
 from tsfreq.hashing import content_hash_parquet
 from tsfreq.io import PartitionWriter, atomic_write_json, file_sha256, output_errors
 from tsfreq.manifests.assemble import assemble
@@ -141,6 +142,7 @@ class BuildOptions:
     clean: bool = False  # remove every partition of the dataset this build does not produce
     timeline: Path | None = None  # a stored timeline folder to build from instead of indexing the inputs
     reindex: bool = False  # index the inputs even when OUT holds a current timeline of them
+    executor: ExecutorSpec = field(default_factory=ExecutorSpec)  # where chunks (and shards) run; never recorded
 
     def validate(self) -> None:
         """Refuse options that are not finite or not in range, before any work (OptionError)."""
@@ -373,7 +375,7 @@ def build_manifests(options: BuildOptions, progress: Any = None) -> BuildReport:
     if count > MAX_PARTITIONS:
         raise OptionError(f"--hz/--model: this build would write {count} partitions, at most {MAX_PARTITIONS}")
     out = Path(options.out)
-    with locked(out) as lock:
+    with locked(out) as lock, open_executor(options.executor):  # Ray connects on its first task
         notes = [*lock.notes, *recover(out)]
         if options.timeline is not None:
             source = TimelineSource.stored(Path(options.timeline), options)
@@ -528,13 +530,11 @@ def _build_into(
                         PartitionWriter(stage / rel / DROPPED_FILE, DROPPED_STORED),
                     )
                     partitions.append((rel, contract, hz, split))
-        for chunk in source.chunks(options.chunk_frames):
-            split_column = chunk["split"]
-            poses = source.poses_for(chunk)
-            for split, hz_list in plan.items():
-                part = chunk.filter(pc.equal(split_column, split))
-                if part.num_rows:
-                    _build_chunk(part, split, hz_list, contracts, options, rig, poses, writers)
+        for tables in _chunk_results(source, options, contracts, plan, rig):
+            for rel, manifest, dropped in tables:  # chunk order, then the inline loop's order
+                manifest_writer, dropped_writer = writers[rel]
+                manifest_writer.write(manifest)
+                dropped_writer.write(dropped)
     finally:
         for manifest_writer, dropped_writer in writers.values():
             manifest_writer.close()
@@ -689,10 +689,63 @@ def iter_scene_chunks_parquet(path: Path, max_frames: int) -> Iterator[pa.Table]
         yield from scene_chunks(pa.concat_tables(pending), max_frames)
 
 
+_NOT_SHIPPED = object()
+
+
+def _chunk_results(
+    source: TimelineSource, options: BuildOptions, contracts: list[Contract], plan: dict[str, list[float]],
+    rig: tuple[str, ...],
+) -> Iterator[Iterable[tuple[str, pa.Table, pa.Table]]]:
+    """Each chunk's partition tables (:func:`chunk_partitions`), in chunk order, on the current executor.
+
+    Inline (local) each chunk's tables are produced while the caller writes them, as
+    before; on Ray one task per chunk, with the options shipped once and each chunk's
+    poses shipped once per distinct table (an indexed source hands every chunk the same
+    one). The driver writes the results in chunk order, so the files are the same bytes.
+    """
+    executor = current_executor()
+    common = executor.put((plan, contracts, options, rig))
+    shipped: list[Any] = [_NOT_SHIPPED, None]  # the last poses table and its handle
+
+    def tasks() -> Iterator[tuple[Any, ...]]:
+        for chunk in source.chunks(options.chunk_frames):
+            poses = source.poses_for(chunk)
+            if poses is not shipped[0]:
+                shipped[:] = [poses, executor.put(poses)]
+            yield chunk, shipped[1], common
+
+    yield from executor.map_ordered(_chunk_task, tasks(), kind="chunk")
+
+
+def _chunk_task(
+    chunk: pa.Table, poses: pa.Table | None, common: tuple[Any, ...],
+) -> Iterator[tuple[str, pa.Table, pa.Table]]:
+    plan, contracts, options, rig = common
+    return chunk_partitions(chunk, poses, plan, contracts, options, rig)
+
+
+def chunk_partitions(
+    chunk: pa.Table, poses: pa.Table | None, plan: dict[str, list[float]], contracts: list[Contract],
+    options: BuildOptions, rig: tuple[str, ...],
+) -> Iterator[tuple[str, pa.Table, pa.Table]]:
+    """One whole-scene chunk's ``(partition path, manifest rows, dropped rows)`` for every partition.
+
+    A pure function of its arguments (it reads and writes nothing), so a chunk may be
+    computed anywhere: inline, or in a Ray task (:mod:`tsfreq.executors`). Splits in
+    ``plan`` order, then contracts, then frequencies: the order the partition writers
+    receive them in.
+    """
+    split_column = chunk["split"]
+    for split, hz_list in plan.items():
+        part = chunk.filter(pc.equal(split_column, split))
+        if part.num_rows:
+            yield from _build_chunk(part, split, hz_list, contracts, options, rig, poses)
+
+
 def _build_chunk(
     chunk: pa.Table, split: str, hz_list: list[float], contracts: list[Contract], options: BuildOptions,
-    rig: tuple[str, ...], poses: pa.Table | None, writers: dict[str, tuple[PartitionWriter, PartitionWriter]],
-) -> None:
+    rig: tuple[str, ...], poses: pa.Table | None,
+) -> Iterator[tuple[str, pa.Table, pa.Table]]:
     frame_df = pl.from_arrow(chunk.select(["scene_id", "frame", "t_us"]))
     assert isinstance(frame_df, pl.DataFrame)
     index = build_frame_index(frame_df, options.tolerance_factor)
@@ -709,9 +762,7 @@ def _build_chunk(
             anchors, dropped_grid = sampled[hz]
             dataset = chunk["dataset"][0].as_py() if chunk.num_rows else options.dataset  # a user timeline's own name
             manifest, dropped = assemble(chunk, anchors, dropped_grid, validity, contract.name, split, dataset)
-            manifest_writer, dropped_writer = writers[partition_path(options.dataset, contract.name, split, hz)]
-            manifest_writer.write(manifest)
-            dropped_writer.write(dropped)
+            yield partition_path(options.dataset, contract.name, split, hz), manifest, dropped
 
 
 def _finish_partition(

@@ -1,0 +1,314 @@
+"""Where independent pieces of work run: inline in this process, or as Ray tasks on a cluster.
+
+Owns the executor seam of ``index`` (one task per WOD-E2E shard) and ``build-manifest``
+(one task per whole-scene chunk). An :class:`Executor` maps a module-level function over
+argument tuples and yields the results **in submission order**, so the caller writes them
+exactly as the inline loop would: the files, their bytes and content hashes do not depend
+on the executor, and nothing about the executor is recorded in any output.
+
+* ``local`` (default) runs each call inline, lazily: a generator result is consumed by
+  the caller before the next item is started, so memory is what it always was.
+* ``ray`` submits each call as a Ray task, keeping at most :data:`IN_FLIGHT_PER_CPU` x the
+  cluster's CPUs in flight (the input iterator is pulled only as results are taken, so a
+  dataset of any size never sits in the object store whole). Arrow tables travel as Arrow
+  IPC streams: a pickled table *slice* would carry its whole parent buffer.
+
+Failures: Ray retries a task lost to a system failure (a worker or node died) up to
+:data:`MAX_RETRIES` times, and one that raised ``OSError`` (a transient read failure) as
+often; a tsfreq error (bad input) is never retried. A task that still fails re-raises the
+task's own exception here, type and message intact (not a ``RayTaskError`` traceback), so
+the CLI prints the same line and exit code as for an inline failure, and the build's
+staging/publish machinery publishes nothing. Outstanding tasks are cancelled.
+
+Which executor is in use is a context (:func:`open_executor`, :func:`current_executor`),
+like the indexing progress hook, so adapters reach it without a new recorded option.
+Ray is imported only inside :class:`RayExecutor` (the optional ``scale`` extra).
+"""
+
+from __future__ import annotations
+
+import inspect
+import logging
+import os
+from collections import deque
+from collections.abc import Callable, Iterable, Iterator
+from contextlib import contextmanager
+from contextvars import ContextVar
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import pyarrow as pa
+
+from tsfreq.errors import ExecutorError, InputError, OptionError, TsfreqError
+
+EXECUTORS = ("local", "ray")
+"""Accepted values of ``--executor``."""
+MAX_RETRIES = 3
+"""Ray retries of a task lost to a system failure, or one that raised OSError."""
+IN_FLIGHT_PER_CPU = 2
+"""Tasks kept in flight per cluster CPU: enough to hide the round trip, few enough to bound memory."""
+FAULT_TASK_ENV = "TSFREQ_FAULT_TASK"
+"""Fault tests only: ``<kind>:<n>`` makes task ``n`` (0-based) of that kind raise an InputError on
+every attempt; ``<kind>:<n>:transient`` raises OSError once (marked by the file named in
+:data:`FAULT_MARK_ENV`), so the retry path is exercised. Read in the driver and shipped with the
+task, so Ray workers started before the variable was set still see it."""
+FAULT_MARK_ENV = "TSFREQ_FAULT_MARK"
+"""The marker file of a ``transient`` fault (must be on a filesystem every worker sees)."""
+
+
+@dataclass(frozen=True)
+class ExecutorSpec:
+    """Which executor to use: ``kind`` local or ray; ``cpus`` sizes a Ray started here.
+
+    ``cpus`` applies only when this process starts Ray (``RAY_ADDRESS`` unset, Ray not
+    already initialised); None uses what the machine has.
+    """
+
+    kind: str = "local"
+    cpus: int | None = None
+
+    def __post_init__(self) -> None:
+        if self.kind not in EXECUTORS:
+            raise OptionError(f"--executor: {self.kind!r} is not one of {', '.join(EXECUTORS)}")
+        if self.cpus is not None:
+            if isinstance(self.cpus, bool) or not isinstance(self.cpus, int) or self.cpus < 1:
+                raise OptionError(f"--ray-cpus: {self.cpus!r} must be a whole number of at least 1")
+            if self.kind != "ray":
+                raise OptionError("--ray-cpus applies to --executor ray only")
+
+
+# --------------------------------------------------------------------------- task body
+
+
+def fault_task(kind: str, number: int, fault: str | None) -> None:
+    """Raise the fault ``fault`` (a :data:`FAULT_TASK_ENV` value) names for task ``number`` of ``kind``."""
+    if not fault:
+        return
+    parts = fault.split(":")
+    if len(parts) < 2 or parts[0] != kind or parts[1] != str(number):
+        return
+    if parts[2:] == ["transient"]:
+        mark = Path(os.environ.get(FAULT_MARK_ENV) or f"/tmp/tsfreq-fault-{kind}-{number}")
+        if not mark.exists():
+            mark.write_text("failed once\n")
+            raise OSError(f"injected transient fault in {kind} task {number} ({FAULT_TASK_ENV})")
+        return
+    raise InputError(f"injected fault in {kind} task {number} ({FAULT_TASK_ENV}={fault})")
+
+
+@dataclass(frozen=True)
+class _ArrowIPC:
+    """An Arrow table as an IPC stream: only the rows it holds, not a slice's parent buffers."""
+
+    data: bytes
+
+    @classmethod
+    def of(cls, table: pa.Table) -> _ArrowIPC:
+        sink = pa.BufferOutputStream()
+        with pa.ipc.new_stream(sink, table.schema) as writer:
+            writer.write_table(table)
+        return cls(sink.getvalue().to_pybytes())
+
+    def table(self) -> pa.Table:
+        return pa.ipc.open_stream(pa.py_buffer(self.data)).read_all()
+
+
+def _pack(value: Any) -> Any:
+    """Arrow tables (also inside tuples, lists and dict values) as IPC streams, for shipping."""
+    if isinstance(value, pa.Table):
+        return _ArrowIPC.of(value)
+    if isinstance(value, tuple):
+        return tuple(_pack(v) for v in value)
+    if isinstance(value, list):
+        return [_pack(v) for v in value]
+    if isinstance(value, dict):
+        return {k: _pack(v) for k, v in value.items()}
+    return value
+
+
+def _unpack(value: Any) -> Any:
+    if isinstance(value, _ArrowIPC):
+        return value.table()
+    if isinstance(value, tuple):
+        return tuple(_unpack(v) for v in value)
+    if isinstance(value, list):
+        return [_unpack(v) for v in value]
+    if isinstance(value, dict):
+        return {k: _unpack(v) for k, v in value.items()}
+    return value
+
+
+def _remote_body(fn: Callable[..., Any], kind: str, number: int, fault: str | None, *args: Any) -> Any:
+    """What a Ray task runs: the fault hook, ``fn`` on the unpacked arguments, a packed result."""
+    fault_task(kind, number, fault)
+    result = fn(*(_unpack(a) for a in args))
+    if inspect.isgenerator(result):
+        result = list(result)
+    return _pack(result)
+
+
+def _hello() -> str:
+    """A Ray worker's tsfreq version (checked against the driver's on connect; an empty round trip)."""
+    from tsfreq import __version__
+
+    return __version__
+
+
+# --------------------------------------------------------------------------- executors
+
+
+class Executor:
+    """The local executor: every call inline, in order, lazily (see the module docstring)."""
+
+    name = "local"
+    distributed = False
+
+    def put(self, value: Any) -> Any:
+        """A handle to ``value`` that tasks take as an argument (shipped once, however many use it)."""
+        return value
+
+    def map_ordered(self, fn: Callable[..., Any], items: Iterable[tuple[Any, ...]], kind: str) -> Iterator[Any]:
+        """``fn(*item)`` for each item, results in item order; ``kind`` names the tasks (faults, errors).
+
+        ``fn`` must be a module-level function (Ray workers import it by name). A generator
+        result is handed over as is here (the caller consumes it before the next item) and
+        as a list from a remote task.
+        """
+        fault = os.environ.get(FAULT_TASK_ENV)
+        for number, args in enumerate(items):
+            fault_task(kind, number, fault)
+            yield fn(*args)
+
+    @property
+    def cpus(self) -> int:
+        return 1
+
+
+class RayExecutor(Executor):
+    """Ray tasks on the cluster at ``RAY_ADDRESS``, else on a local Ray started on first use.
+
+    Ray is imported when the executor is made (a missing ``scale`` extra fails before any
+    work) and connected on the first task, so ``--executor ray`` costs nothing for the
+    adapters that index in-process. A Ray this executor started is shut down on close; one
+    already initialised in this process (a test's, a notebook's) is used and left running.
+    """
+
+    name = "ray"
+    distributed = True
+
+    def __init__(self, spec: ExecutorSpec) -> None:
+        import ray  # the scale extra; ModuleNotFoundError names it for the CLI's one-line advice
+
+        self._ray = ray
+        self._spec = spec
+        self._started = False
+        self._connected = False
+        self._cpus = 1
+        self._task: Any = None
+
+    def _connect(self) -> None:
+        if self._connected:
+            return
+        ray = self._ray
+        address = os.environ.get("RAY_ADDRESS") or None
+        if not ray.is_initialized():
+            if address is not None and self._spec.cpus is not None:
+                raise OptionError(f"--ray-cpus sizes a Ray started here; RAY_ADDRESS={address} names a running "
+                                  "cluster, whose size applies (unset one of them)")
+            try:
+                ray.init(address=address, num_cpus=self._spec.cpus if address is None else None,
+                         include_dashboard=False, log_to_driver=False, logging_level=logging.WARNING)
+            except (ConnectionError, RuntimeError, ValueError) as exc:
+                where = f"the Ray cluster at RAY_ADDRESS={address}" if address else "a local Ray"
+                raise ExecutorError(f"--executor ray: could not start or reach {where}: {exc}") from None
+            self._started = True
+        self._connected = True
+        self._cpus = max(1, int(ray.cluster_resources().get("CPU", 1)))
+        self._task = ray.remote(max_retries=MAX_RETRIES, retry_exceptions=[OSError])(_remote_body)
+        from tsfreq import __version__
+
+        remote = self._get(ray.remote(max_retries=MAX_RETRIES)(_hello).remote(), "hello", 0)
+        if remote != __version__:
+            raise ExecutorError(f"--executor ray: the Ray workers import tsfreq {remote}, this driver is {__version__}; "
+                                "install the same tsfreq on every node")
+
+    @property
+    def cpus(self) -> int:
+        self._connect()
+        return self._cpus
+
+    def put(self, value: Any) -> Any:
+        self._connect()
+        return self._ray.put(_pack(value))
+
+    def map_ordered(self, fn: Callable[..., Any], items: Iterable[tuple[Any, ...]], kind: str) -> Iterator[Any]:
+        self._connect()
+        fault = os.environ.get(FAULT_TASK_ENV)
+        window = IN_FLIGHT_PER_CPU * self._cpus
+        pending: deque[tuple[int, Any]] = deque()
+        try:
+            for number, args in enumerate(items):
+                shipped = [a if isinstance(a, self._ray.ObjectRef) else _pack(a) for a in args]
+                pending.append((number, self._task.remote(fn, kind, number, fault, *shipped)))
+                if len(pending) >= window:
+                    number_done, ref = pending.popleft()
+                    yield _unpack(self._get(ref, kind, number_done))
+            while pending:
+                number_done, ref = pending.popleft()
+                yield _unpack(self._get(ref, kind, number_done))
+        finally:
+            for _, ref in pending:  # a failure or an abandoned iteration: stop the rest
+                self._ray.cancel(ref, force=False)
+
+    def _get(self, ref: Any, kind: str, number: int) -> Any:
+        """One task's result, or the task's own exception (see the module docstring)."""
+        exceptions = self._ray.exceptions
+        try:
+            return self._ray.get(ref)
+        except exceptions.RayTaskError as exc:
+            cause = exc.cause
+            if isinstance(cause, TsfreqError):
+                raise cause from None
+            if isinstance(cause, BaseException) and not isinstance(cause, exceptions.RayError):
+                raise cause from exc  # a bug or an OSError after its retries: keep the remote traceback
+            raise ExecutorError(f"{kind} task {number} failed on Ray: {cause}") from None
+        except exceptions.RayError as exc:  # a worker or node lost more often than MAX_RETRIES
+            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            raise ExecutorError(f"{kind} task {number} failed on Ray after {MAX_RETRIES} retries: "
+                                f"{type(exc).__name__}: {first}") from None
+
+    def close(self) -> None:
+        if self._started:
+            self._ray.shutdown()
+            self._started = self._connected = False
+
+
+_CURRENT: ContextVar[Executor | None] = ContextVar("tsfreq_executor", default=None)
+
+
+def current_executor() -> Executor:
+    """The executor of the innermost :func:`open_executor` block; the local one outside any."""
+    return _CURRENT.get() or Executor()
+
+
+@contextmanager
+def open_executor(spec: ExecutorSpec | None = None) -> Iterator[Executor]:
+    """Make ``spec``'s executor current while the block runs (and close a Ray it started).
+
+    Inside an open Ray executor, asking for Ray again reuses it (a build's index step and
+    its chunks share one connection).
+    """
+    spec = spec or ExecutorSpec()
+    outer = _CURRENT.get()
+    if spec.kind == "ray" and isinstance(outer, RayExecutor):
+        yield outer
+        return
+    executor: Executor = RayExecutor(spec) if spec.kind == "ray" else Executor()
+    token = _CURRENT.set(executor)
+    try:
+        yield executor
+    finally:
+        _CURRENT.reset(token)
+        if isinstance(executor, RayExecutor):
+            executor.close()
