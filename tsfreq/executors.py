@@ -49,12 +49,22 @@ MAX_RETRIES = 3
 IN_FLIGHT_PER_CPU = 2
 """Tasks kept in flight per cluster CPU: enough to hide the round trip, few enough to bound memory."""
 FAULT_TASK_ENV = "TSFREQ_FAULT_TASK"
-"""Fault tests only: ``<kind>:<n>`` makes task ``n`` (0-based) of that kind raise an InputError on
-every attempt; ``<kind>:<n>:transient`` raises OSError once (marked by the file named in
-:data:`FAULT_MARK_ENV`), so the retry path is exercised. Read in the driver and shipped with the
-task, so Ray workers started before the variable was set still see it."""
+"""Fault tests only: ``<kind>:<n>`` makes task ``n`` (0-based) of that kind (``chunk``, ``shard``)
+raise an InputError on every attempt; ``<kind>:<n>:oserror`` raises OSError instead (retried),
+on every attempt, or only until the file named in :data:`FAULT_MARK_ENV` exists when that is set
+(the first attempt creates it), so the retry path is exercised. Both variables are read in the
+driver and shipped with the task, so Ray workers started before they were set still see them."""
 FAULT_MARK_ENV = "TSFREQ_FAULT_MARK"
-"""The marker file of a ``transient`` fault (must be on a filesystem every worker sees)."""
+"""The marker file of an ``oserror`` fault that fails once (on a filesystem every worker sees)."""
+
+Fault = tuple[str, str | None] | None
+"""A fault setting as read in the driver: (TSFREQ_FAULT_TASK, TSFREQ_FAULT_MARK), or None."""
+
+
+def fault_setting() -> Fault:
+    """The driver's fault-injection variables (None when no fault is asked for: the normal case)."""
+    task = os.environ.get(FAULT_TASK_ENV)
+    return (task, os.environ.get(FAULT_MARK_ENV) or None) if task else None
 
 
 @dataclass(frozen=True)
@@ -81,20 +91,21 @@ class ExecutorSpec:
 # --------------------------------------------------------------------------- task body
 
 
-def fault_task(kind: str, number: int, fault: str | None) -> None:
-    """Raise the fault ``fault`` (a :data:`FAULT_TASK_ENV` value) names for task ``number`` of ``kind``."""
-    if not fault:
+def fault_task(kind: str, number: int, fault: Fault) -> None:
+    """Raise the fault ``fault`` (see :data:`FAULT_TASK_ENV`) names for task ``number`` of ``kind``."""
+    if fault is None:
         return
-    parts = fault.split(":")
+    setting, mark = fault
+    parts = setting.split(":")
     if len(parts) < 2 or parts[0] != kind or parts[1] != str(number):
         return
-    if parts[2:] == ["transient"]:
-        mark = Path(os.environ.get(FAULT_MARK_ENV) or f"/tmp/tsfreq-fault-{kind}-{number}")
-        if not mark.exists():
-            mark.write_text("failed once\n")
-            raise OSError(f"injected transient fault in {kind} task {number} ({FAULT_TASK_ENV})")
-        return
-    raise InputError(f"injected fault in {kind} task {number} ({FAULT_TASK_ENV}={fault})")
+    if parts[2:] == ["oserror"]:
+        if mark is not None:
+            if Path(mark).exists():
+                return
+            Path(mark).write_text("failed once\n")
+        raise OSError(f"injected OSError in {kind} task {number} ({FAULT_TASK_ENV}={setting})")
+    raise InputError(f"injected fault in {kind} task {number} ({FAULT_TASK_ENV}={setting})")
 
 
 @dataclass(frozen=True)
@@ -139,7 +150,7 @@ def _unpack(value: Any) -> Any:
     return value
 
 
-def _remote_body(fn: Callable[..., Any], kind: str, number: int, fault: str | None, *args: Any) -> Any:
+def _remote_body(fn: Callable[..., Any], kind: str, number: int, fault: Fault, *args: Any) -> Any:
     """What a Ray task runs: the fault hook, ``fn`` on the unpacked arguments, a packed result."""
     fault_task(kind, number, fault)
     result = fn(*(_unpack(a) for a in args))
@@ -175,7 +186,7 @@ class Executor:
         result is handed over as is here (the caller consumes it before the next item) and
         as a list from a remote task.
         """
-        fault = os.environ.get(FAULT_TASK_ENV)
+        fault = fault_setting()
         for number, args in enumerate(items):
             fault_task(kind, number, fault)
             yield fn(*args)
@@ -244,7 +255,7 @@ class RayExecutor(Executor):
 
     def map_ordered(self, fn: Callable[..., Any], items: Iterable[tuple[Any, ...]], kind: str) -> Iterator[Any]:
         self._connect()
-        fault = os.environ.get(FAULT_TASK_ENV)
+        fault = fault_setting()
         window = IN_FLIGHT_PER_CPU * self._cpus
         pending: deque[tuple[int, Any]] = deque()
         try:
@@ -272,16 +283,21 @@ class RayExecutor(Executor):
                 raise cause from None
             if isinstance(cause, BaseException) and not isinstance(cause, exceptions.RayError):
                 raise cause from exc  # a bug or an OSError after its retries: keep the remote traceback
-            raise ExecutorError(f"{kind} task {number} failed on Ray: {cause}") from None
+            raise ExecutorError(f"{kind} task {number} failed on Ray: {_first_line(cause)}") from None
         except exceptions.RayError as exc:  # a worker or node lost more often than MAX_RETRIES
-            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
             raise ExecutorError(f"{kind} task {number} failed on Ray after {MAX_RETRIES} retries: "
-                                f"{type(exc).__name__}: {first}") from None
+                                f"{type(exc).__name__}: {_first_line(exc)}") from None
 
     def close(self) -> None:
         if self._started:
             self._ray.shutdown()
             self._started = self._connected = False
+
+
+def _first_line(exc: Any) -> str:
+    """A Ray error's first line (its message; the rest is a traceback)."""
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
 
 
 _CURRENT: ContextVar[Executor | None] = ContextVar("tsfreq_executor", default=None)
