@@ -219,7 +219,7 @@ def run_build(root: Path, out: Path) -> dict[str, Any]:
         CallTimer()
         .wrap("tsfreq.manifests.builder", "index_dataset", "index (adapter: read shards, build timeline)")
         .wrap("tsfreq.manifests.builder", "write_index", "timeline + poses write, content hash, sha256")
-        .wrap("tsfreq.manifests.builder", "_build_chunk", "operators per chunk (compute + encode calls)")
+        .wrap("tsfreq.manifests.builder", "_write_chunk", "operators per chunk (compute + encode calls)")
         .wrap("tsfreq.io", "PartitionWriter.write", "Parquet encode: PartitionWriter.write")
         .wrap("tsfreq.io", "PartitionWriter.close", "Parquet encode: PartitionWriter.close")
         .wrap("tsfreq.manifests.builder", "_finish_partition", "finish partitions (reasons, hashes, sidecars)")

@@ -117,6 +117,17 @@ def _executor_spec(executor: str, ray_cpus: int | None) -> Any:
     return ExecutorSpec(executor.strip().lower(), ray_cpus)
 
 
+def _executor_chatter_to_stderr(spec: Any) -> Any:
+    """While Ray runs, its own console lines (task retries, worker warnings) go to stderr.
+
+    Ray's driver prints them to stdout from a background thread; stdout is for results
+    (``--json`` must stay one JSON document), which are printed after the work is done.
+    """
+    import contextlib
+
+    return contextlib.redirect_stdout(sys.stderr) if spec.kind == "ray" else contextlib.nullcontext()
+
+
 @app.command()
 def index(
     dataset: DatasetOpt,
@@ -153,7 +164,7 @@ def index(
         spec = _executor_spec(executor, ray_cpus)
         dataset_root = root if root is not None else bundled_root(dataset)
         with build_progress(progress_enabled(quiet, as_json)) as shown, index_progress(shown.index_hook), \
-                open_executor(spec):
+                open_executor(spec), _executor_chatter_to_stderr(spec):
             result = index_dataset(dataset, dataset_root, options)
         with locked(out), staging_dir(out) as stage:  # the same lock as build-manifest's
             record = write_index(result, stage / "timeline", index_record_options(options))
@@ -222,7 +233,8 @@ def build_manifest(
             strict=strict, clean=clean, timeline=timeline, reindex=reindex,
             executor=_executor_spec(executor, ray_cpus),
         )
-        with build_progress(progress_enabled(quiet, as_json)) as shown, index_progress(shown.index_hook):
+        with build_progress(progress_enabled(quiet, as_json)) as shown, index_progress(shown.index_hook), \
+                _executor_chatter_to_stderr(options.executor):
             return build_manifests(options, progress=shown.partition)
 
     report = run_guarded(work)

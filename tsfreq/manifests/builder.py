@@ -531,10 +531,7 @@ def _build_into(
                     )
                     partitions.append((rel, contract, hz, split))
         for tables in _chunk_results(source, options, contracts, plan, rig):
-            for rel, manifest, dropped in tables:  # chunk order, then the inline loop's order
-                manifest_writer, dropped_writer = writers[rel]
-                manifest_writer.write(manifest)
-                dropped_writer.write(dropped)
+            _write_chunk(tables, writers)
     finally:
         for manifest_writer, dropped_writer in writers.values():
             manifest_writer.close()
@@ -690,6 +687,16 @@ def iter_scene_chunks_parquet(path: Path, max_frames: int) -> Iterator[pa.Table]
 
 
 _NOT_SHIPPED = object()
+
+
+def _write_chunk(
+    tables: Iterable[tuple[str, pa.Table, pa.Table]], writers: dict[str, tuple[PartitionWriter, PartitionWriter]],
+) -> None:
+    """Append one chunk's partition tables to their writers (inline: computing them as it goes)."""
+    for rel, manifest, dropped in tables:
+        manifest_writer, dropped_writer = writers[rel]
+        manifest_writer.write(manifest)
+        dropped_writer.write(dropped)
 
 
 def _chunk_results(
