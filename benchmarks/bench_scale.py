@@ -1,0 +1,316 @@
+"""Scale-out on Ray: index and build throughput for the local executor against Ray with 1 and 2 CPUs.
+
+Measured (whole processes, paired rounds with the order rotating, medians and [min-max]):
+
+* **index**: ``tsfreq index --dataset waymo`` over a WOD-E2E fixture with many shards,
+  ``--executor local`` (``--workers 1`` and, for reference, the process pool with
+  ``--workers 2``) against ``--executor ray --ray-cpus 1`` and ``--ray-cpus 2`` (each Ray
+  run starts its own local Ray, as a user's first command does); records/s.
+* **build**: ``build_manifests`` from the stored timeline at 2,4,6,8,10 Hz for every
+  WOD-E2E contract, run as its own process (``python -c``: the CLI has no
+  ``--chunk-frames``, and the fixture is small, so chunks are made small to give Ray several
+  tasks), local against Ray with 1 and 2 CPUs; frames/s.
+* **start-up** floors in the same rounds: ``python -c 'import tsfreq.cli'`` and a process
+  that only starts and stops a local Ray with 2 CPUs.
+
+Measured in one child process with a warm local Ray (2 CPUs): the round trip of an empty
+task (sequential ``ray.get``), the amortised per-task cost of many empty tasks in flight,
+and the **per-chunk overhead** of ``--executor ray``: (build on Ray with 1 CPU - local build)
+/ chunks, both in the same warm process. A local in-process run of each command is timed by
+phase (``CallTimer``) to split the work into what Ray spreads (``index_shard`` per shard;
+one chunk's operators) and what the driver does alone (collecting, writing, hashing).
+
+The **100-node projection** is arithmetic on those measured figures with its assumptions
+written into the JSON (``projection.assumptions``) and docs/scale.md: per-task work spread
+over ``nodes x cpus_per_node`` CPUs, the driver's serial share and per-task dispatch cost
+unchanged, storage not the limit.
+
+Run: python benchmarks/bench_scale.py [--sequences 48] [--seconds 20] [--shards 64] [--rounds 3] [--quick]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import shutil
+import sys
+import tempfile
+from pathlib import Path
+from typing import Any
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import (
+    child_env,
+    emit,
+    field_spread,
+    fmt_spread,
+    log_stderr,
+    paired_ratios,
+    paired_rounds,
+    python_argv,
+    run_process,
+    tsfreq_argv,
+)
+
+HZ = "2,4,6,8,10"
+NODES, CPUS_PER_NODE = 100, 16
+"""The projected cluster: 100 nodes of 16 CPUs (a common cloud instance size)."""
+
+BUILD_CODE = """
+import json, sys, time
+from pathlib import Path
+from tsfreq.executors import ExecutorSpec
+from tsfreq.manifests.builder import BuildOptions, build_manifests, parse_hz
+kind, cpus, timeline, out, chunk = sys.argv[1], sys.argv[2], sys.argv[3], sys.argv[4], int(sys.argv[5])
+spec = ExecutorSpec(kind, int(cpus) if cpus != "-" else None)
+start = time.perf_counter()
+report = build_manifests(BuildOptions("waymo", parse_hz("@HZ@"), Path(out), timeline=Path(timeline),
+                                      chunk_frames=chunk, executor=spec))
+print(json.dumps({"seconds": time.perf_counter() - start, "frames": report.frames,
+                  "hashes": [p.content_hash for p in report.partitions]}))
+""".replace("@HZ@", HZ)
+
+RAY_START_CODE = """
+import ray
+ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, logging_level="warning")
+ray.get(ray.remote(lambda: 0).remote())
+ray.shutdown()
+"""
+
+OVERHEAD_CODE = """
+import json, shutil, statistics, sys, tempfile, time
+from pathlib import Path
+import ray
+from tsfreq.executors import ExecutorSpec, open_executor
+from tsfreq.manifests.builder import BuildOptions, build_manifests, parse_hz
+timeline, chunk, tasks = Path(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3])
+ray.init(num_cpus=int(sys.argv[4]), include_dashboard=False, log_to_driver=False, logging_level="warning")
+noop = ray.remote(lambda: None)
+ray.get([noop.remote() for _ in range(20)])  # workers started and warm
+trips = []
+for _ in range(tasks):
+    start = time.perf_counter(); ray.get(noop.remote()); trips.append(time.perf_counter() - start)
+start = time.perf_counter(); ray.get([noop.remote() for _ in range(tasks)])
+in_flight = (time.perf_counter() - start) / tasks
+def build(kind):
+    out = Path(tempfile.mkdtemp())
+    try:
+        start = time.perf_counter()
+        report = build_manifests(BuildOptions("waymo", parse_hz("@HZ@"), out, timeline=timeline,
+                                              chunk_frames=chunk, executor=ExecutorSpec(kind)))
+        return time.perf_counter() - start, report
+    finally:
+        shutil.rmtree(out)
+build("ray")  # warm: imports in the workers
+local, ray_, chunks = [], [], 0
+for _ in range(3):
+    seconds, report = build("local"); local.append(seconds)
+    seconds, _ = build("ray"); ray_.append(seconds)
+from tsfreq.manifests.builder import iter_scene_chunks_parquet
+chunks = sum(1 for _ in iter_scene_chunks_parquet(timeline / "timeline.parquet", chunk))
+print(json.dumps({"round_trip_s": statistics.median(trips), "round_trip_min_s": min(trips),
+                  "in_flight_per_task_s": in_flight, "chunks": chunks,
+                  "build_local_s": statistics.median(local), "build_ray_s": statistics.median(ray_),
+                  "per_chunk_overhead_s": (statistics.median(ray_) - statistics.median(local)) / chunks}))
+ray.shutdown()
+""".replace("@HZ@", HZ)
+
+PHASES_CODE = """
+import json, shutil, sys, tempfile, time
+from pathlib import Path
+sys.path.insert(0, sys.argv[4])
+from _common import CallTimer
+from tsfreq.adapters import IndexOptions, index_dataset
+from tsfreq.manifests.builder import BuildOptions, build_manifests, parse_hz
+root, timeline, chunk = Path(sys.argv[1]), Path(sys.argv[2]), int(sys.argv[3])
+timer = CallTimer().wrap("tsfreq.adapters.waymo", "index_shard", "index_shard")
+with timer.active():
+    start = time.perf_counter(); result = index_dataset("waymo", root, IndexOptions()); index_s = time.perf_counter() - start
+index = timer.record()
+timer = (CallTimer().wrap("tsfreq.manifests.builder", "_write_chunk", "chunk")
+         .wrap("tsfreq.io", "PartitionWriter.write", "encode"))
+out = Path(tempfile.mkdtemp())
+with timer.active():
+    start = time.perf_counter()
+    build_manifests(BuildOptions("waymo", parse_hz("@HZ@"), out, timeline=timeline, chunk_frames=chunk))
+    build_s = time.perf_counter() - start
+shutil.rmtree(out)
+build = timer.record()
+print(json.dumps({"index_s": index_s, "index_shard_s": index["seconds"]["index_shard"],
+                  "shards": index["calls"]["index_shard"], "records": result.timeline.num_rows,
+                  "build_s": build_s, "chunk_s": build["seconds"]["chunk"],
+                  "encode_s": build["seconds"].get("encode", 0.0), "chunks": build["calls"]["chunk"],
+                  "frames": result.timeline.num_rows}))
+""".replace("@HZ@", HZ)
+
+
+def projection(phases: dict[str, Any], overhead: dict[str, Any]) -> dict[str, Any]:
+    """Throughput on NODES x CPUS_PER_NODE CPUs, from the measured per-task and driver costs (Amdahl)."""
+    cpus = NODES * CPUS_PER_NODE
+    dispatch = overhead["in_flight_per_task_s"]  # the driver's cost per task, many in flight
+
+    def side(units: int, parallel_s: float, driver_s: float, tasks: int, unit: str) -> dict[str, Any]:
+        per_task = parallel_s / tasks
+        per_unit_driver = (driver_s + dispatch * tasks) / units
+        per_unit_parallel = parallel_s / units / cpus
+        # with enough tasks to fill every CPU, a unit costs the larger of its share of the spread work
+        # and the driver's serial work for it (the driver handles every result in turn)
+        seconds_per_unit = max(per_unit_parallel, per_unit_driver)
+        return {
+            f"measured_{unit}_per_s_local": round(units / (parallel_s + driver_s), 1),
+            "measured_parallel_s_per_task": round(per_task, 4),
+            f"measured_driver_s_per_{unit}": round(driver_s / units, 7),
+            f"projected_{unit}_per_s": round(1 / seconds_per_unit, 0),
+            "bound_by": "driver (serial share + dispatch)" if per_unit_driver >= per_unit_parallel else "workers",
+            f"projected_{unit}_per_s_if_driver_free": round(1 / (per_unit_parallel + dispatch * tasks / units), 0),
+        }
+
+    index_driver = phases["index_s"] - phases["index_shard_s"]
+    build_parallel = phases["chunk_s"] - phases["encode_s"]
+    build_driver = phases["build_s"] - build_parallel
+    return {
+        "nodes": NODES,
+        "cpus_per_node": CPUS_PER_NODE,
+        "index": side(phases["records"], phases["index_shard_s"], index_driver, phases["shards"], "records"),
+        "build": side(phases["frames"], build_parallel, build_driver, phases["chunks"], "frames"),
+        "assumptions": [
+            f"{NODES} nodes x {CPUS_PER_NODE} CPUs, one Ray task per CPU; per-task work costs what it cost on one "
+            "core of this machine (index: index_shard per shard; build: one chunk's operators, without its Parquet "
+            "encode)",
+            "the driver's serial work per record/frame (index: collecting shard results, the timeline sort, write "
+            "and hashes; build: Parquet encode in chunk order, partition hashes, sidecars, release, publish) is "
+            "what it was here, plus the measured per-task dispatch cost with many tasks in flight",
+            "enough tasks to fill every CPU (shards >= CPUs; chunks >= CPUs: chunk_frames sized to the dataset)",
+            "storage is not the limit: every node reads the dataset root and writes nothing but results "
+            "(WOD-E2E headers-only reads are ~1-2% of the shard bytes); results fit the object store",
+            "throughput = 1 / max(parallel work per unit / CPUs, driver work per unit): Amdahl with the driver "
+            "as the serial part; the 'if_driver_free' figure drops the driver's serial work (a ceiling, not a forecast)",
+        ],
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--sequences", type=int, default=48, help="WOD-E2E fixture sequences")
+    parser.add_argument("--seconds", type=float, default=20.0, help="seconds per sequence (10 records/s)")
+    parser.add_argument("--shards", type=int, default=64)
+    parser.add_argument("--chunk-frames", type=int, default=1000, help="build chunk size (several chunks)")
+    parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--quick", action="store_true", help="smoke run: a small fixture, 2 rounds")
+    args = parser.parse_args()
+    if args.quick:
+        args.sequences, args.seconds, args.shards, args.chunk_frames, args.rounds = 12, 10.0, 16, 300, 2
+
+    from tsfreq.adapters import waymo_fixture
+
+    work = Path(tempfile.mkdtemp(prefix="tsfreq-bench-scale-"))
+    env = child_env()
+    try:
+        log_stderr(f"generating {args.sequences} sequences x {args.seconds:g} s in {args.shards} shards")
+        root = waymo_fixture.generate(work / "data", sequences=args.sequences, seconds=args.seconds,
+                                      shards=args.shards)
+        stored = work / "stored"
+        run_process(tsfreq_argv("index", "-d", "waymo", "--root", str(root), "--out", str(stored), "-q"), env=env)
+        timeline = stored / "timeline" / "dataset=waymo"
+
+        def index(*flags: str) -> Any:
+            def side() -> dict[str, Any]:
+                out = work / "index-out"
+                shutil.rmtree(out, ignore_errors=True)
+                run = run_process(tsfreq_argv("index", "-d", "waymo", "--root", str(root), "--out", str(out),
+                                              "--json", "-q", *flags), env=env)
+                record = json.loads(run.stdout)
+                return {**run.record(), "records": record["frames"],
+                        "records_per_s": record["frames"] / run.seconds, "hash": record["timeline_content_hash"]}
+            return side
+
+        def build(kind: str, cpus: str) -> Any:
+            def side() -> dict[str, Any]:
+                out = work / "build-out"
+                shutil.rmtree(out, ignore_errors=True)
+                run = run_process([*python_argv(BUILD_CODE), kind, cpus, str(timeline), str(out),
+                                   str(args.chunk_frames)], env=env)
+                record = run.last_json()
+                return {**run.record(), "frames": record["frames"], "frames_per_s": record["frames"] / run.seconds,
+                        "hash": ",".join(record["hashes"])}
+            return side
+
+        def startup() -> dict[str, Any]:
+            return run_process(python_argv("import tsfreq.cli"), env=env).record()
+
+        def ray_start() -> dict[str, Any]:
+            return run_process(python_argv(RAY_START_CODE), env=env).record()
+
+        sides = {
+            "index_local": index("--executor", "local"),
+            "index_local_workers_2": index("--executor", "local", "--workers", "2"),
+            "index_ray_1": index("--executor", "ray", "--ray-cpus", "1"),
+            "index_ray_2": index("--executor", "ray", "--ray-cpus", "2"),
+            "build_local": build("local", "-"),
+            "build_ray_1": build("ray", "1"),
+            "build_ray_2": build("ray", "2"),
+            "startup": startup,
+            "ray_start_stop": ray_start,
+        }
+        runs = paired_rounds(sides, args.rounds, log_stderr)
+        for prefix in ("index", "build"):
+            names = [n for n in runs if n.startswith(prefix)]
+            hashes = {run["hash"] for n in names for run in runs[n]}
+            if len(hashes) != 1:
+                raise RuntimeError(f"{prefix}: executors disagree on the output content hashes: {hashes}")
+
+        log_stderr("per-task overhead (warm local Ray, 1 CPU) and phases (local, in process)")
+        overhead = run_process([*python_argv(OVERHEAD_CODE), str(timeline), str(args.chunk_frames), "200", "1"],
+                               env=env).last_json()
+        phases = run_process([*python_argv(PHASES_CODE), str(root), str(timeline), str(args.chunk_frames),
+                              str(Path(__file__).resolve().parent)], env=env).last_json()
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+
+    def summary(name: str, rate: str) -> dict[str, Any]:
+        return {"process_s": field_spread(runs[name], "process_seconds"), rate: field_spread(runs[name], rate, 1),
+                "peak_rss_mib": field_spread(runs[name], "peak_rss_mib", 1)}
+
+    figures: dict[str, Any] = {
+        "workload": {"sequences": args.sequences, "seconds": args.seconds, "shards": args.shards,
+                     "records": runs["index_local"][0]["records"], "chunk_frames": args.chunk_frames,
+                     "chunks": overhead["chunks"], "hz": HZ, "rounds": args.rounds},
+        "index": {n: summary(n, "records_per_s") for n in runs if n.startswith("index")},
+        "build": {n: summary(n, "frames_per_s") for n in runs if n.startswith("build")},
+        "ratios": {
+            "index_ray_2_over_ray_1_time": paired_ratios(runs["index_ray_2"], runs["index_ray_1"], "process_seconds"),
+            "index_ray_1_over_local_time": paired_ratios(runs["index_ray_1"], runs["index_local"], "process_seconds"),
+            "build_ray_2_over_ray_1_time": paired_ratios(runs["build_ray_2"], runs["build_ray_1"], "process_seconds"),
+            "build_ray_1_over_local_time": paired_ratios(runs["build_ray_1"], runs["build_local"], "process_seconds"),
+        },
+        "startup_import_tsfreq_cli_s": field_spread(runs["startup"], "process_seconds"),
+        "ray_start_stop_2_cpus_s": field_spread(runs["ray_start_stop"], "process_seconds"),
+        "per_task_overhead": {k: round(v, 6) if isinstance(v, float) else v for k, v in overhead.items()},
+        "phases_local_in_process": {k: round(v, 4) if isinstance(v, float) else v for k, v in phases.items()},
+        "outputs_identical_across_executors": True,
+        "projection": projection(phases, overhead),
+    }
+
+    print(f"\n{'side':<24}{'process s':>22}{'rate /s':>24}{'peak MiB':>22}")
+    for group, rate in (("index", "records_per_s"), ("build", "frames_per_s")):
+        for name, values in figures[group].items():
+            print(f"{name:<24}{fmt_spread(values['process_s']):>22}{fmt_spread(values[rate], '', 0):>24}"
+                  f"{fmt_spread(values['peak_rss_mib'], '', 0):>22}")
+    print(f"start-up: import tsfreq.cli {fmt_spread(figures['startup_import_tsfreq_cli_s'])} s, "
+          f"local Ray start+stop {fmt_spread(figures['ray_start_stop_2_cpus_s'])} s")
+    o = figures["per_task_overhead"]
+    print(f"empty task round trip {o['round_trip_s'] * 1e3:.2f} ms, in flight {o['in_flight_per_task_s'] * 1e3:.2f} ms/task, "
+          f"per-chunk overhead {o['per_chunk_overhead_s'] * 1e3:.1f} ms over {o['chunks']} chunks")
+    for name in ("index", "build"):
+        p = figures["projection"][name]
+        unit = "records" if name == "index" else "frames"
+        print(f"projection {name}: {p[f'projected_{unit}_per_s']:.0f} {unit}/s on {NODES}x{CPUS_PER_NODE} CPUs "
+              f"(bound by {p['bound_by']}; measured locally {p[f'measured_{unit}_per_s_local']:.0f}/s)")
+    if not math.isfinite(o["per_chunk_overhead_s"]):
+        raise RuntimeError("per-chunk overhead is not a number")
+    emit("scale", figures, quick=args.quick)
+
+
+if __name__ == "__main__":
+    main()
