@@ -46,6 +46,7 @@ from _common import (
     field_spread,
     fmt_spread,
     log_stderr,
+    median,
     paired_ratios,
     paired_rounds,
     python_argv,
@@ -56,6 +57,10 @@ from _common import (
 HZ = "2,4,6,8,10"
 NODES, CPUS_PER_NODE = 100, 16
 """The projected cluster: 100 nodes of 16 CPUs (a common cloud instance size)."""
+PHASE_REPEATS = 3
+"""In-process phase runs per fixture size (medians per field: the driver fit needs steady figures)."""
+PROJECTED_UNITS = 1_000_000
+"""Records (index) and frames (build) of the projected run: e.g. 5,000 sequences of 20 s at 10 Hz."""
 
 BUILD_CODE = """
 import json, sys, time
@@ -79,11 +84,14 @@ ray.shutdown()
 """
 
 OVERHEAD_CODE = """
-import json, shutil, statistics, sys, tempfile, time
+import json, statistics, sys, tempfile, time
 from pathlib import Path
 import ray
+from tsfreq.adapters import dataset_info
 from tsfreq.executors import ExecutorSpec, open_executor
-from tsfreq.manifests.builder import BuildOptions, build_manifests, parse_hz
+from tsfreq.manifests.builder import BuildOptions, _chunk_task, _split_plan, iter_scene_chunks_parquet, parse_hz
+from tsfreq.manifests.contracts import resolve_contracts
+from tsfreq.schema import TIMELINE
 timeline, chunk, tasks = Path(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3])
 ray.init(num_cpus=int(sys.argv[4]), include_dashboard=False, log_to_driver=False, logging_level="warning")
 noop = ray.remote(lambda: None)
@@ -93,26 +101,24 @@ for _ in range(tasks):
     start = time.perf_counter(); ray.get(noop.remote()); trips.append(time.perf_counter() - start)
 start = time.perf_counter(); ray.get([noop.remote() for _ in range(tasks)])
 in_flight = (time.perf_counter() - start) / tasks
-def build(kind):
-    out = Path(tempfile.mkdtemp())
-    try:
-        start = time.perf_counter()
-        report = build_manifests(BuildOptions("waymo", parse_hz("@HZ@"), out, timeline=timeline,
-                                              chunk_frames=chunk, executor=ExecutorSpec(kind)))
-        return time.perf_counter() - start, report
-    finally:
-        shutil.rmtree(out)
-build("ray")  # warm: imports in the workers
-local, ray_, chunks = [], [], 0
-for _ in range(3):
-    seconds, report = build("local"); local.append(seconds)
-    seconds, _ = build("ray"); ray_.append(seconds)
-from tsfreq.manifests.builder import iter_scene_chunks_parquet
-chunks = sum(1 for _ in iter_scene_chunks_parquet(timeline / "timeline.parquet", chunk))
+# one chunk at a time: inline, then as a Ray task (arguments and results shipped), never overlapping
+options = BuildOptions("waymo", parse_hz("@HZ@"), Path(tempfile.mkdtemp()), timeline=timeline, chunk_frames=chunk)
+common = (_split_plan(options), resolve_contracts(None, None), options, dataset_info("waymo").camera_roles)
+chunks = [c.cast(TIMELINE) for c in iter_scene_chunks_parquet(timeline / "timeline.parquet", chunk)]
+inline, remote = [], []
+with open_executor(ExecutorSpec("ray")) as executor:
+    shared = executor.put(common)
+    list(executor.map_ordered(_chunk_task, [(chunks[0], None, shared)], kind="chunk"))  # warm the workers' imports
+    for table in chunks:
+        start = time.perf_counter(); list(_chunk_task(table, None, common)); inline.append(time.perf_counter() - start)
+        start = time.perf_counter(); list(executor.map_ordered(_chunk_task, [(table, None, shared)], kind="chunk"))
+        remote.append(time.perf_counter() - start)
+extra = [r - i for r, i in zip(remote, inline)]
 print(json.dumps({"round_trip_s": statistics.median(trips), "round_trip_min_s": min(trips),
-                  "in_flight_per_task_s": in_flight, "chunks": chunks,
-                  "build_local_s": statistics.median(local), "build_ray_s": statistics.median(ray_),
-                  "per_chunk_overhead_s": (statistics.median(ray_) - statistics.median(local)) / chunks}))
+                  "in_flight_per_task_s": in_flight, "chunks": len(chunks),
+                  "chunk_inline_s": statistics.median(inline), "chunk_as_task_s": statistics.median(remote),
+                  "per_chunk_overhead_s": statistics.median(extra), "per_chunk_overhead_min_s": min(extra),
+                  "per_chunk_overhead_max_s": max(extra)}))
 ray.shutdown()
 """.replace("@HZ@", HZ)
 
@@ -123,71 +129,95 @@ sys.path.insert(0, sys.argv[4])
 from _common import CallTimer
 from tsfreq.adapters import IndexOptions, index_dataset
 from tsfreq.manifests.builder import BuildOptions, build_manifests, parse_hz
+from tsfreq.timeline import write_index
 root, timeline, chunk = Path(sys.argv[1]), Path(sys.argv[2]), int(sys.argv[3])
 timer = CallTimer().wrap("tsfreq.adapters.waymo", "index_shard", "index_shard")
-with timer.active():
-    start = time.perf_counter(); result = index_dataset("waymo", root, IndexOptions()); index_s = time.perf_counter() - start
-index = timer.record()
-timer = (CallTimer().wrap("tsfreq.manifests.builder", "_write_chunk", "chunk")
-         .wrap("tsfreq.io", "PartitionWriter.write", "encode"))
-out = Path(tempfile.mkdtemp())
+scratch = Path(tempfile.mkdtemp())
 with timer.active():
     start = time.perf_counter()
-    build_manifests(BuildOptions("waymo", parse_hz("@HZ@"), out, timeline=timeline, chunk_frames=chunk))
+    result = index_dataset("waymo", root, IndexOptions())
+    write_index(result, scratch / "timeline", {})
+    index_s = time.perf_counter() - start
+index = timer.record()
+timer = (CallTimer().wrap("tsfreq.manifests.builder", "_write_chunk", "chunk")
+         .wrap("tsfreq.io", "PartitionWriter.write", "write")
+         .wrap("tsfreq.io", "PartitionWriter.close", "close")
+         .wrap("tsfreq.manifests.builder", "_finish_partition", "finish"))
+with timer.active():
+    start = time.perf_counter()
+    build_manifests(BuildOptions("waymo", parse_hz("@HZ@"), scratch / "out", timeline=timeline, chunk_frames=chunk))
     build_s = time.perf_counter() - start
-shutil.rmtree(out)
-build = timer.record()
+shutil.rmtree(scratch)
+seconds, calls = timer.record()["seconds"], timer.record()["calls"]
 print(json.dumps({"index_s": index_s, "index_shard_s": index["seconds"]["index_shard"],
                   "shards": index["calls"]["index_shard"], "records": result.timeline.num_rows,
-                  "build_s": build_s, "chunk_s": build["seconds"]["chunk"],
-                  "encode_s": build["seconds"].get("encode", 0.0), "chunks": build["calls"]["chunk"],
-                  "frames": result.timeline.num_rows}))
+                  "build_s": build_s, "chunk_s": seconds["chunk"], "write_s": seconds.get("write", 0.0),
+                  "close_s": seconds.get("close", 0.0), "finish_s": seconds.get("finish", 0.0),
+                  "chunks": calls["chunk"], "frames": result.timeline.num_rows}))
 """.replace("@HZ@", HZ)
 
 
-def projection(phases: dict[str, Any], overhead: dict[str, Any]) -> dict[str, Any]:
-    """Throughput on NODES x CPUS_PER_NODE CPUs, from the measured per-task and driver costs (Amdahl)."""
-    cpus = NODES * CPUS_PER_NODE
-    dispatch = overhead["in_flight_per_task_s"]  # the driver's cost per task, many in flight
-
-    def side(units: int, parallel_s: float, driver_s: float, tasks: int, unit: str) -> dict[str, Any]:
-        per_task = parallel_s / tasks
-        per_unit_driver = (driver_s + dispatch * tasks) / units
-        per_unit_parallel = parallel_s / units / cpus
-        # with enough tasks to fill every CPU, a unit costs the larger of its share of the spread work
-        # and the driver's serial work for it (the driver handles every result in turn)
-        seconds_per_unit = max(per_unit_parallel, per_unit_driver)
-        return {
-            f"measured_{unit}_per_s_local": round(units / (parallel_s + driver_s), 1),
-            "measured_parallel_s_per_task": round(per_task, 4),
-            f"measured_driver_s_per_{unit}": round(driver_s / units, 7),
-            f"projected_{unit}_per_s": round(1 / seconds_per_unit, 0),
-            "bound_by": "driver (serial share + dispatch)" if per_unit_driver >= per_unit_parallel else "workers",
-            f"projected_{unit}_per_s_if_driver_free": round(1 / (per_unit_parallel + dispatch * tasks / units), 0),
-        }
-
-    index_driver = phases["index_s"] - phases["index_shard_s"]
-    build_parallel = phases["chunk_s"] - phases["encode_s"]
-    build_driver = phases["build_s"] - build_parallel
+def _driver_parts(phases: dict[str, Any]) -> dict[str, tuple[float, float, int, int]]:
+    """Per side: (work spread over the CPUs, work the driver does alone, units, tasks) of one phases run."""
+    build_parallel = phases["chunk_s"] - phases["write_s"]  # one chunk's operators, inline (writes excluded)
     return {
-        "nodes": NODES,
-        "cpus_per_node": CPUS_PER_NODE,
-        "index": side(phases["records"], phases["index_shard_s"], index_driver, phases["shards"], "records"),
-        "build": side(phases["frames"], build_parallel, build_driver, phases["chunks"], "frames"),
-        "assumptions": [
-            f"{NODES} nodes x {CPUS_PER_NODE} CPUs, one Ray task per CPU; per-task work costs what it cost on one "
-            "core of this machine (index: index_shard per shard; build: one chunk's operators, without its Parquet "
-            "encode)",
-            "the driver's serial work per record/frame (index: collecting shard results, the timeline sort, write "
-            "and hashes; build: Parquet encode in chunk order, partition hashes, sidecars, release, publish) is "
-            "what it was here, plus the measured per-task dispatch cost with many tasks in flight",
-            "enough tasks to fill every CPU (shards >= CPUs; chunks >= CPUs: chunk_frames sized to the dataset)",
-            "storage is not the limit: every node reads the dataset root and writes nothing but results "
-            "(WOD-E2E headers-only reads are ~1-2% of the shard bytes); results fit the object store",
-            "throughput = 1 / max(parallel work per unit / CPUs, driver work per unit): Amdahl with the driver "
-            "as the serial part; the 'if_driver_free' figure drops the driver's serial work (a ceiling, not a forecast)",
-        ],
+        "index": (phases["index_shard_s"], phases["index_s"] - phases["index_shard_s"], phases["records"],
+                  phases["shards"]),
+        "build": (build_parallel, phases["build_s"] - build_parallel, phases["frames"], phases["chunks"]),
     }
+
+
+def projection(small: dict[str, Any], large: dict[str, Any], overhead: dict[str, Any]) -> dict[str, Any]:
+    """Throughput on NODES x CPUS_PER_NODE CPUs from the measured costs (Amdahl, the driver serial).
+
+    The driver's work is fitted as ``fixed + per_unit x units`` from two dataset sizes (``small``
+    and ``large`` phases runs), since a small build's driver time is mostly per-partition
+    (hashes, sidecars) and would otherwise be charged per frame. A run over ``units`` then
+    takes ``fixed + units x max(parallel / CPUs, driver + dispatch x tasks / units)``, where
+    ``parallel`` is the per-unit work Ray spreads (from the large run).
+    """
+    cpus = NODES * CPUS_PER_NODE
+    dispatch = overhead["in_flight_per_task_s"]
+    result: dict[str, Any] = {"nodes": NODES, "cpus_per_node": CPUS_PER_NODE}
+    for name, unit in (("index", "records"), ("build", "frames")):
+        _, driver_small, units_small, _ = _driver_parts(small)[name]
+        parallel, driver_large, units, tasks = _driver_parts(large)[name]
+        per_driver = (driver_large - driver_small) / max(units - units_small, 1)
+        fit = "two sizes"
+        if per_driver <= 0:  # noise beat the difference: charge all of the driver's time per unit (an upper bound)
+            per_driver, fit = driver_large / units, "all driver time per unit (the two-size fit was not positive)"
+        fixed = max(0.0, driver_small - per_driver * units_small)
+        per_parallel = parallel / units
+        per_unit = max(per_parallel / cpus, per_driver + dispatch * tasks / units)
+        total = fixed + PROJECTED_UNITS * per_unit
+        result[name] = {
+            f"measured_parallel_s_per_{unit[:-1]}": round(per_parallel, 7),
+            f"measured_driver_s_per_{unit[:-1]}": round(per_driver, 7),
+            "measured_driver_fixed_s": round(fixed, 3),
+            "driver_fit": fit,
+            f"measured_{unit}_per_task": round(units / tasks, 1),
+            f"projected_{unit}": PROJECTED_UNITS,
+            "projected_seconds": round(total, 1),
+            f"projected_{unit}_per_s": round(PROJECTED_UNITS / total),
+            "bound_by": "the driver" if per_driver + dispatch * tasks / units >= per_parallel / cpus else "the workers",
+            f"projected_{unit}_per_s_workers_only": round(cpus / per_parallel),
+        }
+    result["assumptions"] = [
+        f"{NODES} nodes x {CPUS_PER_NODE} CPUs, one Ray task per CPU, at least as many tasks as CPUs "
+        "(shards >= CPUs; chunk_frames sized so chunks >= CPUs)",
+        "work Ray spreads costs per record/frame what it cost on one core of this machine "
+        "(index: index_shard; build: one chunk's Sample_f, Valid_m and assemble)",
+        "the driver's own work (index: collecting shard results, the timeline sort, Parquet write and hashes; "
+        "build: Parquet encode in chunk order, partition hashes, sidecars, release.json, publish) is fitted as "
+        "fixed + per record/frame from two fixture sizes measured here, and grows with the run as fitted; each "
+        "task adds the measured dispatch cost of an empty task with many in flight",
+        f"a run of {PROJECTED_UNITS:,} records/frames with the fixture's records-per-shard and frames-per-chunk "
+        "ratios; Ray start-up and interpreter start not counted",
+        "storage is not the limit: every node reads the dataset root at local-disk speed (WOD-E2E with "
+        "crc=header reads ~1-2% of the shard bytes) and results fit the object store",
+        "the 'workers_only' figure leaves the driver out (a ceiling, not a forecast)",
+    ]
+    return result
 
 
 def main() -> None:
@@ -210,9 +240,12 @@ def main() -> None:
         log_stderr(f"generating {args.sequences} sequences x {args.seconds:g} s in {args.shards} shards")
         root = waymo_fixture.generate(work / "data", sequences=args.sequences, seconds=args.seconds,
                                       shards=args.shards)
-        stored = work / "stored"
-        run_process(tsfreq_argv("index", "-d", "waymo", "--root", str(root), "--out", str(stored), "-q"), env=env)
-        timeline = stored / "timeline" / "dataset=waymo"
+        half = waymo_fixture.generate(work / "data-half", sequences=max(1, args.sequences // 2),
+                                      seconds=args.seconds, shards=args.shards)  # for the driver's fixed part
+        for name, data in (("stored", root), ("stored-half", half)):
+            run_process(tsfreq_argv("index", "-d", "waymo", "--root", str(data), "--out", str(work / name), "-q"),
+                        env=env)
+        timeline = work / "stored" / "timeline" / "dataset=waymo"
 
         def index(*flags: str) -> Any:
             def side() -> dict[str, Any]:
@@ -263,8 +296,12 @@ def main() -> None:
         log_stderr("per-task overhead (warm local Ray, 1 CPU) and phases (local, in process)")
         overhead = run_process([*python_argv(OVERHEAD_CODE), str(timeline), str(args.chunk_frames), "200", "1"],
                                env=env).last_json()
-        phases = run_process([*python_argv(PHASES_CODE), str(root), str(timeline), str(args.chunk_frames),
-                              str(Path(__file__).resolve().parent)], env=env).last_json()
+        phases = {}
+        for name, data, stored in (("half", half, "stored-half"), ("full", root, "stored")):
+            argv = [*python_argv(PHASES_CODE), str(data), str(work / stored / "timeline" / "dataset=waymo"),
+                    str(args.chunk_frames), str(Path(__file__).resolve().parent)]
+            repeats = [run_process(argv, env=env).last_json() for _ in range(PHASE_REPEATS)]
+            phases[name] = {key: median([r[key] for r in repeats]) for key in repeats[0]}  # per field
     finally:
         shutil.rmtree(work, ignore_errors=True)
 
@@ -287,9 +324,10 @@ def main() -> None:
         "startup_import_tsfreq_cli_s": field_spread(runs["startup"], "process_seconds"),
         "ray_start_stop_2_cpus_s": field_spread(runs["ray_start_stop"], "process_seconds"),
         "per_task_overhead": {k: round(v, 6) if isinstance(v, float) else v for k, v in overhead.items()},
-        "phases_local_in_process": {k: round(v, 4) if isinstance(v, float) else v for k, v in phases.items()},
+        "phases_local_in_process": {size: {k: round(v, 4) if isinstance(v, float) else v for k, v in run.items()}
+                                    for size, run in phases.items()},
         "outputs_identical_across_executors": True,
-        "projection": projection(phases, overhead),
+        "projection": projection(phases["half"], phases["full"], overhead),
     }
 
     print(f"\n{'side':<24}{'process s':>22}{'rate /s':>24}{'peak MiB':>22}")
@@ -300,13 +338,15 @@ def main() -> None:
     print(f"start-up: import tsfreq.cli {fmt_spread(figures['startup_import_tsfreq_cli_s'])} s, "
           f"local Ray start+stop {fmt_spread(figures['ray_start_stop_2_cpus_s'])} s")
     o = figures["per_task_overhead"]
-    print(f"empty task round trip {o['round_trip_s'] * 1e3:.2f} ms, in flight {o['in_flight_per_task_s'] * 1e3:.2f} ms/task, "
-          f"per-chunk overhead {o['per_chunk_overhead_s'] * 1e3:.1f} ms over {o['chunks']} chunks")
+    print(f"empty task round trip {o['round_trip_s'] * 1e3:.2f} ms, in flight {o['in_flight_per_task_s'] * 1e3:.2f} "
+          f"ms/task; one chunk inline {o['chunk_inline_s'] * 1e3:.0f} ms, as a Ray task {o['chunk_as_task_s'] * 1e3:.0f} ms "
+          f"(overhead {o['per_chunk_overhead_s'] * 1e3:.1f} ms, median of {o['chunks']} chunks)")
     for name in ("index", "build"):
         p = figures["projection"][name]
         unit = "records" if name == "index" else "frames"
-        print(f"projection {name}: {p[f'projected_{unit}_per_s']:.0f} {unit}/s on {NODES}x{CPUS_PER_NODE} CPUs "
-              f"(bound by {p['bound_by']}; measured locally {p[f'measured_{unit}_per_s_local']:.0f}/s)")
+        print(f"projection {name}: {p[f'projected_{unit}_per_s']:,} {unit}/s for {PROJECTED_UNITS:,} {unit} on "
+              f"{NODES}x{CPUS_PER_NODE} CPUs (bound by {p['bound_by']}; workers alone "
+              f"{p[f'projected_{unit}_per_s_workers_only']:,}/s)")
     if not math.isfinite(o["per_chunk_overhead_s"]):
         raise RuntimeError("per-chunk overhead is not a number")
     emit("scale", figures, quick=args.quick)

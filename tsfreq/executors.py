@@ -227,9 +227,11 @@ class RayExecutor(Executor):
             if address is not None and self._spec.cpus is not None:
                 raise OptionError(f"--ray-cpus sizes a Ray started here; RAY_ADDRESS={address} names a running "
                                   "cluster, whose size applies (unset one of them)")
+            settings: dict[str, Any] = {"log_to_driver": False, "logging_level": logging.WARNING}
+            if address is None:  # sizing a Ray of our own; a running cluster refuses these
+                settings.update(num_cpus=self._spec.cpus, include_dashboard=False)
             try:
-                ray.init(address=address, num_cpus=self._spec.cpus if address is None else None,
-                         include_dashboard=False, log_to_driver=False, logging_level=logging.WARNING)
+                ray.init(address=address, **settings)
             except (ConnectionError, RuntimeError, ValueError) as exc:
                 where = f"the Ray cluster at RAY_ADDRESS={address}" if address else "a local Ray"
                 raise ExecutorError(f"--executor ray: could not start or reach {where}: {exc}") from None
@@ -239,7 +241,10 @@ class RayExecutor(Executor):
         self._task = ray.remote(max_retries=MAX_RETRIES, retry_exceptions=[OSError])(_remote_body)
         from tsfreq import __version__
 
-        remote = self._get(ray.remote(max_retries=MAX_RETRIES)(_hello).remote(), "hello", 0)
+        try:
+            remote = self._get(ray.remote(max_retries=MAX_RETRIES)(_hello).remote(), "hello", 0)
+        except ExecutorError as exc:
+            raise ExecutorError(f"{exc} (is tsfreq, with its 'scale' extra, installed on every Ray node?)") from None
         if remote != __version__:
             raise ExecutorError(f"--executor ray: the Ray workers import tsfreq {remote}, this driver is {__version__}; "
                                 "install the same tsfreq on every node")
