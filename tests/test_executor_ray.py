@@ -16,7 +16,7 @@ import pytest
 from typer.testing import CliRunner
 
 from tsfreq.cli import app
-from tsfreq.errors import InputError, OptionError, OutputError
+from tsfreq.errors import ExecutorError, InputError, OptionError, OutputError
 from tsfreq.executors import FAULT_MARK_ENV, FAULT_TASK_ENV, IN_FLIGHT_PER_CPU, ExecutorSpec, open_executor
 
 runner = CliRunner()
@@ -204,3 +204,18 @@ def test_ray_cpus_with_ray_address_is_refused(monkeypatch: pytest.MonkeyPatch) -
     with pytest.raises(OptionError, match=r"RAY_ADDRESS=127\.0\.0\.1:1 names a running cluster"), \
             open_executor(ExecutorSpec("ray", cpus=2)) as executor:
         executor.cpus  # noqa: B018 (connecting is what is tested)
+
+
+def test_an_unreachable_ray_address_fails_fast_with_its_name(monkeypatch: pytest.MonkeyPatch) -> None:
+    ray = pytest.importorskip("ray")
+    import socket
+
+    with socket.socket() as probe:  # a port nobody listens on: bound, never listening
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+        monkeypatch.setenv("RAY_ADDRESS", f"127.0.0.1:{port}")
+        monkeypatch.setattr(ray, "is_initialized", lambda: False)
+        monkeypatch.setattr(ray, "init", lambda *a, **k: pytest.fail("ray.init must not be reached"))
+        with pytest.raises(ExecutorError, match=f"RAY_ADDRESS=127.0.0.1:{port}: no Ray cluster answers there"), \
+                open_executor(ExecutorSpec("ray")) as executor:
+            executor.cpus  # noqa: B018 (connecting is what is tested)

@@ -30,6 +30,7 @@ from __future__ import annotations
 import inspect
 import logging
 import os
+import socket
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
@@ -227,6 +228,8 @@ class RayExecutor(Executor):
             if address is not None and self._spec.cpus is not None:
                 raise OptionError(f"--ray-cpus sizes a Ray started here; RAY_ADDRESS={address} names a running "
                                   "cluster, whose size applies (unset one of them)")
+            if address is not None:
+                _check_reachable(address)
             settings: dict[str, Any] = {"log_to_driver": False, "logging_level": logging.WARNING}
             if address is None:  # sizing a Ray of our own; a running cluster refuses these
                 settings.update(num_cpus=self._spec.cpus, include_dashboard=False)
@@ -297,6 +300,22 @@ class RayExecutor(Executor):
         if self._started:
             self._ray.shutdown()
             self._started = self._connected = False
+
+
+CONNECT_TIMEOUT_S = 10.0
+"""How long a ``host:port`` RAY_ADDRESS may take to accept a TCP connection (Ray itself retries for minutes)."""
+
+
+def _check_reachable(address: str) -> None:
+    """Fail fast when a ``host:port`` RAY_ADDRESS accepts no connection (other forms go to Ray as given)."""
+    host, sep, port = address.rpartition(":")
+    if not sep or not port.isdigit() or "://" in address or not host:
+        return
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=CONNECT_TIMEOUT_S).close()
+    except OSError as exc:
+        raise ExecutorError(f"--executor ray: RAY_ADDRESS={address}: no Ray cluster answers there ({exc}); "
+                            "start one (`ray start --head`) or unset RAY_ADDRESS to start a local Ray") from None
 
 
 def _first_line(exc: Any) -> str:
