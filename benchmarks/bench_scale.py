@@ -6,10 +6,9 @@ Measured (whole processes, paired rounds with the order rotating, medians and [m
   ``--executor local`` (``--workers 1`` and, for reference, the process pool with
   ``--workers 2``) against ``--executor ray --ray-cpus 1`` and ``--ray-cpus 2`` (each Ray
   run starts its own local Ray, as a user's first command does); records/s.
-* **build**: ``build_manifests`` from the stored timeline at 2,4,6,8,10 Hz for every
-  WOD-E2E contract, run as its own process (``python -c``: the CLI has no
-  ``--chunk-frames``, and the fixture is small, so chunks are made small to give Ray several
-  tasks), local against Ray with 1 and 2 CPUs; frames/s.
+* **build**: ``tsfreq build-manifest --timeline`` (the stored timeline) at 2,4,6,8,10 Hz
+  for every WOD-E2E contract, local against Ray with 1 and 2 CPUs; the fixture is small,
+  so ``--chunk-frames`` is small to give Ray several tasks; frames/s.
 * **start-up** floors in the same rounds: ``python -c 'import tsfreq.cli'`` and a process
   that only starts and stops a local Ray with 2 CPUs.
 
@@ -61,20 +60,6 @@ PHASE_REPEATS = 3
 """In-process phase runs per fixture size (medians per field: the driver fit needs steady figures)."""
 PROJECTED_UNITS = 1_000_000
 """Records (index) and frames (build) of the projected run: e.g. 5,000 sequences of 20 s at 10 Hz."""
-
-BUILD_CODE = """
-import json, sys, time
-from pathlib import Path
-from tsfreq.executors import ExecutorSpec
-from tsfreq.manifests.builder import BuildOptions, build_manifests, parse_hz
-kind, cpus, timeline, out, chunk = sys.argv[1], sys.argv[2], sys.argv[3], sys.argv[4], int(sys.argv[5])
-spec = ExecutorSpec(kind, int(cpus) if cpus != "-" else None)
-start = time.perf_counter()
-report = build_manifests(BuildOptions("waymo", parse_hz("@HZ@"), Path(out), timeline=Path(timeline),
-                                      chunk_frames=chunk, executor=spec))
-print(json.dumps({"seconds": time.perf_counter() - start, "frames": report.frames,
-                  "hashes": [p.content_hash for p in report.partitions]}))
-""".replace("@HZ@", HZ)
 
 RAY_START_CODE = """
 import ray
@@ -258,15 +243,16 @@ def main() -> None:
                         "records_per_s": record["frames"] / run.seconds, "hash": record["timeline_content_hash"]}
             return side
 
-        def build(kind: str, cpus: str) -> Any:
+        def build(*flags: str) -> Any:
             def side() -> dict[str, Any]:
                 out = work / "build-out"
                 shutil.rmtree(out, ignore_errors=True)
-                run = run_process([*python_argv(BUILD_CODE), kind, cpus, str(timeline), str(out),
-                                   str(args.chunk_frames)], env=env)
-                record = run.last_json()
+                run = run_process(tsfreq_argv("build-manifest", "-d", "waymo", "--timeline", str(timeline), "--hz", HZ,
+                                              "--out", str(out), "--chunk-frames", str(args.chunk_frames), "--json",
+                                              "-q", *flags), env=env)
+                record = json.loads(run.stdout)
                 return {**run.record(), "frames": record["frames"], "frames_per_s": record["frames"] / run.seconds,
-                        "hash": ",".join(record["hashes"])}
+                        "hash": ",".join(p["content_hash"] for p in record["partitions"])}
             return side
 
         def startup() -> dict[str, Any]:
@@ -280,9 +266,9 @@ def main() -> None:
             "index_local_workers_2": index("--executor", "local", "--workers", "2"),
             "index_ray_1": index("--executor", "ray", "--ray-cpus", "1"),
             "index_ray_2": index("--executor", "ray", "--ray-cpus", "2"),
-            "build_local": build("local", "-"),
-            "build_ray_1": build("ray", "1"),
-            "build_ray_2": build("ray", "2"),
+            "build_local": build("--executor", "local"),
+            "build_ray_1": build("--executor", "ray", "--ray-cpus", "1"),
+            "build_ray_2": build("--executor", "ray", "--ray-cpus", "2"),
             "startup": startup,
             "ray_start_stop": ray_start,
         }

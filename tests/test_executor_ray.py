@@ -99,26 +99,25 @@ def test_a_failing_chunk_fails_the_cli_build_and_publishes_nothing(
     out = tmp_path / "out"
     build("nuscenes", out, "local")
     before = digests(out)
-    monkeypatch.setenv(FAULT_TASK_ENV, "chunk:0")
+    monkeypatch.setenv(FAULT_TASK_ENV, "chunk:2")  # after chunks 0 and 1 reached the stage
     result = cli("build-manifest", "-d", "nuscenes", "--hz", "2,5", "--out", str(out), "--executor", "ray",
-                 "--reindex", "-q")
+                 "--chunk-frames", str(CHUNK_FRAMES), "--reindex", "-q")
     assert result.exit_code == 2
-    assert result.output.startswith("error: injected fault in chunk task 0 "), result.output
+    assert result.output.startswith("error: injected fault in chunk task 2 "), result.output
     assert "Traceback" not in result.output and "RayTaskError" not in result.output
     assert digests(out) == before, "the previous OUT is unchanged"
     assert leftovers(out) == [], "no staging folder or lock is left behind"
 
 
-def test_a_failing_later_chunk_keeps_its_error_type_and_publishes_nothing(
+def test_a_failing_chunk_keeps_its_error_type_through_the_library(
     ray_local: Any, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    """Chunk 2 of 4 fails after earlier chunks were written into the stage: nothing reaches OUT."""
     out = tmp_path / "out"
-    build("nuscenes", out, "local")
+    build("pave", out, "local")
     before = digests(out)
-    monkeypatch.setenv(FAULT_TASK_ENV, "chunk:2")
-    with pytest.raises(InputError, match=r"^injected fault in chunk task 2 "):
-        build("nuscenes", out, "ray")
+    monkeypatch.setenv(FAULT_TASK_ENV, "chunk:3")
+    with pytest.raises(InputError, match=r"^injected fault in chunk task 3 "):
+        build("pave", out, "ray")
     assert digests(out) == before
     assert leftovers(out) == []
 

@@ -208,6 +208,7 @@ def build_manifest(
     clean: Annotated[bool, typer.Option("--clean", help="Remove this dataset's partitions the build does not produce")] = False,
     executor: ExecutorOpt = "local",
     ray_cpus: RayCpusOpt = None,
+    chunk_frames: Annotated[int, typer.Option("--chunk-frames", help="Frames per chunk of whole scenes (one Ray task each; never changes the output)")] = 50_000,
     quiet: QuietOpt = False,
     wide: WideOpt = False,
     as_json: JsonOpt = False,
@@ -231,7 +232,7 @@ def build_manifest(
             phases=phases, val_hz=val_hz, tolerance_factor=tolerance, contracts_file=contracts,
             index=_index_options(split_file, val_fraction, workers, on_corrupt, gap_s, crc, option),
             strict=strict, clean=clean, timeline=timeline, reindex=reindex,
-            executor=_executor_spec(executor, ray_cpus),
+            executor=_executor_spec(executor, ray_cpus), chunk_frames=chunk_frames,
         )
         with build_progress(progress_enabled(quiet, as_json)) as shown, index_progress(shown.index_hook), \
                 _executor_chatter_to_stderr(options.executor):
