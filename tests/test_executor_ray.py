@@ -175,8 +175,8 @@ def test_missing_ray_is_the_one_line_extra_message(tmp_path: Path, monkeypatch: 
     monkeypatch.setitem(sys.modules, "ray", None)  # `import ray` now fails as if it were not installed
     result = cli("build-manifest", "-d", "pave", "--hz", "2", "--out", str(tmp_path / "out"), "--executor", "ray")
     assert result.exit_code == 2
-    assert "needs the 'scale' extra" in result.output and "pip install 'tsfreq[scale]'" in result.output
-    assert "Traceback" not in result.output
+    assert "needs the 'scale' extra" in result.stderr and "pip install 'tsfreq[scale]'" in result.stderr
+    assert "Traceback" not in result.output and len(result.stderr.strip().splitlines()) == 1
     assert not (tmp_path / "out" / "release.json").exists()
 
 
