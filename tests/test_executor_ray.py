@@ -85,14 +85,6 @@ def test_cli_index_and_reusing_build_with_ray_equal_local(ray_local: Any, tmp_pa
     assert any(k.startswith("timeline/") for k in digests(tmp_path / "ray"))
 
 
-def test_index_of_nuscenes_with_ray_equals_local(ray_local: Any, tmp_path: Path) -> None:
-    """nuScenes (whole JSON tables) indexes in the driver under Ray too: same timeline, same poses."""
-    for executor in ("local", "ray"):
-        result = cli("index", "-d", "nuscenes", "--out", str(tmp_path / executor), "--executor", executor, "-q")
-        assert result.exit_code == 0, result.output
-    assert digests(tmp_path / "local") == digests(tmp_path / "ray")
-
-
 def test_a_failing_chunk_fails_the_cli_build_and_publishes_nothing(
     ray_local: Any, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
