@@ -100,3 +100,12 @@ def test_a_build_can_reuse_the_timeline_already_in_its_out(tmp_path: Path) -> No
     assert verify_release(out).ok
     assert (out / "dataset=pave/model=e2edriver/split=train/hz=2").is_dir()
     assert (out / "dataset=pave/model=autovla/split=train/hz=2").is_dir()
+
+
+def test_the_cli_default_chunk_is_the_library_default() -> None:
+    import inspect
+
+    from tsfreq.cli import build_manifest
+    from tsfreq.manifests.builder import DEFAULT_CHUNK_FRAMES
+
+    assert inspect.signature(build_manifest).parameters["chunk_frames"].default == DEFAULT_CHUNK_FRAMES

@@ -110,6 +110,30 @@ WideOpt = Annotated[bool, typer.Option("--wide", help="All columns (the default 
 FollowSymlinksOpt = Annotated[
     bool, typer.Option("--follow-symlinks", help="Allow symbolic links below the root that stay inside it")
 ]
+ExecutorOpt = Annotated[
+    str, typer.Option("--executor", help="local (default) or ray: shards/chunks as Ray tasks (RAY_ADDRESS, else a local Ray)")
+]
+RayCpusOpt = Annotated[
+    int | None, typer.Option("--ray-cpus", help="CPUs of a local Ray started for --executor ray (default: all)")
+]
+
+
+def _executor_spec(executor: str, ray_cpus: int | None) -> Any:
+    """The ExecutorSpec of ``--executor`` and ``--ray-cpus`` (OptionError for a bad value)."""
+    from tsfreq.executors import ExecutorSpec
+
+    return ExecutorSpec(executor.strip().lower(), ray_cpus)
+
+
+def _executor_chatter_to_stderr(spec: Any) -> Any:
+    """While Ray runs, its own console lines (task retries, worker warnings) go to stderr.
+
+    Ray's driver prints them to stdout from a background thread; stdout is for results
+    (``--json`` must stay one JSON document), which are printed after the work is done.
+    """
+    import contextlib
+
+    return contextlib.redirect_stdout(sys.stderr) if spec.kind == "ray" else contextlib.nullcontext()
 
 
 @app.command()
@@ -125,6 +149,8 @@ def index(
     crc: CrcOpt = None,
     option: OptionOpt = None,
     follow_symlinks: FollowSymlinksOpt = False,
+    executor: ExecutorOpt = "local",
+    ray_cpus: RayCpusOpt = None,
     quiet: QuietOpt = False,
     as_json: JsonOpt = False,
 ) -> None:
@@ -134,6 +160,7 @@ def index(
         from tsfreq import storage
         from tsfreq.adapters import index_dataset
         from tsfreq.adapters.base import index_progress
+        from tsfreq.executors import open_executor
         from tsfreq.io import replace_dir, staging_dir
         from tsfreq.manifests.builder import index_record_options
         from tsfreq.manifests.publish import locked
@@ -143,9 +170,11 @@ def index(
         check_out_folder(out)
         options = _index_options(split_file, val_fraction, workers, on_corrupt, gap_s, crc, option)
         options.follow_symlinks = follow_symlinks
+        spec = _executor_spec(executor, ray_cpus)
         given_root = storage.check_root(dataset, root)  # a URL root: WOD-E2E shards read by byte ranges
         dataset_root = Path(given_root) if given_root is not None else bundled_root(dataset)
-        with build_progress(progress_enabled(quiet, as_json)) as shown, index_progress(shown.index_hook):
+        with build_progress(progress_enabled(quiet, as_json)) as shown, index_progress(shown.index_hook), \
+                open_executor(spec), _executor_chatter_to_stderr(spec):
             result = index_dataset(dataset, dataset_root, options)
         # a URL OUT: written in a local work folder, then uploaded; the same lock as build-manifest's
         with storage.writable_out(out, "index", [dataset]) as target, locked(target.folder), \
@@ -189,7 +218,9 @@ def build_manifest(
     reindex: Annotated[bool, typer.Option("--reindex", help="Index the inputs even when OUT holds a current timeline of them")] = False,
     strict: Annotated[bool, typer.Option("--strict", help="An empty partition or a low kept share is an error")] = False,
     clean: Annotated[bool, typer.Option("--clean", help="Remove this dataset's partitions the build does not produce")] = False,
-    chunk_frames: Annotated[int, typer.Option("--chunk-frames", help="Frames per whole-scene chunk: bounds the build's memory; never changes the output")] = 16_384,
+    executor: ExecutorOpt = "local",
+    ray_cpus: RayCpusOpt = None,
+    chunk_frames: Annotated[int, typer.Option("--chunk-frames", help="Frames per whole-scene chunk (one Ray task each): bounds the build's memory; never changes the output")] = 16_384,  # = builder.DEFAULT_CHUNK_FRAMES (checked by a test; not imported at start-up)
     quiet: QuietOpt = False,
     wide: WideOpt = False,
     as_json: JsonOpt = False,
@@ -219,8 +250,10 @@ def build_manifest(
                 phases=phases, val_hz=val_hz, tolerance_factor=tolerance, contracts_file=contracts,
                 index=_index_options(split_file, val_fraction, workers, on_corrupt, gap_s, crc, option),
                 strict=strict, clean=clean, timeline=stored, reindex=reindex, chunk_frames=chunk_frames,
+                executor=_executor_spec(executor, ray_cpus),
             )
-            with build_progress(progress_enabled(quiet, as_json)) as shown, index_progress(shown.index_hook):
+            with build_progress(progress_enabled(quiet, as_json)) as shown, index_progress(shown.index_hook), \
+                    _executor_chatter_to_stderr(options.executor):
                 report = build_manifests(options, progress=shown.partition)
             if isinstance(given_root, str):
                 from tsfreq.manifests.publish import locked

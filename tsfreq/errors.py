@@ -42,3 +42,7 @@ class StorageError(TsfreqError):
 
 class RunError(TsfreqError):
     """Sweep runs executed as remote tasks (``--executor ray``) failed; the finished runs' rows are written."""
+
+
+class ExecutorError(TsfreqError):
+    """A distributed executor (Ray) could not start or be reached, or lost a task more often than it retries."""
