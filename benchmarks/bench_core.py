@@ -150,7 +150,7 @@ def run_pipeline(timeline_path: Path, out: Path) -> dict[str, Any]:
     from tsfreq.hashing import content_hash_parquet
     from tsfreq.io import PartitionWriter, file_sha256
     from tsfreq.manifests.assemble import assemble
-    from tsfreq.manifests.builder import iter_scene_chunks_parquet
+    from tsfreq.manifests.builder import DEFAULT_CHUNK_FRAMES, iter_scene_chunks_parquet
     from tsfreq.manifests.contracts import resolve_contracts
     from tsfreq.manifests.layout import (
         DROPPED_FILE,
@@ -170,7 +170,7 @@ def run_pipeline(timeline_path: Path, out: Path) -> dict[str, Any]:
              PartitionWriter(out / partition_path("waymo", "e2edriver", "train", hz) / DROPPED_FILE, DROPPED_STORED))
         for hz in HZ
     }
-    chunks = iter_scene_chunks_parquet(timeline_path, 50_000)
+    chunks = iter_scene_chunks_parquet(timeline_path, DEFAULT_CHUNK_FRAMES)
     while True:
         mark = time.perf_counter()
         chunk = next(chunks, None)
