@@ -19,7 +19,9 @@ import json
 import os
 import shutil
 import tempfile
-from collections.abc import Iterator
+import threading
+from collections.abc import Callable, Iterable, Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -98,6 +100,92 @@ def write_parquet(path: Path, table: pa.Table) -> None:
         raise
 
 
+ENCODE_THREADS_ENV = "TSFREQ_ENCODE_THREADS"
+"""Environment variable: threads that encode partitions' row groups (0: in the caller, serially)."""
+
+
+def default_encode_threads() -> int:
+    """``$TSFREQ_ENCODE_THREADS`` if set, else the CPU count capped at 4 (encoding rarely gains beyond)."""
+    value = os.environ.get(ENCODE_THREADS_ENV, "").strip()
+    if not value:
+        return min(4, os.cpu_count() or 1)
+    try:
+        threads = int(value)
+    except ValueError:
+        threads = -1
+    if threads < 0:
+        from tsfreq.errors import OptionError
+
+        raise OptionError(f"${ENCODE_THREADS_ENV}={value!r}: expected a whole number >= 0 (0: encode serially)")
+    return threads
+
+
+class EncodePool:
+    """Threads shared by :class:`PartitionWriter` s, so that different partitions encode at once.
+
+    pyarrow releases the GIL while it encodes and compresses a row group, so row groups of
+    different files proceed in parallel (and beside the build's own computation). Each
+    writer keeps at most one job in flight, which keeps its row groups strictly in order;
+    at most ``max_pending`` row groups are queued or encoding across all writers (the
+    submitting thread waits for a free slot), which bounds the memory they hold. With
+    ``threads=0`` every job runs at once in the caller: the serial writer.
+    """
+
+    def __init__(self, threads: int, max_pending: int | None = None) -> None:
+        self.threads = threads
+        self.max_pending = max_pending if max_pending is not None else max(1, 2 * threads)
+        self._executor = (ThreadPoolExecutor(threads, thread_name_prefix="tsfreq-encode") if threads > 0
+                          else None)
+        self._slots = threading.BoundedSemaphore(self.max_pending)
+
+    def submit(self, job: Callable[[], None]) -> Future[None]:
+        """Run ``job`` on a pool thread (or now, with no threads); its error surfaces through the future."""
+        future: Future[None]
+        if self._executor is None:
+            future = Future()
+            try:
+                job()
+            except BaseException as exc:  # handed to the caller through the future, as a thread would
+                future.set_exception(exc)
+            else:
+                future.set_result(None)
+            return future
+        self._slots.acquire()
+        try:
+            future = self._executor.submit(job)
+        except BaseException:
+            self._slots.release()
+            raise
+        future.add_done_callback(lambda _: self._slots.release())
+        return future
+
+    def shutdown(self) -> None:
+        if self._executor is not None:
+            self._executor.shutdown(wait=True)
+
+
+_DEFAULT_POOL: EncodePool | None = None
+_DEFAULT_POOL_LOCK = threading.Lock()
+
+
+def default_encode_pool() -> EncodePool:
+    """The process-wide pool (:func:`default_encode_threads` threads), made on first use."""
+    global _DEFAULT_POOL
+    with _DEFAULT_POOL_LOCK:
+        if _DEFAULT_POOL is None:
+            _DEFAULT_POOL = EncodePool(default_encode_threads())
+        return _DEFAULT_POOL
+
+
+def _forget_pool_in_child() -> None:  # a forked child has none of the parent's threads
+    global _DEFAULT_POOL
+    _DEFAULT_POOL = None
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_forget_pool_in_child)
+
+
 class PartitionWriter:
     """Streams tables into one Parquet file with :data:`PARQUET_OPTIONS`, in call order.
 
@@ -106,9 +194,15 @@ class PartitionWriter:
     memory at a time. Rows are written in row groups of exactly ``row_group_size`` (the
     last one shorter), whatever the sizes of the written tables, so the file's bytes do
     not depend on how a build was chunked.
+
+    Full row groups are encoded on ``pool`` (default :func:`default_encode_pool`), one at a
+    time per writer and in order, so the bytes do not depend on the number of threads
+    either. An encoding error is raised by the next :meth:`write` or by :meth:`close`;
+    :meth:`close` waits until the file is complete (use :func:`close_writers` to finish
+    many files at once).
     """
 
-    def __init__(self, path: Path, schema: pa.Schema) -> None:
+    def __init__(self, path: Path, schema: pa.Schema, pool: EncodePool | None = None) -> None:
         path.parent.mkdir(parents=True, exist_ok=True)
         options = {k: v for k, v in PARQUET_OPTIONS.items() if k != "row_group_size"}
         self.path = path
@@ -116,9 +210,19 @@ class PartitionWriter:
         self._group = int(PARQUET_OPTIONS["row_group_size"])
         self._pending: list[pa.Table] = []
         self._pending_rows = 0
+        self._pool = pool if pool is not None else default_encode_pool()
+        self._future: Future[None] | None = None
+        self._failed = False
+        self._closing = False
+        self._closed = False
         self._writer = pq.ParquetWriter(path, schema, **options)
 
     def write(self, table: pa.Table) -> None:
+        if self._closing:
+            raise ValueError(f"{self.path}: write after close")
+        if self._failed:
+            raise ValueError(f"{self.path}: an earlier row group failed to encode; the file is incomplete")
+        self._collect()
         if not table.num_rows:
             return
         self._pending.append(table)
@@ -127,22 +231,90 @@ class PartitionWriter:
         if self._pending_rows >= self._group:
             self._flush(final=False)
 
-    def _flush(self, final: bool) -> None:
-        if not self._pending_rows:
+    def _collect(self) -> None:
+        """Wait for this writer's job in flight; raise its error (once)."""
+        future, self._future = self._future, None
+        if future is None:
             return
-        buffered = pa.concat_tables(self._pending)
-        full = (buffered.num_rows // self._group) * self._group
-        cut = buffered.num_rows if final else full
-        if cut:
-            self._writer.write_table(buffered.slice(0, cut), row_group_size=self._group)
-        rest = buffered.slice(cut)
-        self._pending, self._pending_rows = ([rest] if rest.num_rows else []), rest.num_rows
+        try:
+            future.result()
+        except BaseException:
+            self._failed = True
+            raise
+
+    def _flush(self, final: bool) -> None:
+        """Hand the complete row groups (all rows, if ``final``) to the pool, after the previous job."""
+        buffered = pa.concat_tables(self._pending) if self._pending else None
+        rows = buffered.num_rows if buffered is not None else 0
+        cut = rows if final else (rows // self._group) * self._group
+        head = buffered.slice(0, cut) if buffered is not None and cut else None
+        if buffered is not None:
+            rest = buffered.slice(cut)
+            self._pending, self._pending_rows = ([rest] if rest.num_rows else []), rest.num_rows
+        writer, group = self._writer, self._group
+
+        def job() -> None:
+            if final:
+                try:
+                    if head is not None:
+                        writer.write_table(head, row_group_size=group)
+                finally:
+                    writer.close()
+            elif head is not None:
+                writer.write_table(head, row_group_size=group)
+
+        if head is not None or final:
+            self._collect()
+            self._future = self._pool.submit(job)
+
+    def start_close(self) -> None:
+        """Begin writing the last rows and the footer, without waiting (:meth:`finish_close` waits)."""
+        if self._closing:
+            return
+        self._closing = True
+        try:
+            self._collect()
+        except BaseException:
+            self._writer.close()
+            raise
+        if self._failed:  # an error already raised by write(): close the file, write nothing more
+            self._writer.close()
+            return
+        self._flush(final=True)
+
+    def finish_close(self) -> None:
+        """Wait until the file is complete; raise an encoding error not yet raised."""
+        try:
+            self._collect()
+        finally:
+            self._closed = True
 
     def close(self) -> None:
         try:
-            self._flush(final=True)
+            self.start_close()
         finally:
-            self._writer.close()
+            self.finish_close()
+
+
+def close_writers(writers: Iterable[PartitionWriter]) -> None:
+    """Close ``writers`` with their last row groups encoded in parallel; wait for all of them.
+
+    Every file is closed, even when one fails; the first error is raised afterwards.
+    """
+    writers = list(writers)
+    first: BaseException | None = None
+    for writer in writers:
+        try:
+            writer.start_close()
+        except BaseException as exc:
+            first = first or exc
+    for writer in writers:
+        try:
+            writer.finish_close()
+        except BaseException as exc:
+            first = first or exc
+    if first is not None:
+        raise first
 
 
 def file_sha256(path: Path) -> str:
