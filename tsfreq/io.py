@@ -28,10 +28,15 @@ from typing import Any
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+# Chosen by benchmarks/bench_codec.py (docs/benchmarks.md, "Parquet codec and parallel encode"):
+# on manifests, dropped tables, timeline and poses of nuScenes at 85 scenes, zstd level 1 without
+# dictionary encoding gave files 18 % smaller than zstd 3 with dictionaries and encoded no slower;
+# zstd 3 and above gained under 1 % more for 50 % more encode time. The codec changes file bytes
+# (and so file sha256s), never a content hash, which is over logical values.
 PARQUET_OPTIONS: dict[str, Any] = {
     "compression": "zstd",
-    "compression_level": 3,
-    "use_dictionary": True,
+    "compression_level": 1,
+    "use_dictionary": False,
     "write_statistics": True,
     "row_group_size": 16_384,
     "data_page_version": "2.0",
