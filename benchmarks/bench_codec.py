@@ -23,8 +23,10 @@ nuScenes 85-scene timeline (``--timeline``, four contracts, ``--hz 2,4,...,12``)
 ``TSFREQ_ENCODE_THREADS=0`` (serial, the writer as it was) against the default thread
 pool, and against the pool plus :func:`tsfreq.io.close_writers` in place of the builder's
 one-by-one close (emulated in the child by deferring ``PartitionWriter.close`` until the
-first partition is finished, which is where the builder's close loop ends). Paired rounds,
-order rotating; the produced Parquet files of the three sides are checked for equal bytes.
+first partition is finished, which is where the builder's close loop ends). A fourth side,
+serial with the Parquet options before this benchmark chose (zstd 3, dictionaries), gives
+the codec change as a whole command. Paired rounds, order rotating; the produced Parquet
+files of the first three sides are checked for equal bytes.
 
 Part C, the encode phase alone, in process: every partition file of that build rewritten
 through PartitionWriters as a build writes them (a chunk to each partition in turn, then
@@ -277,10 +279,21 @@ main()
 """
 
 
+BEFORE_OPTIONS = """
+import sys
+import tsfreq.io as io
+io.PARQUET_OPTIONS.update(compression="zstd", compression_level=3, use_dictionary=True)
+sys.argv = ["tsfreq", *sys.argv[1:]]
+from tsfreq.cli import main
+main()
+"""
+
+
 def compare_builds(timeline: Path, work: Path, rounds: int, threads: int) -> dict[str, Any]:
     base = ["build-manifest", "-d", "nuscenes", "--timeline", str(timeline), "-m", ",".join(contract_names()),
             "--hz", HZ, "-q"]
-    outs = {name: work / "compare" / name for name in ("serial", "threaded", "threaded_close_writers")}
+    outs = {name: work / "compare" / name for name in ("serial", "threaded", "threaded_close_writers",
+                                                       "serial_before_codec")}
 
     def side(name: str, argv: list[str], extra: dict[str, str]) -> Any:
         def run() -> dict[str, Any]:
@@ -293,6 +306,8 @@ def compare_builds(timeline: Path, work: Path, rounds: int, threads: int) -> dic
         "threaded": side("threaded", tsfreq_argv(*base), {"TSFREQ_ENCODE_THREADS": str(threads)}),
         "threaded_close_writers": side("threaded_close_writers", [sys.executable, "-c", DEFERRED_CLOSE, *base],
                                        {"TSFREQ_ENCODE_THREADS": str(threads)}),
+        "serial_before_codec": side("serial_before_codec", [sys.executable, "-c", BEFORE_OPTIONS, *base],
+                                    {"TSFREQ_ENCODE_THREADS": "0"}),
     }
     results = paired_rounds(sides, rounds, log=log_stderr)
     from tsfreq.io import file_sha256
@@ -301,7 +316,8 @@ def compare_builds(timeline: Path, work: Path, rounds: int, threads: int) -> dic
         return {str(p.relative_to(out)): file_sha256(p) for p in sorted(out.rglob("*.parquet"))}
 
     reference = files(outs["serial"])
-    identical = all(files(outs[name]) == reference for name in outs)
+    identical = all(files(outs[name]) == reference for name in outs if name != "serial_before_codec")
+    bytes_of = {name: sum(p.stat().st_size for p in out.rglob("*.parquet")) for name, out in outs.items()}
     for out in outs.values():
         shutil.rmtree(out, ignore_errors=True)
     return {
@@ -309,6 +325,7 @@ def compare_builds(timeline: Path, work: Path, rounds: int, threads: int) -> dic
         "encode_threads": threads,
         "parquet_files": len(reference),
         "identical_outputs": identical,
+        "parquet_bytes": bytes_of,
         "seconds": {name: field_spread(runs, "process_seconds") for name, runs in results.items()},
         "cpu_seconds": {name: field_spread(runs, "cpu_seconds") for name, runs in results.items()},
         "peak_rss_mib": {name: field_spread(runs, "peak_rss_mib", 1) for name, runs in results.items()},
@@ -370,6 +387,8 @@ def encode_phase(build_out: Path, work: Path, rounds: int, threads: int) -> dict
         "threaded_over_serial": paired_ratios(results["threaded"], results["serial"], "seconds"),
         "threaded_close_writers_over_serial": paired_ratios(results["threaded_close_writers"], results["serial"],
                                                             "seconds"),
+        "serial_over_serial_before_codec": paired_ratios(results["serial"], results["serial_before_codec"],
+                                                         "process_seconds"),
         "all_runs": results,
     }
 
@@ -477,6 +496,10 @@ def main() -> None:
         print(f"  threaded / serial {fmt_spread(comparison['threaded_over_serial'])}, threaded + close_writers / "
               f"serial {fmt_spread(comparison['threaded_close_writers_over_serial'])}; identical outputs: "
               f"{comparison['identical_outputs']}")
+        print(f"  serial, {current} / serial, {BEFORE} (the codec before): "
+              f"{fmt_spread(comparison['serial_over_serial_before_codec'])}; Parquet MB "
+              f"{comparison['parquet_bytes']['serial'] / 1e6:.1f} against "
+              f"{comparison['parquet_bytes']['serial_before_codec'] / 1e6:.1f}")
 
     def cells(key: str) -> dict[str, Any]:
         return {name: {"bytes": c["bytes"], "encode_s": spread(c["encode"], 4), "encode_cpu_s": spread(c["encode_cpu"], 4),

@@ -187,7 +187,7 @@ def test_encode_threads_from_environment(monkeypatch: pytest.MonkeyPatch) -> Non
     monkeypatch.setenv(io.ENCODE_THREADS_ENV, "0")
     assert io.default_encode_threads() == 0
     monkeypatch.delenv(io.ENCODE_THREADS_ENV)
-    assert 1 <= io.default_encode_threads() <= 4
+    assert io.default_encode_threads() == 0  # serial unless asked: threads were not faster where measured
     for bad in ("-1", "two"):
         monkeypatch.setenv(io.ENCODE_THREADS_ENV, bad)
         with pytest.raises(OptionError, match=io.ENCODE_THREADS_ENV):

@@ -110,10 +110,17 @@ ENCODE_THREADS_ENV = "TSFREQ_ENCODE_THREADS"
 
 
 def default_encode_threads() -> int:
-    """``$TSFREQ_ENCODE_THREADS`` if set, else the CPU count capped at 4 (encoding rarely gains beyond)."""
+    """``$TSFREQ_ENCODE_THREADS`` if set, else 0: serial encoding.
+
+    Serial is the default because threads did not make builds faster where measured
+    (benchmarks/bench_codec.py on a 2-core VM: a build's partitions mostly fit in one row
+    group, so their encoding happens at close, and the encode phase alone ran 1.16-1.24x
+    slower on two threads). The threaded path gives the same bytes; set the variable to try
+    it on a machine with more cores.
+    """
     value = os.environ.get(ENCODE_THREADS_ENV, "").strip()
     if not value:
-        return min(4, os.cpu_count() or 1)
+        return 0
     try:
         threads = int(value)
     except ValueError:
