@@ -32,7 +32,7 @@ Part C, the encode phase alone, in process: every partition file of that build r
 through PartitionWriters as a build writes them (a chunk to each partition in turn, then
 closing), serial against the pool and against the pool with ``close_writers``; paired rounds.
 
-Run: python benchmarks/bench_codec.py [--rounds 3] [--build-rounds 3] [--quick]
+Run: python benchmarks/bench_codec.py [--rounds 3] [--build-rounds 3] [--phase-rounds 7] [--from-raw] [--quick]
 """
 
 from __future__ import annotations
@@ -332,6 +332,8 @@ def compare_builds(timeline: Path, work: Path, rounds: int, threads: int) -> dic
         "threaded_over_serial": paired_ratios(results["threaded"], results["serial"], "process_seconds"),
         "threaded_close_writers_over_serial": paired_ratios(results["threaded_close_writers"], results["serial"],
                                                             "process_seconds"),
+        "serial_over_serial_before_codec": paired_ratios(results["serial"], results["serial_before_codec"],
+                                                         "process_seconds"),
         "all_runs": results,
     }
 
@@ -387,8 +389,6 @@ def encode_phase(build_out: Path, work: Path, rounds: int, threads: int) -> dict
         "threaded_over_serial": paired_ratios(results["threaded"], results["serial"], "seconds"),
         "threaded_close_writers_over_serial": paired_ratios(results["threaded_close_writers"], results["serial"],
                                                             "seconds"),
-        "serial_over_serial_before_codec": paired_ratios(results["serial"], results["serial_before_codec"],
-                                                         "process_seconds"),
         "all_runs": results,
     }
 
@@ -403,6 +403,7 @@ def main() -> None:
                         help="nuScenes tables at 85 scenes (read only; generated into --work when absent)")
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--build-rounds", type=int, default=3)
+    parser.add_argument("--phase-rounds", type=int, default=7, help="rounds of the encode phase alone (part C)")
     parser.add_argument("--elasticity", type=float, default=0.5,
                         help="the rule: %% smaller files wanted per 1 %% more encode time")
     parser.add_argument("--decode-tolerance", type=float, default=0.5)
@@ -412,7 +413,7 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="samples only, one round: a smoke run")
     args = parser.parse_args()
     if args.quick:
-        args.rounds, args.build_rounds = 1, 1
+        args.rounds, args.build_rounds, args.phase_rounds = 1, 1, 1
     work = args.work
     work.mkdir(parents=True, exist_ok=True)
 
@@ -460,6 +461,7 @@ def main() -> None:
         entry[f"{kind}_rows"] = n
         entry[f"{kind}_bytes_per_row"] = round(cells[chosen]["bytes"] / n, 1) if n else None
         entry[f"{kind}_bytes_per_row_current"] = round(cells[current]["bytes"] / n, 1) if n else None
+        entry[f"{kind}_bytes_per_row_before"] = round(cells[BEFORE]["bytes"] / n, 1) if n else None
 
     print(f"\nlarge tables ({large_source}: 12 Hz train manifest + dropped per contract, timeline, poses)")
     print(f"{'setting':<16}{'MB':>9}  {'encode s':<22}{'decode s':<22}")
@@ -479,7 +481,7 @@ def main() -> None:
               f"dropped {entry['dropped_bytes_per_row']} B/row ({entry['dropped_rows']} rows)")
 
     phase_build = work / ("sample-nuscenes" if args.quick else "nuscenes-85")
-    phase = encode_phase(phase_build, work, args.build_rounds, args.threads) if args.build_rounds else None
+    phase = encode_phase(phase_build, work, args.phase_rounds, args.threads) if args.phase_rounds else None
     if phase is not None:
         print(f"\nencode phase alone ({phase['files']} files, {phase['rows']} rows, in process):")
         for name, s in phase["seconds"].items():

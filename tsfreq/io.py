@@ -30,9 +30,9 @@ import pyarrow.parquet as pq
 
 # Chosen by benchmarks/bench_codec.py (docs/benchmarks.md, "Parquet codec and parallel encode"):
 # on manifests, dropped tables, timeline and poses of nuScenes at 85 scenes, zstd level 1 without
-# dictionary encoding gave files 18 % smaller than zstd 3 with dictionaries and encoded no slower;
-# zstd 3 and above gained under 1 % more for 50 % more encode time. The codec changes file bytes
-# (and so file sha256s), never a content hash, which is over logical values.
+# dictionary encoding gave files 18 % smaller than zstd 3 with dictionaries and encoded faster;
+# without dictionaries, levels 3-9 gained only 0.7-3.1 % for 1.5-2.8x the encode time. The codec
+# changes file bytes (and so file sha256s), never a content hash, which is over logical values.
 PARQUET_OPTIONS: dict[str, Any] = {
     "compression": "zstd",
     "compression_level": 1,
@@ -112,11 +112,12 @@ ENCODE_THREADS_ENV = "TSFREQ_ENCODE_THREADS"
 def default_encode_threads() -> int:
     """``$TSFREQ_ENCODE_THREADS`` if set, else 0: serial encoding.
 
-    Serial is the default because threads did not make builds faster where measured
-    (benchmarks/bench_codec.py on a 2-core VM: a build's partitions mostly fit in one row
-    group, so their encoding happens at close, and the encode phase alone ran 1.16-1.24x
-    slower on two threads). The threaded path gives the same bytes; set the variable to try
-    it on a machine with more cores.
+    Serial is the default because threads were not shown to make builds faster
+    (benchmarks/bench_codec.py on a loaded 2-core VM): a build's partitions mostly fit in
+    one row group, so their encoding happens at close, which the builder calls one writer
+    at a time; with :func:`close_writers` the encode phase alone took 0.66-1.16x the serial
+    time (three runs) and whole builds 0.92-1.15x (four runs), within the noise. The threaded path
+    gives the same bytes; set the variable to try it on a machine with more free cores.
     """
     value = os.environ.get(ENCODE_THREADS_ENV, "").strip()
     if not value:
