@@ -37,7 +37,7 @@ from tsfreq.adapters import IndexOptions, dataset_info, index_dataset, input_fin
 from tsfreq.errors import InputError, OptionError
 from tsfreq.executors import ExecutorSpec, current_executor, open_executor
 from tsfreq.hashing import HASH_VERSION, content_hash_parquet
-from tsfreq.io import PartitionWriter, atomic_write_json, file_sha256, output_errors
+from tsfreq.io import PartitionWriter, atomic_write_json, close_writers, file_sha256, output_errors
 from tsfreq.manifests.assemble import assemble
 from tsfreq.manifests.contracts import Contract, resolve_contracts
 from tsfreq.manifests.layout import (
@@ -552,9 +552,7 @@ def _build_into(
         for tables in _chunk_results(source, options, contracts, plan, rig):
             _write_chunk(tables, writers)
     finally:
-        for manifest_writer, dropped_writer in writers.values():
-            manifest_writer.close()
-            dropped_writer.close()
+        close_writers(w for pair in writers.values() for w in pair)
     summaries = []
     for rel, contract, hz, split in partitions:
         summary = _finish_partition(stage / rel, rel, options, contract, hz, split, inputs)
