@@ -73,7 +73,7 @@ def register(app: typer.Typer) -> None:
         """Train every (dataset, model, hz, seed) of CONFIG and append one row per run to its results file.
 
         Under ``torchrun --nproc_per_node N -m tsfreq sweep CONFIG`` every run is trained
-        data-parallel over the N processes and rank 0 writes the results (docs/scale-training.md).
+        data-parallel over the N processes and rank 0 writes the results (docs/scale.md).
         """
         from tsfreq.commands.shell import console, emit_json, out_console, run_guarded
 
