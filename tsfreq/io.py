@@ -330,6 +330,17 @@ def close_writers(writers: Iterable[PartitionWriter]) -> None:
         raise first
 
 
+def pid_alive(pid: int) -> bool:
+    """Whether a process with this id runs on this host (a lock holder that died leaves a stale lock)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
 def file_sha256(path: Path) -> str:
     digest = hashlib.sha256()
     with open(path, "rb") as handle:

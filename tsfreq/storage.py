@@ -55,6 +55,7 @@ from pathlib import Path
 from typing import Any
 
 from tsfreq.errors import InputError, OutputError, StorageError
+from tsfreq.io import file_sha256, pid_alive
 
 _URL = re.compile(r"^([A-Za-z][A-Za-z0-9+.\-]*)://(.*)$")
 _COLLAPSED = re.compile(r"^([A-Za-z][A-Za-z0-9+.\-]*):(?:/(?!/)(.*))?$")
@@ -179,14 +180,6 @@ def exists(url: str | Path) -> bool:
     fs, path = filesystem(url)
     with storage_errors(str(location(url)), "listing"):
         return bool(fs.exists(path))
-
-
-def _sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as handle:
-        for block in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 def cache_root() -> Path:
@@ -345,7 +338,7 @@ def _sync(fs: Any, root: str, url: str, want: dict[str, str], folder: Path) -> N
             continue
         with storage_errors(url_join(url, rel), "downloading"):
             _download(fs, f"{root}/{rel}", local)
-        got = _sha256(local)
+        got = file_sha256(local)
         if got != digest:
             local.unlink()
             raise StorageError(f"{url_join(url, rel)}: sha256 {got[:12]} is not the {digest[:12]} release.json "
@@ -549,16 +542,6 @@ def _holder() -> dict[str, Any]:
             "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
 
 
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
 @contextlib.contextmanager
 def _remote_lock(fs: Any, root: str, url: str, command: str) -> Iterator[list[str]]:
     """The best-effort lock object of a remote OUT (see the module docstring); yields notes."""
@@ -580,7 +563,7 @@ def _acquire(fs: Any, root: str, url: str, command: str) -> tuple[list[str], str
             held = json.loads(fs.cat_file(path))
         except ValueError:
             held = {}
-        if held.get("host") == socket.gethostname() and isinstance(held.get("pid"), int) and not _pid_alive(held["pid"]):
+        if held.get("host") == socket.gethostname() and isinstance(held.get("pid"), int) and not pid_alive(held["pid"]):
             notes.append(f"took over the lock of {url} left by pid {held['pid']} on this host, which is gone")
         else:
             raise OutputError(f"{url}: another tsfreq command ({held.get('command', '?')}, pid {held.get('pid')} on "
@@ -642,7 +625,7 @@ def remote_out(url: str, command: str = "build-manifest", timelines: Iterable[st
                 before: dict[str, str] = {}
                 for rel in _wanted_remote(listing, timelines):
                     _download(fs, listing[rel], state.folder / rel)
-                    before[rel] = _sha256(state.folder / rel)
+                    before[rel] = file_sha256(state.folder / rel)
             yield state
             _upload(fs, root, url, state, listing, before)
     finally:
@@ -652,7 +635,7 @@ def remote_out(url: str, command: str = "build-manifest", timelines: Iterable[st
 def _upload(fs: Any, root: str, url: str, state: RemoteOut, listing: dict[str, str], before: dict[str, str]) -> None:
     after = {p.relative_to(state.folder).as_posix(): p for p in state.folder.rglob("*")
              if p.is_file() and not any(part.startswith(".") for part in p.relative_to(state.folder).parts)}
-    changed = sorted(rel for rel, path in after.items() if rel not in before or _sha256(path) != before[rel])
+    changed = sorted(rel for rel, path in after.items() if rel not in before or file_sha256(path) != before[rel])
     gone_partitions = {rel.rsplit("/", 1)[0] for rel in before
                        if rel.endswith("/" + SIDECAR_FILE) and rel not in after}
     removed = sorted(rel for rel in listing if rel not in after and (

@@ -41,7 +41,7 @@ from pathlib import Path
 from typing import Any
 
 from tsfreq.errors import OutputError
-from tsfreq.io import atomic_write_json, dir_mode, file_mode, output_errors
+from tsfreq.io import atomic_write_json, dir_mode, file_mode, output_errors, pid_alive
 
 LOCK_NAME = ".tsfreq.lock"
 JOURNAL_NAME = ".tsfreq-publish.json"
@@ -57,16 +57,6 @@ def fault_point(step: str) -> None:
 
 
 # --------------------------------------------------------------------------- lock
-
-
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
 
 
 def _read_holder(path: Path) -> dict[str, Any] | None:
@@ -134,7 +124,7 @@ def acquire_lock(out: Path, command: str = "build-manifest") -> OutLock:
                                       "(remove the file if none is)")
                 continue  # released meanwhile
             same_host = current.get("host") == socket.gethostname()
-            if same_host and isinstance(current.get("pid"), int) and not _pid_alive(current["pid"]):
+            if same_host and isinstance(current.get("pid"), int) and not pid_alive(current["pid"]):
                 stale = path.with_name(f"{LOCK_NAME}.stale-{os.getpid()}")
                 with contextlib.suppress(FileNotFoundError):
                     os.replace(path, stale)
@@ -166,7 +156,7 @@ def lock_holder(out: Path) -> dict[str, Any] | None:
     if current is None:
         return None
     if current.get("host") == socket.gethostname() and isinstance(current.get("pid"), int):
-        return current if _pid_alive(current["pid"]) else None
+        return current if pid_alive(current["pid"]) else None
     return current
 
 
