@@ -126,7 +126,7 @@ with timer.active():
 index = timer.record()
 timer = (CallTimer().wrap("tsfreq.manifests.builder", "_write_chunk", "chunk")
          .wrap("tsfreq.io", "PartitionWriter.write", "write")
-         .wrap("tsfreq.io", "PartitionWriter.close", "close")
+         .wrap("tsfreq.manifests.builder", "close_writers", "close")
          .wrap("tsfreq.manifests.builder", "_finish_partition", "finish"))
 with timer.active():
     start = time.perf_counter()

@@ -27,6 +27,7 @@ Run: python benchmarks/bench_waymo_index.py [--sequences 6] [--seconds 20] [--sh
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import shutil
 import sys
@@ -208,10 +209,14 @@ def main() -> None:
 
 
 def whole_commands(root: Path, scratch: Path, rounds: int, records: int) -> dict[str, Any]:
-    """``tsfreq index --dataset waymo --workers 1`` and ``2`` as whole processes, paired, plus start-up."""
+    """``tsfreq index --dataset waymo --workers 1``, ``2`` and ``auto`` (the default) as whole processes, paired.
+
+    ``auto`` must never be slower than the better of 1 and 2 (beyond noise): its ratio to
+    the best of the two is reported per round.
+    """
     env = child_env()
 
-    def index(workers: int) -> Callable[[], dict[str, Any]]:
+    def index(workers: int | str) -> Callable[[], dict[str, Any]]:
         def side() -> dict[str, Any]:
             out = scratch / f"w{workers}"
             try:
@@ -219,13 +224,17 @@ def whole_commands(root: Path, scratch: Path, rounds: int, records: int) -> dict
                                               "--workers", str(workers), "--json"), env=env)
             finally:
                 shutil.rmtree(out, ignore_errors=True)
-            return {**run.record(), "records_per_s": records / run.seconds}
+            chosen = next((n for n in json.loads(run.stdout).get("notes", []) if n.startswith("workers=auto")), None)
+            return {**run.record(), "records_per_s": records / run.seconds, "auto_choice": chosen}
         return side
 
     def startup() -> dict[str, Any]:
         return run_process(python_argv("import tsfreq.cli"), env=env).record()
 
-    runs = paired_rounds({"workers_1": index(1), "workers_2": index(2), "startup": startup}, rounds, log_stderr)
+    runs = paired_rounds({"workers_1": index(1), "workers_2": index(2), "workers_auto": index("auto"),
+                          "startup": startup}, rounds, log_stderr)
+    best = [{"records_per_s": max(a["records_per_s"], b["records_per_s"])}
+            for a, b in zip(runs["workers_1"], runs["workers_2"], strict=True)]
     return {
         "records": records,
         "rounds": rounds,
@@ -236,6 +245,9 @@ def whole_commands(root: Path, scratch: Path, rounds: int, records: int) -> dict
         "workers_1_peak_rss_mib": field_spread(runs["workers_1"], "peak_rss_mib", 1),
         "workers_2_peak_rss_mib": field_spread(runs["workers_2"], "peak_rss_mib", 1),
         "workers_2_over_1_records_per_s": paired_ratios(runs["workers_2"], runs["workers_1"], "records_per_s"),
+        "workers_auto_records_per_s": field_spread(runs["workers_auto"], "records_per_s", 1),
+        "workers_auto_choice": runs["workers_auto"][0].get("auto_choice"),
+        "workers_auto_over_best_records_per_s": paired_ratios(runs["workers_auto"], best, "records_per_s"),
         "startup_import_tsfreq_cli_s": field_spread(runs["startup"], "process_seconds"),
         "all_runs": runs,
     }
@@ -244,13 +256,16 @@ def whole_commands(root: Path, scratch: Path, rounds: int, records: int) -> dict
 def report_whole(sets: dict[str, dict[str, Any]]) -> None:
     print("whole commands (tsfreq index --dataset waymo, interpreter start to exit), median [min-max] of paired rounds")
     print(f"{'set':14}{'records':>8}{'1 worker rec/s':>24}{'2 workers rec/s':>24}{'2w / 1w':>20}{'peak RSS MiB 1w / 2w':>30}"
-          f"{'start-up s':>20}")
+          f"{'start-up s':>20}{'auto rec/s':>24}{'auto / best':>20}")
     for name, w in sets.items():
         rss = f"{w['workers_1_peak_rss_mib']['median']:.0f} / {w['workers_2_peak_rss_mib']['median']:.0f}"
         print(f"{name:14}{w['records']:>8}{fmt_spread(w['workers_1_records_per_s'], digits=0):>24}"
               f"{fmt_spread(w['workers_2_records_per_s'], digits=0):>24}"
               f"{fmt_spread(w['workers_2_over_1_records_per_s']):>20}{rss:>30}"
-              f"{fmt_spread(w['startup_import_tsfreq_cli_s']):>20}")
+              f"{fmt_spread(w['startup_import_tsfreq_cli_s']):>20}"
+              f"{fmt_spread(w['workers_auto_records_per_s'], digits=0):>24}"
+              f"{fmt_spread(w['workers_auto_over_best_records_per_s']):>20}")
+        print(f"{'':14}auto chose: {w['workers_auto_choice']}")
 
 
 def count_reads(root: Path) -> tuple[IndexResult, PreadCounter, int | None]:

@@ -752,9 +752,11 @@ def _pool_context() -> multiprocessing.context.BaseContext:
 POOL_START_S = 1.5
 """Cost of starting the worker pool (forkserver, this module preloaded), rounded up from ~1.2 s
 measured on the loaded 2-core development VM; results also travel back pickled."""
-RECORD_S = 2.5e-4
-"""Serial indexing time per record (header CRCs), rounded down from the 0.5-1 ms measured on the
-same VM: underestimating the serial time makes ``auto`` choose a pool only when it clearly pays."""
+RECORD_S = 5e-4
+"""Serial indexing time per record (header CRCs): the lower of the in-process rates measured on
+the idle 2-core VM (0.50 ms per small-JPEG record, 0.67 ms per realistic one; bench_waymo_index).
+With 2.5e-4, ``auto`` stayed serial on 7,917 records where 2 workers were 1.28x faster as whole
+commands; rounding down still makes ``auto`` choose a pool only when it clearly pays."""
 
 
 def auto_workers(tasks: list[ShardTask], cpus: int | None = None) -> tuple[int, int]:
