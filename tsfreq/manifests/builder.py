@@ -494,13 +494,13 @@ class TimelineSource:
                    tuple(roles) if roles else None, _folder=folder)
 
     def poses_for(self, chunk: pa.Table) -> pa.Table | None:
-        """The dense poses of ``chunk``'s scenes: all of them in memory, or from a stored file.
+        """The dense poses of ``chunk``'s scenes, read from the stored (or materialized) folder.
 
         The stored track is sorted by (scene_id, t_us), so a range filter on scene_id
         reads only the row groups that hold the chunk's scenes (Parquet statistics).
+        Builds read a materialized source (:meth:`materialize`), never an in-memory one.
         """
-        if self._folder is None:
-            return self.poses
+        assert self._folder is not None, "materialize() the source first"
         path = self._folder / "poses.parquet"
         if not path.is_file() or chunk.num_rows == 0:
             return None
@@ -515,11 +515,8 @@ class TimelineSource:
         return int(self.index_record["frames"])
 
     def chunks(self, max_frames: int) -> Iterator[pa.Table]:
-        """The whole timeline in chunks of whole scenes, in scene order."""
-        if self._table is not None:
-            yield from scene_chunks(self._table, max_frames)
-            return
-        assert self._folder is not None
+        """The whole timeline in chunks of whole scenes, in scene order (from the stored folder)."""
+        assert self._folder is not None, "materialize() the source first"
         pool = pa.default_memory_pool()
         for chunk in iter_scene_chunks_parquet(self._folder / "timeline.parquet", max_frames):
             yield chunk.cast(TIMELINE)
