@@ -79,3 +79,33 @@ def test_outputs_of_the_older_hash_are_named_as_such(tmp_path: Path) -> None:
     report = build_manifests(BuildOptions("pave", [2.0], out, models=["autovla"]))  # OUT's own: re-indexed
     assert any("re-indexing: content hashes v1" in n for n in report.notes), report.notes
     assert verify_hashes(out).ok
+
+
+def _edge_table() -> pa.Table:
+    """Every kind of value the hash canonicalises: NaN payloads and signs, nulls, narrow types, lists."""
+    nan_bits = np.array([0x7FF8000000000001, 0xFFF8000000000000, 0x7FF4000000000000], dtype=np.uint64)
+    f64 = np.r_[1.5, -0.0, nan_bits.view(np.float64), np.inf, 2.0, -3.5]
+    n = len(f64)
+    return pa.table({
+        "f64": pa.array(f64),
+        "f64_nulls": pa.array(f64, mask=np.arange(n) % 3 == 0),
+        "f32": pa.array(np.r_[1.5, np.nan, -2.0, 0.25, np.nan, 1e30, 3.0, 4.0].astype(np.float32)),
+        "i8": pa.array(np.arange(n, dtype=np.int8), mask=np.arange(n) % 2 == 0),
+        "i32": pa.array(np.arange(n, dtype=np.int32) * -7),
+        "u64": pa.array(np.arange(n, dtype=np.uint64) * (1 << 40)),
+        "ts": pa.array(np.arange(n).astype("datetime64[us]")),
+        "lists": pa.array([[1.0, float("nan")], None, [], [2.0], [3.0, 4.0, 5.0], None, [6.0], [float("nan")]]),
+        "s": pa.array(["a", None, "", "bc", "d", "e", None, "fgh"]),
+    })
+
+
+def test_the_v2_hash_of_edge_values_is_pinned() -> None:
+    """Digests computed by the first v2 implementation: a faster walk must not change one bit.
+
+    (The walk skips fill_null and copies where there are no nulls, NaNs or narrow types.)
+    """
+    table = _edge_table()
+    whole = "a69c342ab7ddccedefab5cb4304244405b054aa1cc3dc8133a34d41a679e3888"
+    assert content_hash(table) == whole
+    assert content_hash(pa.concat_tables([table.slice(0, 3), table.slice(3)])) == whole
+    assert content_hash(table.slice(2, 5)) == "dde5763d9f7051a5e8aa7dd51fb7f819965eb7b330bb280d8c6d5decaa1d2aa1"

@@ -1,3 +1,3 @@
-from tsfreq.cli import main
+from tsfreq.cli import run
 
-main()
+run()

@@ -8,6 +8,7 @@ themselves from ``tsfreq.commands.<name>`` modules (see :data:`COMMAND_MODULES`)
 
 from __future__ import annotations
 
+import contextlib
 import importlib
 import sys
 from contextlib import nullcontext
@@ -425,6 +426,72 @@ def _register_optional_commands() -> None:
 
 
 _register_optional_commands()
+
+
+def run() -> None:
+    """The console script (``tsfreq``, ``python -m tsfreq``): :func:`main` in a process of its own.
+
+    Two things only a process that is wholly the command may do, each worth 0.1-0.4 s a command
+    (measured on the 2-core VM):
+
+    - pyarrow imports pandas, where it is installed, the first time it builds an array from
+      NumPy (to check whether it was handed a pandas object): 0.25-0.4 s. No command hands
+      pyarrow pandas objects, so pyarrow is let decide once, with pandas hidden, that there is
+      none (``pyarrow_without_pandas``). pandas itself stays importable.
+    - after a command that returned normally (with any exit status), the process exits without
+      the interpreter's teardown of every module and object (0.1-0.3 s after indexing
+      trainval): output streams are flushed and ``atexit`` handlers run first, and the fast exit
+      is taken only when no other thread is alive; a traceback exits the ordinary way.
+    """
+    pyarrow_without_pandas()
+    try:
+        main()
+    except SystemExit as exc:
+        code = exc.code
+    else:
+        code = 0
+    if isinstance(code, str):  # sys.exit("message"): print it and exit 1, as Python does
+        print(code, file=sys.stderr)
+        code = 1
+    _fast_exit(0 if code is None else int(code))
+
+
+def pyarrow_without_pandas() -> None:
+    """Have pyarrow's pandas check run now with pandas hidden, so it never imports pandas later.
+
+    Only for a process that is wholly a tsfreq command (see :func:`run`): after it, pyarrow's
+    own ``to_pandas`` / ``from_pandas`` report pandas as missing in this process.
+    """
+    if "pandas" in sys.modules:
+        return
+    import pyarrow as pa
+
+    class HidePandas:
+        @staticmethod
+        def find_spec(name: str, path: Any = None, target: Any = None) -> None:
+            if name == "pandas" or name.startswith("pandas."):
+                raise ModuleNotFoundError("hidden while pyarrow checks for it", name=name)
+
+    finder = HidePandas()
+    sys.meta_path.insert(0, finder)
+    try:
+        pa.array([0])  # the first array built runs pyarrow's one-time pandas check
+    finally:
+        sys.meta_path.remove(finder)
+
+
+def _fast_exit(code: int) -> None:
+    import atexit
+    import os
+    import threading
+
+    if threading.active_count() > 1:  # a thread still running: let the interpreter join it
+        sys.exit(code)
+    atexit._run_exitfuncs()
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(OSError, ValueError):  # a closed pipe: nothing more can be said
+            stream.flush()
+    os._exit(code)
 
 
 def main() -> None:

@@ -56,14 +56,16 @@ def _update_array(digest: Any, array: pa.Array) -> None:
     if pa.types.is_dictionary(kind):
         _update_array(digest, array.cast(kind.value_type))
     elif pa.types.is_list(kind) or pa.types.is_large_list(kind) or pa.types.is_fixed_size_list(kind):
-        lengths = pc.fill_null(pc.list_value_length(array), 0).to_numpy(zero_copy_only=False)
-        digest.update(lengths.astype("<i8").tobytes())
+        lengths = pc.list_value_length(array)
+        digest.update(_int64_bytes(pc.fill_null(lengths, 0) if lengths.null_count else lengths))
         _update_array(digest, array.flatten())
     elif pa.types.is_struct(kind):
         for child in array.flatten():
             _update_array(digest, child)
     elif pa.types.is_string(kind) or pa.types.is_large_string(kind) or pa.types.is_binary(kind):
-        filled = pc.fill_null(array.cast(pa.large_binary()), b"")
+        filled = array.cast(pa.large_binary())
+        if filled.null_count:
+            filled = pc.fill_null(filled, b"")
         offset_buf, data_buf = filled.buffers()[1], filled.buffers()[2]
         offsets = np.frombuffer(offset_buf, dtype="<i8")[filled.offset : filled.offset + len(filled) + 1]
         digest.update((offsets - offsets[0]).astype("<i8").tobytes() if len(offsets) else b"")
@@ -72,16 +74,32 @@ def _update_array(digest: Any, array: pa.Array) -> None:
     elif pa.types.is_boolean(kind):
         digest.update(np.packbits(pc.fill_null(array, False).to_numpy(zero_copy_only=False)).tobytes())
     elif pa.types.is_floating(kind):
-        values = pc.fill_null(array, 0.0).to_numpy(zero_copy_only=False).astype("<f8")
-        values = np.where(np.isnan(values), np.nan, values)
-        digest.update(values.tobytes())
+        if array.null_count:
+            array = pc.fill_null(array, 0.0)
+        values = array.to_numpy(zero_copy_only=False).astype("<f8", copy=False)
+        if np.isnan(values).any():  # one canonical NaN
+            values = np.where(np.isnan(values), np.nan, values)
+        digest.update(_contiguous(values))
     elif pa.types.is_integer(kind) or pa.types.is_temporal(kind):
-        values = pc.fill_null(array.cast(pa.int64()), 0).to_numpy(zero_copy_only=False)
-        digest.update(values.astype("<i8").tobytes())
+        digest.update(_int64_bytes(array))
     elif pa.types.is_null(kind):
         digest.update(len(array).to_bytes(8, "little"))
     else:
         raise TypeError(f"content_hash: unsupported column type {kind}")
+
+
+def _int64_bytes(array: pa.Array) -> memoryview:
+    """An integer or temporal array as little-endian int64 values, nulls as 0 (no copy where it is one)."""
+    if array.type != pa.int64():
+        array = array.cast(pa.int64())
+    if array.null_count:
+        array = pc.fill_null(array, 0)
+    return _contiguous(array.to_numpy(zero_copy_only=False).astype("<i8", copy=False))
+
+
+def _contiguous(values: np.ndarray) -> memoryview:
+    """The bytes of a 1-d array, as a view where it is contiguous (what the digest reads)."""
+    return memoryview(np.ascontiguousarray(values).data).cast("B")
 
 
 def _header(digest: Any, schema: pa.Schema, num_rows: int) -> None:

@@ -500,20 +500,19 @@ MAX_IMAGE_SIDE = 65_535
 
 def _check_values(table: pa.Table, path: Path, name: str) -> None:
     """Range checks of one scanned table: timestamps, image sizes, unique record tokens."""
-    checks: list[tuple[str, pa.ChunkedArray, str]] = []
+    # NumPy (nulls read as NaN and fail no test): cheaper than pyarrow.compute's masks here
+    checks: list[tuple[str, np.ndarray, str]] = []
     if name in ("sample_data", "ego_pose"):
-        t = table["timestamp"]
-        checks.append(("timestamp", pc.or_(pc.less(t, 0), pc.greater_equal(t, MAX_TIMESTAMP_US)),
-                       f"outside [0, {MAX_TIMESTAMP_US}) microseconds"))
+        t = table["timestamp"].to_numpy()
+        checks.append(("timestamp", (t < 0) | (t >= MAX_TIMESTAMP_US), f"outside [0, {MAX_TIMESTAMP_US}) microseconds"))
     if name == "sample_data":
-        camera = pc.is_valid(table["token"])
+        camera = table["token"].is_valid().to_numpy(zero_copy_only=False)
         for column in ("width", "height"):
-            side = table[column]
-            bad = pc.and_(camera, pc.or_(pc.less_equal(side, 0), pc.greater(side, MAX_IMAGE_SIDE)))
-            checks.append((column, pc.fill_null(bad, False), f"outside [1, {MAX_IMAGE_SIDE}] pixels"))
+            side = table[column].to_numpy()
+            checks.append((column, camera & ((side <= 0) | (side > MAX_IMAGE_SIDE)), f"outside [1, {MAX_IMAGE_SIDE}] pixels"))
     for column, bad, problem in checks:
-        if pc.any(bad).as_py():
-            row = int(pc.indices_nonzero(bad.combine_chunks()).to_numpy()[0])
+        if bad.any():
+            row = int(np.flatnonzero(bad)[0])
             record = _record_at(path, name, row)
             raise InputError(
                 f"{path}: record {record.get('token')!r} has {column} {record.get(column)!r}, {problem}"
