@@ -517,18 +517,25 @@ def _check_values(table: pa.Table, path: Path, name: str) -> None:
             raise InputError(
                 f"{path}: record {record.get('token')!r} has {column} {record.get(column)!r}, {problem}"
             )
-    if name == "sample_data":  # every record's token, by its 64-bit hash; a shared hash is checked exactly
-        hashes = pl.Series(table["token_hash"])
-        repeated = hashes.is_duplicated()  # a hash table pass, no sort
-        if repeated.any():
-            rows = repeated.arg_true()
-            groups: dict[int, list[int]] = {}
-            for row in rows.to_list():
-                groups.setdefault(int(hashes[row]), []).append(row)
-            for members in list(groups.values())[:16]:
-                first, second = (_record_at(path, name, members[k]).get("token") for k in (0, 1))
-                if first == second and first is not None:
-                    raise InputError(f"{path}: token {first!r} is used by more than one record")
+
+
+def _check_unique_tokens(table: pa.Table, path: Path) -> None:
+    """Every sample_data record's token, by its 64-bit hash; a shared hash is checked exactly.
+
+    Run beside the joins rather than in the scan (it is 0.2 s at trainval scale), and
+    reported before any join error, as if it were part of the scan.
+    """
+    hashes = pl.Series(table["token_hash"])
+    repeated = hashes.is_duplicated()  # a hash table pass, no sort
+    if not repeated.any():
+        return
+    groups: dict[int, list[int]] = {}
+    for row in repeated.arg_true().to_list():
+        groups.setdefault(int(hashes[row]), []).append(row)
+    for members in list(groups.values())[:16]:
+        first, second = (_record_at(path, "sample_data", members[k]).get("token") for k in (0, 1))
+        if first == second and first is not None:
+            raise InputError(f"{path}: token {first!r} is used by more than one record")
 
 
 def _record_at(path: Path, table: str, row: int) -> dict[str, Any]:
@@ -765,9 +772,18 @@ def _resolve_records(inputs: _Inputs) -> _Records:
     rank = names.rank("ordinal").cast(pl.Int64).to_numpy() - 1  # scene row -> index in scene_names
     sample_scene_row = _join(inputs.sample, "scene_token", "sample", scene_table, "scene", paths)
 
-    cs_row = _join(sd, "calibrated_sensor_key", "sample_data", cs, "calibrated_sensor", paths)
-    sample_row = _join(sd, "sample_key", "sample_data", inputs.sample, "sample", paths)
-    ego_row = _join(sd, "ego_pose_key", "sample_data", inputs.ego_pose, "ego_pose", paths)
+    # the ego-pose join (two big tables: most of the time here) and the token check run beside
+    # the others; a repeated token is still reported before any dangling reference
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        ego = pool.submit(_join, sd, "ego_pose_key", "sample_data", inputs.ego_pose, "ego_pose", paths)
+        try:
+            cs_row = _join(sd, "calibrated_sensor_key", "sample_data", cs, "calibrated_sensor", paths)
+            sample_row = _join(sd, "sample_key", "sample_data", inputs.sample, "sample", paths)
+        except BaseException:
+            _check_unique_tokens(sd, paths["sample_data"])
+            raise
+        _check_unique_tokens(sd, paths["sample_data"])
+        ego_row = ego.result()
 
     scene = rank[sample_scene_row][sample_row]
     t = sd["timestamp"].to_numpy()
