@@ -20,7 +20,6 @@ in :meth:`Adapter.index`:
 from __future__ import annotations
 
 import hashlib
-import os
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -193,25 +192,19 @@ def file_digest(path: Path) -> str:
 
     For input fingerprints, where the hash only has to notice a change. BLAKE3 costs about a
     third of SHA-256's CPU time (measured: 0.54 s against 1.46 s for 1.35 GB), which matters
-    because the nuScenes adapter hashes 2 GB of JSON beside its scans on the same cores; it
-    hashes a memory map of the file, which spares the kernel copying the bytes out (0.4 s
-    against 0.66 s of CPU for 1.35 GB from the page cache). SHA-256 reads 4 MiB blocks into
-    one reused buffer. Both release the GIL while hashing.
+    because the nuScenes adapter hashes 2 GB of JSON beside its scans on the same cores. The
+    file is read in 4 MiB blocks into one reused buffer rather than memory-mapped: a map is a
+    little cheaper (0.4 s against 0.66 s of CPU for 1.35 GB from the page cache) but every
+    page it touches counts in the process's resident memory, which made hashing trainval's
+    sample_data.json the peak of the whole index (+1.35 GB). Both hashes release the GIL.
     """
-    if digest_name() == "blake3":
-        import blake3
-
-        digest = blake3.blake3()
-        if os.path.getsize(path):  # an empty file cannot be mapped
-            digest.update_mmap(path)
-        return str(digest.hexdigest())
-    sha = hashlib.sha256()
+    digest = new_digest()
     buffer = bytearray(1 << 22)
     view = memoryview(buffer)
     with open(path, "rb", buffering=0) as handle:
         while count := handle.readinto(buffer):
-            sha.update(view[:count])
-    return sha.hexdigest()
+            digest.update(view[:count])
+    return str(digest.hexdigest())
 
 
 _EGO_COLUMNS = ("speed", "vx", "vy", "ax", "ay", "x", "y", "yaw")
