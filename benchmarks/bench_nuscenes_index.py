@@ -162,10 +162,16 @@ def child_floor(root: Path) -> dict[str, Any]:
 
 
 def child_breakdown(root: Path, out: Path) -> dict[str, Any]:
-    """The ``tsfreq index`` command in this process, its phases timed by wrapping library functions."""
+    """The ``tsfreq index`` command in this process, its phases timed by wrapping library functions.
+
+    As the console script does (``tsfreq.cli.run``), pyarrow is kept from importing pandas;
+    this process then exits the ordinary way (with teardown), which the timed command skips.
+    """
     start = time.perf_counter()
-    import tsfreq.adapters.nuscenes
     import tsfreq.cli
+
+    tsfreq.cli.pyarrow_without_pandas()
+    import tsfreq.adapters.nuscenes
     import tsfreq.hashing
     import tsfreq.io
     import tsfreq.timeline
