@@ -109,3 +109,39 @@ def test_the_v2_hash_of_edge_values_is_pinned() -> None:
     assert content_hash(table) == whole
     assert content_hash(pa.concat_tables([table.slice(0, 3), table.slice(3)])) == whole
     assert content_hash(table.slice(2, 5)) == "dde5763d9f7051a5e8aa7dd51fb7f819965eb7b330bb280d8c6d5decaa1d2aa1"
+
+
+def _more_edge_table() -> pa.Table:
+    """The walk's fast paths (no nulls, no NaN, wide and narrow types) and the other kinds it accepts."""
+    n = 6
+    return pa.table({
+        "f64": pa.array(np.linspace(-1.5, 2.5, n)),
+        "f32": pa.array(np.linspace(0.25, 3.0, n).astype(np.float32)),
+        "f16": pa.array(np.linspace(0.5, 2.0, n).astype(np.float16)),
+        "u8": pa.array(np.arange(n, dtype=np.uint8) * 40),
+        "i64_big": pa.array(np.array([2**62, -(2**62), 0, 1, -1, 2**40], dtype=np.int64)),
+        "lists": pa.array([[1.0], [2.0, 3.0], [], [4.0], [5.0, 6.0, 7.0], [8.0]]),
+        "nested": pa.array([[[1, 2]], [[3], []], [], [[4]], [[5, 6, 7]], [[8], [9]]], pa.list_(pa.list_(pa.int32()))),
+        "large_list": pa.array([[1], [2, 3], [], [4], [5], [6]], pa.large_list(pa.int16())),
+        "fixed": pa.array([[1.0, 2.0]] * n, pa.list_(pa.float64(), 2)),
+        "s": pa.array(["a", "bb", "", "ccc", "d", "ee"]),
+        "large_s": pa.array(["x", None, "yz", "", "w", "v"], pa.large_string()),
+        "bin": pa.array([b"\x00", b"\xff\x01", b"", None, b"ab", b"c"], pa.binary()),
+        "flag": pa.array([True, False, None, True, True, False]),
+        "flag_full": pa.array([True, False, False, True, True, False]),
+        "struct": pa.array([{"a": 1, "b": "x"}, None, {"a": None, "b": "y"}, {"a": 4, "b": None}, {"a": 5, "b": "z"},
+                            {"a": 6, "b": "w"}], pa.struct([("a", pa.int32()), ("b", pa.string())])),
+        "dict": pa.array(["p", "q", "p", None, "r", "q"]).dictionary_encode(),
+        "nothing": pa.nulls(n),
+        "duration": pa.array(np.arange(n) * 1000, pa.duration("ms")),
+    })
+
+
+def test_the_v2_hash_of_fast_path_and_other_kinds_is_pinned() -> None:
+    """Digests computed by the first v2 implementation, for columns without nulls or NaN (where the
+    walk now skips its copies) and for every other kind of column it accepts."""
+    table = _more_edge_table()
+    whole = "5d2ac60ea20230e6d4d4344d17c24cb6fbe96d21a821a86801b86963d46e9d9e"
+    assert content_hash(table) == whole
+    assert content_hash(pa.concat_tables([table.slice(0, 2), table.slice(2)])) == whole
+    assert content_hash(table.slice(1, 3)) == "a183eb1cf0b50fd87b388ccd5eb36a8e0a14647b066ea95bc132178c903e56ee"

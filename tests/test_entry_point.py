@@ -14,6 +14,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 REPO = Path(__file__).resolve().parents[1]
 
 # records at exit whether pandas was imported; argv[1:] are the command's arguments
@@ -26,11 +28,17 @@ HARNESS = (
 )
 
 
+def _env(mark: Path) -> dict[str, str]:
+    """The child's environment, with Python's own stdout buffering (CI often sets PYTHONUNBUFFERED)."""
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONUNBUFFERED"}
+    env["TSFREQ_TEST_MARK"] = str(mark)
+    return env
+
+
 def _run(tmp_path: Path, *args: str) -> tuple[subprocess.CompletedProcess[str], str | None]:
     mark = tmp_path / "atexit.txt"
-    env = {**os.environ, "TSFREQ_TEST_MARK": str(mark)}
     done = subprocess.run([sys.executable, "-c", HARNESS, *args], capture_output=True, text=True, cwd=REPO,
-                          env=env, timeout=600)
+                          env=_env(mark), timeout=600)
     return done, mark.read_text() if mark.is_file() else None
 
 
@@ -71,3 +79,38 @@ def test_pandas_stays_importable_after_the_check() -> None:
 def test_python_dash_m_and_the_console_script_use_the_fast_entry() -> None:
     assert (REPO / "tsfreq" / "__main__.py").read_text().strip().endswith("run()")
     assert 'tsfreq = "tsfreq.cli:run"' in (REPO / "pyproject.toml").read_text()
+
+
+@pytest.mark.skipif(not Path("/dev/full").exists(), reason="needs /dev/full")
+def test_output_that_cannot_be_written_is_an_error(tmp_path: Path) -> None:
+    """`tsfreq ... --json > file` on a full disk must not exit 0 with the output lost."""
+    from tsfreq.sample_data import bundled_root
+
+    mark = tmp_path / "atexit.txt"
+    with open("/dev/full", "w") as full:
+        done = subprocess.run([sys.executable, "-c", HARNESS, "index", "--dataset", "nuscenes", "--root",
+                               str(bundled_root("nuscenes")), "--out", str(tmp_path / "out"), "--json"],
+                              stdout=full, stderr=subprocess.PIPE, text=True, cwd=REPO, env=_env(mark), timeout=600)
+    assert done.returncode != 0
+    assert "could not write" in done.stderr
+
+
+@pytest.mark.parametrize(("code", "status"), [(None, 0), (0, 0), (2, 2), (256 + 3, 3), (-1, 255), ("bad", 1),
+                                               (2.5, 1), ([1], 1)])
+def test_exit_status_is_pythons(code: object, status: int) -> None:
+    from tsfreq.cli import _exit_status
+
+    assert _exit_status(code) == status
+
+
+def test_pyarrow_takes_pandas_objects_for_plain_sequences_after_the_check() -> None:
+    """What hiding pandas from pyarrow changes, pinned (no tsfreq command hands pyarrow pandas objects)."""
+    pytest.importorskip("pandas")
+    code = ("from tsfreq.cli import pyarrow_without_pandas\npyarrow_without_pandas()\n"
+            "import pandas, pyarrow, math\n"
+            "a = pyarrow.array(pandas.Series([1.0, float('nan')]))\n"
+            "t = pyarrow.Table.from_pandas(pandas.DataFrame({'x': [1, 2]}))\n"
+            "print(a.null_count, math.isnan(a[1].as_py()), t.num_rows, len(t.to_pandas()))\n")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.split() == ["0", "True", "2", "2"]

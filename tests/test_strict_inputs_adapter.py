@@ -318,6 +318,33 @@ def test_nuscenes_malformed_inputs_are_named(nu: Path, case: str) -> None:
         index_dataset("nuscenes", nu)
 
 
+SECOND_FAULTS = {  # a fault found after the sample_data scan: by the ego_pose scan or by a join
+    "ego_pose_short_translation": ("ego_pose", _each("translation", [1.0, 2.0], slice(2, 3))),
+    "sample_dangling_scene": ("sample", _each("scene_token", "f" * 32, slice(0, 1))),
+    "calibrated_sensor_dangling_sensor": ("calibrated_sensor", _each("sensor_token", "e" * 32, slice(0, 1))),
+    "scene_name_twice": ("scene", lambda r: r[1].__setitem__("name", r[0]["name"])),
+    "sample_data_dangling_ego_pose": ("sample_data", _each("ego_pose_token", "d" * 32, slice(7, 8))),
+}
+
+
+@pytest.mark.parametrize("second", sorted(SECOND_FAULTS))
+def test_a_repeated_sample_data_token_is_reported_before_later_faults(nu: Path, second: str) -> None:
+    """The token check runs beside the ego_pose scan and the joins; its error still comes first."""
+    edit_nu(nu, "sample_data", lambda r: r[5].__setitem__("token", r[0]["token"]))
+    table, edit = SECOND_FAULTS[second]
+    edit_nu(nu, table, edit)
+    with pytest.raises(InputError, match=r"sample_data\.json: token '[0-9a-f]{32}' is used by more than one record"):
+        index_dataset("nuscenes", nu)
+
+
+@pytest.mark.parametrize("second", sorted(SECOND_FAULTS))
+def test_each_later_fault_alone_is_named(nu: Path, second: str) -> None:
+    table, edit = SECOND_FAULTS[second]
+    edit_nu(nu, table, edit)
+    with pytest.raises(InputError, match=rf"{table}\.json"):
+        index_dataset("nuscenes", nu)
+
+
 def test_nuscenes_nonfinite_can_messages_are_counted_not_used(nu: Path) -> None:
     clean = index_dataset("nuscenes", nu)
     path = sorted((nu / "can_bus").glob("*_pose.json"))[0]

@@ -440,8 +440,10 @@ def run() -> None:
       none (``pyarrow_without_pandas``). pandas itself stays importable.
     - after a command that returned normally (with any exit status), the process exits without
       the interpreter's teardown of every module and object (0.1-0.3 s after indexing
-      trainval): output streams are flushed and ``atexit`` handlers run first, and the fast exit
-      is taken only when no other thread is alive; a traceback exits the ordinary way.
+      trainval): ``atexit`` handlers run and the output streams (Python's and C's) are flushed
+      first, and the fast exit is taken only when no other thread is alive; a traceback exits
+      the ordinary way. Output that cannot be written (a full disk, a closed pipe) is an error
+      and exit status 120, as at Python's own exit.
     """
     pyarrow_without_pandas()
     try:
@@ -450,17 +452,28 @@ def run() -> None:
         code = exc.code
     else:
         code = 0
-    if isinstance(code, str):  # sys.exit("message"): print it and exit 1, as Python does
+    _fast_exit(_exit_status(code))
+
+
+def _exit_status(code: object) -> int:
+    """The process status for ``sys.exit(code)``, as Python computes it (None 0, an int its low byte,
+    anything else printed to stderr and 1)."""
+    if code is None:
+        return 0
+    if isinstance(code, int):
+        return code & 0xFF
+    with contextlib.suppress(OSError, ValueError):
         print(code, file=sys.stderr)
-        code = 1
-    _fast_exit(0 if code is None else int(code))
+    return 1
 
 
 def pyarrow_without_pandas() -> None:
     """Have pyarrow's pandas check run now with pandas hidden, so it never imports pandas later.
 
-    Only for a process that is wholly a tsfreq command (see :func:`run`): after it, pyarrow's
-    own ``to_pandas`` / ``from_pandas`` report pandas as missing in this process.
+    Only for a process that is wholly a tsfreq command (see :func:`run`). Afterwards pyarrow
+    takes a pandas object handed to ``pa.array`` for a plain sequence (NaN stays NaN rather
+    than null, a categorical becomes strings; tests/test_entry_point.py pins this);
+    ``to_pandas``, ``Table.from_pandas``, Polars' and DuckDB's pandas conversions still work.
     """
     if "pandas" in sys.modules:
         return
@@ -488,9 +501,20 @@ def _fast_exit(code: int) -> None:
     if threading.active_count() > 1:  # a thread still running: let the interpreter join it
         sys.exit(code)
     atexit._run_exitfuncs()
+    lost = False
     for stream in (sys.stdout, sys.stderr):
-        with contextlib.suppress(OSError, ValueError):  # a closed pipe: nothing more can be said
+        try:
             stream.flush()
+        except (OSError, ValueError):  # a full disk, a closed pipe: the output is lost
+            lost = lost or stream is sys.stdout
+    with contextlib.suppress(OSError, AttributeError, TypeError):  # no C library by that name (Windows)
+        import ctypes
+
+        ctypes.CDLL(None).fflush(None)  # C stdio buffers of extension modules
+    if lost:
+        with contextlib.suppress(OSError, ValueError):
+            os.write(2, b"tsfreq: could not write all of the output (standard output)\n")
+        code = code or 120
     os._exit(code)
 
 

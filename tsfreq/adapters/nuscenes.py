@@ -55,7 +55,7 @@ import ctypes
 import os
 import sys
 from collections.abc import Iterator
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, ClassVar
@@ -285,11 +285,9 @@ def _prctl() -> Any:
 
 def _read(found: _Found, options: IndexOptions, settings: NuScenesOptions, skip: Skips) -> Frames:
     try:
-        inputs = _read_inputs(found, hashed=True)
-        records = _resolve_records(inputs)
+        inputs, records = _inputs_and_records(found, hashed=True)
     except _HashCollision:  # two distinct tokens share a 64-bit hash: join on the strings instead
-        inputs = _read_inputs(found, hashed=False)
-        records = _resolve_records(inputs)
+        inputs, records = _inputs_and_records(found, hashed=False)
     _trim_heap()  # the scans' buffers
     skipped: dict[str, int] = {}
     pose_skipped: dict[str, int] = {}
@@ -374,16 +372,33 @@ def _version_folder(root: Path, version: str | None) -> Path:
     return found[0]
 
 
-def _read_inputs(found: _Found, hashed: bool) -> _Inputs:
+def _inputs_and_records(found: _Found, hashed: bool) -> tuple[_Inputs, _Records]:
+    """Read and resolve. sample_data's token-uniqueness check runs beside the ego_pose scan and the
+    joins, off the read's long pole (0.2 s at trainval scale), and a repeated token is reported
+    before any error those raise, in the order of the checks when it ran inside the scan."""
+    with ThreadPoolExecutor(max_workers=1) as checks:
+        inputs, token_check = _read_inputs(found, hashed, checks)
+        try:
+            records = _resolve_records(inputs)
+        except BaseException:
+            token_check.result()
+            raise
+        token_check.result()
+    return inputs, records
+
+
+def _read_inputs(found: _Found, hashed: bool, checks: ThreadPoolExecutor) -> tuple[_Inputs, Future[None]]:
     """All inputs; the two big scans run concurrently with the hashes, small tables and CAN files."""
     small = _connect()  # one instance for the small tables and CAN (opening one costs 20-50 ms)
     try:
-        return _read_all(found, hashed, small)
+        return _read_all(found, hashed, small, checks)
     finally:
         small.close()
 
 
-def _read_all(found: _Found, hashed: bool, small: duckdb.DuckDBPyConnection) -> _Inputs:
+def _read_all(
+    found: _Found, hashed: bool, small: duckdb.DuckDBPyConnection, checks: ThreadPoolExecutor
+) -> tuple[_Inputs, Future[None]]:
     root, folder, paths, can_files = found.root, found.folder, found.paths, found.can_files
     sensor = _scan(paths["sensor"], "sensor", hashed, con=small)
     calibrated_sensor = _scan(paths["calibrated_sensor"], "calibrated_sensor", hashed, con=small)
@@ -403,17 +418,25 @@ def _read_all(found: _Found, hashed: bool, small: duckdb.DuckDBPyConnection) -> 
         sample = _scan(paths["sample"], "sample", hashed, con=small)
         can = _read_can(can_files, small)
         hashes = {path: future.result() for path, future in digests.items()}
-        return _Inputs(
+        sample_data_table = sample_data.result()
+        token_check = checks.submit(_check_unique_tokens, sample_data_table, paths["sample_data"])
+        try:
+            ego_pose_table = ego_pose.result()
+        except BaseException:
+            token_check.result()  # a repeated sample_data token is reported first
+            raise
+        inputs = _Inputs(
             sensor=sensor,
             calibrated_sensor=calibrated_sensor,
             scene=scene,
             sample=sample,
-            sample_data=sample_data.result(),
-            ego_pose=ego_pose.result(),
+            sample_data=sample_data_table,
+            ego_pose=ego_pose_table,
             can=can,
             fingerprint=_fingerprint(root, folder, paths, can_files, hashes),
             paths=paths,
         )
+        return inputs, token_check
 
 
 def _connect(threads: int = 2) -> duckdb.DuckDBPyConnection:
@@ -522,8 +545,7 @@ def _check_values(table: pa.Table, path: Path, name: str) -> None:
 def _check_unique_tokens(table: pa.Table, path: Path) -> None:
     """Every sample_data record's token, by its 64-bit hash; a shared hash is checked exactly.
 
-    Run beside the joins rather than in the scan (it is 0.2 s at trainval scale), and
-    reported before any join error, as if it were part of the scan.
+    Run beside the ego_pose scan and the joins (see :func:`_inputs_and_records`).
     """
     hashes = pl.Series(table["token_hash"])
     repeated = hashes.is_duplicated()  # a hash table pass, no sort
@@ -772,17 +794,11 @@ def _resolve_records(inputs: _Inputs) -> _Records:
     rank = names.rank("ordinal").cast(pl.Int64).to_numpy() - 1  # scene row -> index in scene_names
     sample_scene_row = _join(inputs.sample, "scene_token", "sample", scene_table, "scene", paths)
 
-    # the ego-pose join (two big tables: most of the time here) and the token check run beside
-    # the others; a repeated token is still reported before any dangling reference
+    # the ego-pose join (two big tables: most of the time here) runs beside the other two
     with ThreadPoolExecutor(max_workers=1) as pool:
         ego = pool.submit(_join, sd, "ego_pose_key", "sample_data", inputs.ego_pose, "ego_pose", paths)
-        try:
-            cs_row = _join(sd, "calibrated_sensor_key", "sample_data", cs, "calibrated_sensor", paths)
-            sample_row = _join(sd, "sample_key", "sample_data", inputs.sample, "sample", paths)
-        except BaseException:
-            _check_unique_tokens(sd, paths["sample_data"])
-            raise
-        _check_unique_tokens(sd, paths["sample_data"])
+        cs_row = _join(sd, "calibrated_sensor_key", "sample_data", cs, "calibrated_sensor", paths)
+        sample_row = _join(sd, "sample_key", "sample_data", inputs.sample, "sample", paths)
         ego_row = ego.result()
 
     scene = rank[sample_scene_row][sample_row]
