@@ -396,6 +396,16 @@ def encode_phase(build_out: Path, work: Path, rounds: int, threads: int) -> dict
 # --------------------------------------------------------------------------- main
 
 
+def _print_comparison(heading: str, result: dict[str, Any]) -> None:
+    """Serial against threaded encoding: each side's seconds, the paired ratios, identical outputs."""
+    print(f"\n{heading}")
+    for name, s in result["seconds"].items():
+        print(f"  {name:<24} {fmt_spread(s, ' s')}")
+    print(f"  threaded / serial {fmt_spread(result['threaded_over_serial'])}, threaded + close_writers / "
+          f"serial {fmt_spread(result['threaded_close_writers_over_serial'])}; identical outputs: "
+          f"{result['identical_outputs']}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--work", type=Path, default=Path("/tmp/tsfreq-bench-codec"))
@@ -483,21 +493,11 @@ def main() -> None:
     phase_build = work / ("sample-nuscenes" if args.quick else "nuscenes-85")
     phase = encode_phase(phase_build, work, args.phase_rounds, args.threads) if args.phase_rounds else None
     if phase is not None:
-        print(f"\nencode phase alone ({phase['files']} files, {phase['rows']} rows, in process):")
-        for name, s in phase["seconds"].items():
-            print(f"  {name:<24} {fmt_spread(s, ' s')}")
-        print(f"  threaded / serial {fmt_spread(phase['threaded_over_serial'])}, threaded + close_writers / "
-              f"serial {fmt_spread(phase['threaded_close_writers_over_serial'])}; identical outputs: "
-              f"{phase['identical_outputs']}")
+        _print_comparison(f"encode phase alone ({phase['files']} files, {phase['rows']} rows, in process):", phase)
 
     comparison = compare_builds(timeline, work, args.build_rounds, args.threads) if args.build_rounds else None
     if comparison is not None:
-        print(f"\nwhole command: {comparison['command']}")
-        for name, s in comparison["seconds"].items():
-            print(f"  {name:<24} {fmt_spread(s, ' s')}")
-        print(f"  threaded / serial {fmt_spread(comparison['threaded_over_serial'])}, threaded + close_writers / "
-              f"serial {fmt_spread(comparison['threaded_close_writers_over_serial'])}; identical outputs: "
-              f"{comparison['identical_outputs']}")
+        _print_comparison(f"whole command: {comparison['command']}", comparison)
         print(f"  serial, {current} / serial, {BEFORE} (the codec before): "
               f"{fmt_spread(comparison['serial_over_serial_before_codec'])}; Parquet MB "
               f"{comparison['parquet_bytes']['serial'] / 1e6:.1f} against "

@@ -77,8 +77,9 @@ def _update_array(digest: Any, array: pa.Array) -> None:
         if array.null_count:
             array = pc.fill_null(array, 0.0)
         values = array.to_numpy(zero_copy_only=False).astype("<f8", copy=False)
-        if np.isnan(values).any():  # one canonical NaN
-            values = np.where(np.isnan(values), np.nan, values)
+        nan = np.isnan(values)
+        if nan.any():  # one canonical NaN
+            values = np.where(nan, np.nan, values)
         digest.update(_contiguous(values))
     elif pa.types.is_integer(kind) or pa.types.is_temporal(kind):
         digest.update(_int64_bytes(array))

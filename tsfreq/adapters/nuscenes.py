@@ -522,7 +522,7 @@ MAX_IMAGE_SIDE = 65_535
 
 
 def _check_values(table: pa.Table, path: Path, name: str) -> None:
-    """Range checks of one scanned table: timestamps, image sizes, unique record tokens."""
+    """Range checks of one scanned table: timestamps and image sizes (tokens: :func:`_check_unique_tokens`)."""
     # NumPy (nulls read as NaN and fail no test): cheaper than pyarrow.compute's masks here
     checks: list[tuple[str, np.ndarray, str]] = []
     if name in ("sample_data", "ego_pose"):
