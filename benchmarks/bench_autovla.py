@@ -71,9 +71,9 @@ def _codebook_figures(out: Path, rounds: int) -> tuple[dict[str, Any], Path, str
 def _sft_rates(out: Path, codebook: Path, digest: str, steps: int, warmup: int, rounds: int) -> dict[str, Any]:
     from torch.utils.data import DataLoader
 
-    from tsfreq.training import registry
     from tsfreq.training.autovla import PRESETS
-    from tsfreq.training.datasets import ManifestDataset
+    from tsfreq.training.data.datasets import ManifestDataset
+    from tsfreq.training.harness import registry
 
     spec = registry.get("autovla")
     params = {**PRESETS["cpu"], "codebook": str(codebook), "codebook_hash": digest[:16]}

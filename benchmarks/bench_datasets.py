@@ -70,7 +70,7 @@ from tsfreq.manifests.layout import (
     partition_out,
     partition_path,
 )
-from tsfreq.training.buffers import DEFAULT_MAX_SLOTS
+from tsfreq.training.data.buffers import DEFAULT_MAX_SLOTS
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 WAYMO_RECORD = SHARED / "data" / "waymo" / "pvps_data_one_frame.tfrecord"
@@ -158,7 +158,7 @@ def rate(run: Callable[[], int]) -> float:
 
 def bare_loops(blobs: list[bytes], reduction: int) -> dict[str, Callable[[], int]]:
     """Decode loops over in-memory JPEG bytes: simplejpeg (if installed) and OpenCV, at 1/reduction."""
-    from tsfreq.training.frames import jpeg_size
+    from tsfreq.training.data.frames import jpeg_size
 
     sizes = [jpeg_size(b) for b in blobs]
     loops: dict[str, Callable[[], int]] = {}
@@ -200,7 +200,7 @@ def ring_loop(blobs: list[bytes], reduction: int, batch_frames: int, buffers: in
         import simplejpeg
     except ImportError:
         return None
-    from tsfreq.training.frames import jpeg_size
+    from tsfreq.training.data.frames import jpeg_size
 
     sizes = [jpeg_size(b) for b in blobs]
     shapes = [(math.ceil(h / reduction), math.ceil(w / reduction), 3) for w, h in sizes]
@@ -234,7 +234,7 @@ class DatasetEpoch:
                  batch: int, reuse: int) -> None:
         from torch.utils.data import DataLoader
 
-        from tsfreq.training.datasets import ManifestDataset, collate
+        from tsfreq.training.data.datasets import ManifestDataset, collate
 
         ds = ManifestDataset(partition, root, spec=spec, image_dtype=image_dtype, decoder=decoder,
                              reuse_buffers=reuse)
@@ -353,8 +353,8 @@ def throughput(name: str, partition: Path, root: Path, blobs: list[bytes], repea
     configuration's ratio is the median over rounds of its rate over that bare rate (with
     the interquartile range of those ratios).
     """
-    from tsfreq.training.frames import ImageSpec
-    from tsfreq.training.samples import IMAGE_SPECS
+    from tsfreq.training.data.frames import ImageSpec
+    from tsfreq.training.data.samples import IMAGE_SPECS
 
     original_rows = _rows(partition)
     frames_per_anchor = max(1, len(blobs) // max(1, original_rows))
@@ -427,7 +427,7 @@ def _rows(partition: Path) -> int:
 def waymo_source(tmp: Path, anchors: int) -> tuple[Path, Path, list[bytes]] | None:
     if not WAYMO_RECORD.is_file():
         return None
-    from tsfreq.training.frames import jpeg_size
+    from tsfreq.training.data.frames import jpeg_size
 
     data = WAYMO_RECORD.read_bytes()
     ranges = waymo_jpeg_ranges(WAYMO_RECORD)
@@ -456,7 +456,7 @@ def pave_manifests(tmp: Path, root: Path | None = None, name: str = "pave",
 
 def pave_source(out: Path, root: Path | None = None) -> tuple[Path, Path, list[bytes]]:
     from tsfreq.sample_data import bundled_root
-    from tsfreq.training.anchors import AnchorTable, open_partition
+    from tsfreq.training.data.anchors import AnchorTable, open_partition
 
     root = root or bundled_root("pave")
     part = out / partition_path("pave", "e2edriver", "train", 10.0)
@@ -498,9 +498,9 @@ def cache_rates(out: Path) -> list[dict[str, Any]]:
     earlier one in the epoch. Streaming order is the IterableManifestDataset's (row groups
     in order through a 16-anchor shuffle buffer).
     """
-    from tsfreq.training.anchors import AnchorTable, open_partition
-    from tsfreq.training.cache import DEFAULT_CACHE_BYTES
-    from tsfreq.training.datasets import IterableManifestDataset, ManifestDataset
+    from tsfreq.training.data.anchors import AnchorTable, open_partition
+    from tsfreq.training.data.cache import DEFAULT_CACHE_BYTES
+    from tsfreq.training.data.datasets import IterableManifestDataset, ManifestDataset
 
     rows = []
     for model in ("e2edriver", "tiny-ssr", "autovla"):

@@ -40,7 +40,7 @@ HZ = 10.0
 def _batches(out: Path, root: Path, model: str, count: int) -> tuple[list[dict[str, Any]], float]:
     """``count`` batches of the model's contract and the loader's samples/s decoding them."""
     from tsfreq.manifests.layout import partition_path
-    from tsfreq.training.datasets import ManifestDataset, collate
+    from tsfreq.training.data.datasets import ManifestDataset, collate
 
     ds = ManifestDataset(out / partition_path("pave", model, "train", HZ), root)
     n = len(ds)
@@ -51,7 +51,7 @@ def _batches(out: Path, root: Path, model: str, count: int) -> tuple[list[dict[s
 
 
 def _train_rate(model_name: str, batches: list[dict[str, Any]], warmup: int, steps: int) -> float:
-    from tsfreq.training import registry
+    from tsfreq.training.harness import registry
 
     spec = registry.get(model_name)
     torch.manual_seed(0)
@@ -81,7 +81,7 @@ def main() -> None:
 
     from tsfreq.manifests.builder import BuildOptions, build_manifests
     from tsfreq.sample_data import bundled_root
-    from tsfreq.training import registry
+    from tsfreq.training.harness import registry
     from tsfreq.training.models import parameter_count
 
     all_threads = torch.get_num_threads()

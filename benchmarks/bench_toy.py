@@ -25,9 +25,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from _common import emit, median
 
-from tsfreq.training import registry
-from tsfreq.training.config import TrainProtocol
-from tsfreq.training.loop import resolve_device, train_and_evaluate
+from tsfreq.training.harness import registry
+from tsfreq.training.harness.config import TrainProtocol
+from tsfreq.training.harness.loop import resolve_device, train_and_evaluate
 from tsfreq.training.toy.model import parameter_count
 from tsfreq.training.toy.study import ToyOptions, prepare
 

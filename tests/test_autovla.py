@@ -389,7 +389,7 @@ def params(codebook_file: tuple[Path, str]) -> dict[str, Any]:
 @pytest.fixture(scope="module")
 def batch(manifests: Path, params: dict[str, Any]) -> dict[str, Any]:
     from tsfreq.training.autovla.model import collate_for
-    from tsfreq.training.datasets import ManifestDataset
+    from tsfreq.training.data.datasets import ManifestDataset
 
     ds = ManifestDataset(manifests / PAVE_TRAIN)
     return collate_for(params)(ds.__getitems__([0, 7]))
@@ -464,7 +464,7 @@ def test_the_labels_mask_everything_but_the_answer(batch: dict[str, Any], params
 
 def test_one_optimisation_step_of_the_tiny_model_lowers_the_loss_on_a_real_batch(
         batch: dict[str, Any], params: dict[str, Any]) -> None:
-    from tsfreq.training import registry
+    from tsfreq.training.harness import registry
 
     spec = registry.get("autovla")
     torch.manual_seed(0)
@@ -490,7 +490,7 @@ def test_one_optimisation_step_of_the_tiny_model_lowers_the_loss_on_a_real_batch
 
 def test_lora_trains_only_adapters_embeddings_and_head(batch: dict[str, Any], params: dict[str, Any]) -> None:
     pytest.importorskip("peft")
-    from tsfreq.training import registry
+    from tsfreq.training.harness import registry
 
     spec = registry.get("autovla")
     torch.manual_seed(0)
@@ -508,7 +508,7 @@ def test_lora_trains_only_adapters_embeddings_and_head(batch: dict[str, Any], pa
 
 
 def test_local_weights_load_from_a_directory(batch: dict[str, Any], params: dict[str, Any], tmp_path: Path) -> None:
-    from tsfreq.training import registry
+    from tsfreq.training.harness import registry
 
     spec = registry.get("autovla")
     torch.manual_seed(1)
@@ -545,8 +545,8 @@ def test_local_weights_load_from_a_directory(batch: dict[str, Any], params: dict
 
 def test_generation_decodes_to_ten_poses_and_flows_into_ade_fde(batch: dict[str, Any],
                                                                 params: dict[str, Any]) -> None:
-    from tsfreq.training import registry
-    from tsfreq.training.metrics import DisplacementAccumulator
+    from tsfreq.training.harness import registry
+    from tsfreq.training.harness.metrics import DisplacementAccumulator
 
     model = registry.get("autovla").factory(**params)
     model.eval()
@@ -616,7 +616,7 @@ def test_the_constraint_allows_only_action_tokens_then_the_end_token(params: dic
 
 def test_unconstrained_generation_counts_and_scores_malformed_answers(batch: dict[str, Any],
                                                                       params: dict[str, Any]) -> None:
-    from tsfreq.training import registry
+    from tsfreq.training.harness import registry
 
     torch.manual_seed(0)
     model = registry.get("autovla").factory(**{**params, "constrained": False})
@@ -632,7 +632,7 @@ def test_a_user_template_sets_the_prompt_and_the_instructions(manifests: Path, p
                                                               tmp_path: Path) -> None:
     from tsfreq.training.autovla.chat import USER_TEXT
     from tsfreq.training.autovla.model import collate_for
-    from tsfreq.training.datasets import ManifestDataset
+    from tsfreq.training.data.datasets import ManifestDataset
 
     ds = ManifestDataset(manifests / PAVE_TRAIN)
     samples = ds.__getitems__([0])
@@ -649,7 +649,7 @@ def test_a_user_template_sets_the_prompt_and_the_instructions(manifests: Path, p
 
 def test_uint8_batches_give_the_same_video_patches_as_float32_ones(manifests: Path, params: dict[str, Any]) -> None:
     from tsfreq.training.autovla.model import collate_for
-    from tsfreq.training.datasets import ManifestDataset
+    from tsfreq.training.data.datasets import ManifestDataset
 
     collate = collate_for(params)
     if collate.codec.video_backend != "tsfreq":
@@ -663,7 +663,7 @@ def test_uint8_batches_give_the_same_video_patches_as_float32_ones(manifests: Pa
 def test_the_collator_refuses_anything_but_3_views_of_4_frames(manifests: Path, params: dict[str, Any]) -> None:
     from tsfreq.errors import InputError
     from tsfreq.training.autovla.model import collate_for
-    from tsfreq.training.datasets import ManifestDataset
+    from tsfreq.training.data.datasets import ManifestDataset
 
     sample = dict(ManifestDataset(manifests / PAVE_TRAIN)[0])
     sample["images"], sample["images_hw"] = sample["images"][:, 1:], sample["images_hw"][:, 1:]  # t-1.0 ... t
@@ -672,7 +672,7 @@ def test_the_collator_refuses_anything_but_3_views_of_4_frames(manifests: Path, 
 
 
 def test_the_factory_requires_the_codebook_and_its_hash(codebook_file: tuple[Path, str]) -> None:
-    from tsfreq.training import registry
+    from tsfreq.training.harness import registry
 
     spec = registry.get("autovla")
     with pytest.raises(OptionError, match="codebook_hash"):

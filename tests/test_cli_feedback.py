@@ -242,7 +242,7 @@ def test_the_plots_put_the_legend_outside_and_mark_the_optimum(tmp_path: Path, p
     from matplotlib.figure import Figure
 
     from tsfreq.manifests.stats import plot_stats, stats_session
-    from tsfreq.training.report import write_report
+    from tsfreq.training.harness.report import write_report
 
     legends: list[Any] = []
     saved = Figure.savefig

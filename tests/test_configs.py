@@ -8,8 +8,7 @@ import pytest
 
 pytest.importorskip("torch")
 
-from tsfreq.training import registry
-from tsfreq.training.harness import load_config
+from tsfreq.training.harness import load_config, registry
 
 CONFIGS = sorted((Path(__file__).resolve().parents[1] / "configs").glob("*.toml"))
 

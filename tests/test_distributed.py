@@ -27,9 +27,9 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from tsfreq.errors import OptionError  # noqa: E402
-from tsfreq.training import distributed, registry  # noqa: E402
-from tsfreq.training.config import TrainProtocol  # noqa: E402
-from tsfreq.training.sharding import epoch_order  # noqa: E402
+from tsfreq.training.data.sharding import epoch_order  # noqa: E402
+from tsfreq.training.harness import distributed, registry  # noqa: E402
+from tsfreq.training.harness.config import TrainProtocol  # noqa: E402
 
 REL, ABS = 1e-6, 1e-9
 METRICS = ("ade_3s", "fde_3s", "ade_5s", "fde_5s", "val_loss", "final_train_loss")
@@ -95,7 +95,7 @@ def test_launch_detection_needs_a_world_of_several() -> None:
 
 
 def test_batch_norm_under_cpu_ddp_is_noted_and_left_per_rank() -> None:
-    from tsfreq.training.loop import _sync_batch_norm
+    from tsfreq.training.harness.loop import _sync_batch_norm
 
     notes: list[str] = []
     bn = torch.nn.Sequential(torch.nn.Linear(3, 4), torch.nn.BatchNorm1d(4))
@@ -146,7 +146,7 @@ EARLY = TrainProtocol(lr=3e-2, batch_size=6, epochs=30, early_stopping=2, eval_e
 
 
 def _one_run(protocol: TrainProtocol = PROTOCOL) -> Any:
-    from tsfreq.training.loop import train_and_evaluate
+    from tsfreq.training.harness.loop import train_and_evaluate
 
     return train_and_evaluate(SPEC, {"hidden": 8}, ArrayData(), protocol, seed=7, device=torch.device("cpu"))
 
@@ -156,7 +156,7 @@ def _spawned(rank: int, world: int, port: int, out: str) -> None:
                        "MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(port)})
     torch.set_num_threads(1)
     outcome = _one_run(), _one_run(EARLY)
-    from tsfreq.training.loop import train_and_evaluate
+    from tsfreq.training.harness.loop import train_and_evaluate
 
     try:  # a global batch the 2 ranks cannot split is refused, on every rank
         train_and_evaluate(SPEC, {"hidden": 8}, ArrayData(), TrainProtocol(batch_size=5), 0, torch.device("cpu"))
@@ -247,8 +247,8 @@ def _torchrun(config: Path, logs: Path) -> subprocess.CompletedProcess[str]:
 
 # slow on purpose (a torchrun launch of 2 workers that import torch, 2 runs): see the timing in the report
 def test_torchrun_sweep_matches_one_process_and_only_rank_0_writes(pave_root: Path, tmp_path: Path) -> None:
-    from tsfreq.training.results import read_results
-    from tsfreq.training.sweep import run_sweep
+    from tsfreq.training.harness.results import read_results
+    from tsfreq.training.harness.sweep import run_sweep
 
     _register()
     manifests = tmp_path / "manifests"
@@ -284,7 +284,7 @@ def test_torchrun_sweep_matches_one_process_and_only_rank_0_writes(pave_root: Pa
 
 def _worker_main(config: str, logs: str) -> None:
     """torchrun worker: the CLI's sweep, with this rank's results writes recorded."""
-    import tsfreq.training.sweep as sweep
+    import tsfreq.training.harness.sweep as sweep
     from tsfreq.cli import main
 
     _register()

@@ -11,10 +11,14 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from tsfreq.training import registry  # noqa: E402
-from tsfreq.training.harness import parse_config, read_results, run_sweep  # noqa: E402
-from tsfreq.training.metrics import DisplacementAccumulator, ade_fde, horizon_steps  # noqa: E402
-from tsfreq.training.report import write_report  # noqa: E402
+from tsfreq.training.harness import (  # noqa: E402
+    parse_config,
+    read_results,
+    registry,
+    run_sweep,
+)
+from tsfreq.training.harness.metrics import DisplacementAccumulator, ade_fde, horizon_steps  # noqa: E402
+from tsfreq.training.harness.report import write_report  # noqa: E402
 
 # --------------------------------------------------------------------------- a tiny test model
 

@@ -34,7 +34,7 @@ def _run(cwd: Path) -> subprocess.CompletedProcess[str]:
 def test_the_layer_contract_is_kept() -> None:
     result = _run(REPO)
     assert result.returncode == 0, result.stdout + result.stderr
-    assert "1 kept, 0 broken" in result.stdout
+    assert "2 kept, 0 broken" in result.stdout
 
 
 @pytest.mark.parametrize(
@@ -42,7 +42,14 @@ def test_the_layer_contract_is_kept() -> None:
     [
         ("timeline.py", "import tsfreq.adapters", "tsfreq.timeline is not allowed to import tsfreq.adapters"),
         ("adapters/pave.py", "import tsfreq.manifests.builder", "tsfreq.adapters is not allowed to import tsfreq.manifests"),
-        ("tfrecord.py", "import tsfreq.training.frames", "tsfreq.tfrecord is not allowed to import tsfreq.training"),
+        ("tfrecord.py", "import tsfreq.training.data.frames", "tsfreq.tfrecord is not allowed to import tsfreq.training"),
+        # the training tiers: the data path never imports the harness, the harness never a model family
+        ("training/data/samples.py", "import tsfreq.training.harness.loop",
+         "tsfreq.training.data is not allowed to import tsfreq.training.harness"),
+        ("training/harness/sweep.py", "import tsfreq.training.models.e2edriver",
+         "tsfreq.training.harness is not allowed to import tsfreq.training.models"),
+        ("training/toy/study.py", "import tsfreq.training.autovla.codebook",
+         "tsfreq.training.toy is not allowed to import tsfreq.training.autovla"),
     ],
 )
 def test_a_deliberately_wrong_import_breaks_the_contract(

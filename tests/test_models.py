@@ -16,9 +16,9 @@ from typer.testing import CliRunner  # noqa: E402
 
 from tsfreq.errors import InputError, OptionError  # noqa: E402
 from tsfreq.manifests.builder import BuildOptions, build_manifests  # noqa: E402
-from tsfreq.training import registry  # noqa: E402
-from tsfreq.training.datasets import ManifestDataset, collate  # noqa: E402
-from tsfreq.training.metrics import DisplacementAccumulator  # noqa: E402
+from tsfreq.training.data.datasets import ManifestDataset, collate  # noqa: E402
+from tsfreq.training.harness import registry  # noqa: E402
+from tsfreq.training.harness.metrics import DisplacementAccumulator  # noqa: E402
 from tsfreq.training.models import STUDY_PARAMETERS, parameter_count  # noqa: E402
 from tsfreq.training.models.layers import TrajectoryHead, project_to_cameras  # noqa: E402
 from tsfreq.training.models.losses import (  # noqa: E402

@@ -16,14 +16,19 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from tsfreq.errors import OptionError  # noqa: E402
-from tsfreq.training import registry  # noqa: E402
-from tsfreq.training.config import ModelEntry, ParamGroup, TrainProtocol, parse_config  # noqa: E402
-from tsfreq.training.evaluation import baseline_metrics, baseline_trajectories  # noqa: E402
-from tsfreq.training.iteration import paired_table  # noqa: E402
-from tsfreq.training.loop import accumulate_gradients, build_optimizer, resolve_device, train_and_evaluate  # noqa: E402
-from tsfreq.training.report import write_report  # noqa: E402
-from tsfreq.training.results import read_results  # noqa: E402
-from tsfreq.training.sweep import RunPlan, execute  # noqa: E402
+from tsfreq.training.harness import registry  # noqa: E402
+from tsfreq.training.harness.config import ModelEntry, ParamGroup, TrainProtocol, parse_config  # noqa: E402
+from tsfreq.training.harness.evaluation import baseline_metrics, baseline_trajectories  # noqa: E402
+from tsfreq.training.harness.iteration import paired_table  # noqa: E402
+from tsfreq.training.harness.loop import (  # noqa: E402
+    accumulate_gradients,
+    build_optimizer,
+    resolve_device,
+    train_and_evaluate,
+)
+from tsfreq.training.harness.report import write_report  # noqa: E402
+from tsfreq.training.harness.results import read_results  # noqa: E402
+from tsfreq.training.harness.sweep import RunPlan, execute  # noqa: E402
 
 CPU = resolve_device("cpu")
 
@@ -148,7 +153,7 @@ def test_parameter_groups_get_their_learning_rates_and_frozen_parameters_are_lef
 
 def test_the_tiny_ssr_config_trains_the_backbone_at_a_tenth() -> None:
     config_path = Path(__file__).resolve().parents[1] / "configs" / "pave-tiny-ssr.toml"
-    from tsfreq.training.config import load_config
+    from tsfreq.training.harness.config import load_config
 
     config = load_config(config_path)
     spec = registry.get("tiny-ssr")
@@ -331,7 +336,7 @@ COLLATED: list[int] = []
 
 
 def _counting_collate(params: dict[str, Any]) -> Any:
-    from tsfreq.training.datasets import collate
+    from tsfreq.training.data.datasets import collate
 
     def run(samples: Any) -> dict[str, Any]:
         COLLATED.append(len(samples))
@@ -351,7 +356,7 @@ COLLATE_SPEC = registry.register(_SpecWithCollate("test-linear-collate", "e2edri
 
 def test_a_user_contract_of_the_family_is_sweepable_and_the_collate_hook_is_used(pave_root: Path,
                                                                                  tmp_path: Path) -> None:
-    from tsfreq.training.sweep import run_sweep
+    from tsfreq.training.harness.sweep import run_sweep
 
     contracts = tmp_path / "contracts.toml"
     contracts.write_text('[mine]\nextends = "e2edriver"\ndescription = "e2edriver, mine"\n')
@@ -372,7 +377,7 @@ def test_a_user_contract_of_the_family_is_sweepable_and_the_collate_hook_is_used
 
 
 def test_the_keyframe_share_of_a_nuscenes_partition(tmp_path: Path) -> None:
-    from tsfreq.training.sweep import keyframe_fraction
+    from tsfreq.training.harness.sweep import keyframe_fraction
 
     def frame(uris: list[str], offset: float = 0.0) -> dict[str, Any]:
         return {"offset_s": offset, "cameras": [{"uri": u} for u in uris]}
@@ -396,7 +401,7 @@ def test_the_keyframe_share_of_a_nuscenes_partition(tmp_path: Path) -> None:
 
 def test_on_the_nuscenes_sample_the_2hz_grid_lands_on_keyframes_only(tmp_path: Path) -> None:
     from tsfreq.manifests.builder import BuildOptions, build_manifests, partition_path
-    from tsfreq.training.sweep import keyframe_fraction
+    from tsfreq.training.harness.sweep import keyframe_fraction
 
     build_manifests(BuildOptions("nuscenes", [2.0, 12.0], tmp_path, models=["e2edriver"]))
     two = keyframe_fraction(tmp_path / partition_path("nuscenes", "e2edriver", "train", 2.0))
@@ -413,7 +418,7 @@ def test_the_report_needs_no_torch(tmp_path: Path) -> None:
     execute(_plans(ModelEntry("test-linear", label="lin"), MemoryData(), [5.0, 10.0], [0]), TrainProtocol(),
             results, show_progress=False)
     code = ("import sys; sys.modules['torch'] = None\n"  # any import of torch now fails
-            "from tsfreq.training.report import write_report\n"
+            "from tsfreq.training.harness.report import write_report\n"
             f"write_report({str(results)!r}, {str(tmp_path / 'r')!r}, plots=False)\n")
     subprocess.run([sys.executable, "-c", code], check=True, cwd=Path(__file__).resolve().parents[1])
     assert (tmp_path / "r" / "report.md").read_text().startswith("# Frequency response")

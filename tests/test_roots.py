@@ -47,8 +47,8 @@ def test_a_bundled_sample_build_records_no_path(tmp_path: Path) -> None:
 
 def test_dataset_export_and_rebuild_find_the_recorded_root(built: Path, tmp_path: Path) -> None:
     pytest.importorskip("torch")
-    from tsfreq.training.datasets import ManifestDataset
-    from tsfreq.training.export import export_autovla
+    from tsfreq.training.autovla.export import export_autovla
+    from tsfreq.training.data.datasets import ManifestDataset
 
     ds = ManifestDataset(built / PARTITION, image_dtype="uint8")
     assert len(ds) > 0 and ds[0] is not None
@@ -59,8 +59,8 @@ def test_dataset_export_and_rebuild_find_the_recorded_root(built: Path, tmp_path
 def test_a_moved_root_is_named_and_relocated_the_same_way_everywhere(built: Path, own_root: Path,
                                                                      tmp_path: Path) -> None:
     pytest.importorskip("torch")
-    from tsfreq.training.datasets import ManifestDataset
-    from tsfreq.training.export import export_autovla
+    from tsfreq.training.autovla.export import export_autovla
+    from tsfreq.training.data.datasets import ManifestDataset
 
     moved = tmp_path / "elsewhere"
     own_root.rename(moved)

@@ -142,7 +142,7 @@ def test_a_manifest_dataset_on_a_memory_partition_yields_the_local_samples(tmp_p
     pytest.importorskip("torch")
     import torch
 
-    from tsfreq.training.datasets import ManifestDataset
+    from tsfreq.training.data.datasets import ManifestDataset
 
     local = tmp_path / "local"
     assert invoke("build-manifest", *BUILD, "--out", str(local)).exit_code == 0
@@ -181,7 +181,7 @@ def test_a_wod_root_in_memory_indexes_to_the_local_timeline_and_trains_from_byte
     pytest.importorskip("torch")
     import torch
 
-    from tsfreq.training.datasets import ManifestDataset
+    from tsfreq.training.data.datasets import ManifestDataset
 
     built = invoke("build-manifest", "--dataset", "waymo", "--root", "memory://wod/root", "--hz", "2",
                    "--model", "e2edriver", "--out", str(remote), "-q")
@@ -204,7 +204,7 @@ def test_a_wod_root_in_memory_indexes_to_the_local_timeline_and_trains_from_byte
 
 def test_a_results_file_in_memory_is_written_and_read_back(memory: Any) -> None:
     pytest.importorskip("torch")
-    from tsfreq.training.results import RESULTS, read_results, write_results
+    from tsfreq.training.harness.results import RESULTS, read_results, write_results
 
     url = "memory://bucket/runs/results.parquet"
     assert read_results(Path(url)) == []  # the Path form the sweep passes

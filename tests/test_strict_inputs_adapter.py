@@ -188,8 +188,8 @@ def test_pave_fifo_at_an_image_path_is_refused_without_hanging(pave: Path) -> No
 
 
 def test_loader_refuses_links_out_of_the_root_and_fifos(pave: Path, tmp_path: Path) -> None:
-    from tsfreq.training.anchors import CameraRef
-    from tsfreq.training.frames import FrameReadError, FrameSource
+    from tsfreq.training.data.anchors import CameraRef
+    from tsfreq.training.data.frames import FrameReadError, FrameSource
 
     name, image = _first_image(pave)
     ref = CameraRef(name="front_wide", role="front", uri=f"images/{name}", t_us=0, width=0, height=0,
@@ -205,7 +205,7 @@ def test_loader_refuses_links_out_of_the_root_and_fifos(pave: Path, tmp_path: Pa
     os.mkfifo(image)
     with pytest.raises(ValueError, match="FIFO"):
         FrameSource(pave).read(ref)
-    from tsfreq.training.frames import FrameLoader, ImageSpec
+    from tsfreq.training.data.frames import FrameLoader, ImageSpec
 
     with pytest.raises(FrameReadError, match="FIFO"):
         FrameLoader(pave).load(ref, ImageSpec().geometry(64, 48))

@@ -18,10 +18,10 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from tsfreq.errors import OptionError, RunError  # noqa: E402
-from tsfreq.training import registry  # noqa: E402
-from tsfreq.training.config import parse_config  # noqa: E402
-from tsfreq.training.results import read_results  # noqa: E402
-from tsfreq.training.sweep import run_sweep  # noqa: E402
+from tsfreq.training.harness import registry  # noqa: E402
+from tsfreq.training.harness.config import parse_config  # noqa: E402
+from tsfreq.training.harness.results import read_results  # noqa: E402
+from tsfreq.training.harness.sweep import run_sweep  # noqa: E402
 
 METRICS = ("ade_3s", "fde_3s", "ade_5s", "fde_5s", "val_loss", "final_train_loss", "steps", "samples_seen",
            "val_samples", "run_id", "config_hash", "train_hash", "val_hash")

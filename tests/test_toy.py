@@ -11,7 +11,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from tsfreq.training.config import TrainProtocol  # noqa: E402
+from tsfreq.training.harness.config import TrainProtocol  # noqa: E402
 from tsfreq.training.toy.model import ToyBEVNet, parameter_count  # noqa: E402
 from tsfreq.training.toy.motion import motion_statistics  # noqa: E402
 from tsfreq.training.toy.raster import CHANNELS, MapSegments, RasterSpec, RenderNoise, rasterise  # noqa: E402

@@ -1,4 +1,4 @@
-"""tsfreq.training.buffers: recycled batch buffers are never overwritten while a batch in them is alive."""
+"""tsfreq.training.data.buffers: recycled batch buffers are never overwritten while a batch in them is alive."""
 
 from __future__ import annotations
 
@@ -16,9 +16,9 @@ from torch.utils.data import DataLoader, Dataset, get_worker_info  # noqa: E402
 from torch.utils.data._utils.collate import default_collate  # noqa: E402
 
 from tsfreq.manifests.builder import BuildOptions, build_manifests  # noqa: E402
-from tsfreq.training import buffers  # noqa: E402
-from tsfreq.training.buffers import BufferPool  # noqa: E402
-from tsfreq.training.datasets import ManifestDataset, collate  # noqa: E402
+from tsfreq.training.data import buffers  # noqa: E402
+from tsfreq.training.data.buffers import BufferPool  # noqa: E402
+from tsfreq.training.data.datasets import ManifestDataset, collate  # noqa: E402
 
 
 @pytest.fixture(scope="module")

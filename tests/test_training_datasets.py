@@ -25,10 +25,10 @@ from tsfreq.errors import InputError  # noqa: E402
 from tsfreq.manifests.builder import BuildOptions, build_manifests  # noqa: E402
 from tsfreq.manifests.contracts import load_contracts  # noqa: E402
 from tsfreq.schema import COMMANDS, MANIFEST  # noqa: E402
-from tsfreq.training.anchors import AnchorTable, CameraRef, open_partition  # noqa: E402
-from tsfreq.training.cache import FrameCache  # noqa: E402
-from tsfreq.training.datasets import IterableManifestDataset, ManifestDataset, collate  # noqa: E402
-from tsfreq.training.frames import (  # noqa: E402
+from tsfreq.training.data.anchors import AnchorTable, CameraRef, open_partition  # noqa: E402
+from tsfreq.training.data.cache import FrameCache  # noqa: E402
+from tsfreq.training.data.datasets import IterableManifestDataset, ManifestDataset, collate  # noqa: E402
+from tsfreq.training.data.frames import (  # noqa: E402
     CameraGeometry,
     FrameLoader,
     FrameReadError,
@@ -37,8 +37,8 @@ from tsfreq.training.frames import (  # noqa: E402
     jpeg_size,
     normalize_images,
 )
-from tsfreq.training.samples import IMAGE_SPECS  # noqa: E402
-from tsfreq.training.sharding import (  # noqa: E402
+from tsfreq.training.data.samples import IMAGE_SPECS  # noqa: E402
+from tsfreq.training.data.sharding import (  # noqa: E402
     ShardedSampler,
     epoch_order,
     shard_range,

@@ -20,7 +20,7 @@ from tsfreq.cli import app
 from tsfreq.manifests.builder import BuildOptions, build_manifests
 from tsfreq.manifests.contracts import load_contracts
 from tsfreq.schema import MANIFEST
-from tsfreq.training.export import DEFAULT_TEMPLATE, TemplateError, export_autovla, load_template
+from tsfreq.training.autovla.export import DEFAULT_TEMPLATE, TemplateError, export_autovla, load_template
 
 VIEWS = ["front", "front_left", "front_right"]
 
@@ -167,7 +167,7 @@ def test_cli_exports_every_autovla_partition_of_a_manifest_folder(pave_out: Path
 
 def test_export_needs_no_torch() -> None:
     code = ("import sys; sys.modules['torch'] = None\n"
-            "import tsfreq.training.export, tsfreq.cli\n"
+            "import tsfreq.training.autovla.export, tsfreq.cli\n"
             "assert 'torch' not in [m for m in sys.modules if sys.modules[m] is not None]\n")
     env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
     subprocess.run([sys.executable, "-c", code], check=True, env=env)

@@ -201,7 +201,7 @@ def test_an_edited_card_in_a_bundle_fails_verify(built: Path, tmp_path: Path) ->
 
 def test_manifest_dataset_refuses_a_changed_file_unless_verify_is_off(out: Path) -> None:
     pytest.importorskip("torch")
-    from tsfreq.training.datasets import ManifestDataset
+    from tsfreq.training.data.datasets import ManifestDataset
 
     assert len(ManifestDataset(out / PARTITION)) > 0
     table = pq.read_table(out / PARTITION / "manifest.parquet")

@@ -241,7 +241,7 @@ def find_files(url: str, pattern: str) -> list[tuple[str, str]]:
 class RemoteFrameSource:
     """JPEG bytes for a CAMERA struct under a remote dataset root: the byte range only, or the whole file.
 
-    Stands in for :class:`tsfreq.training.frames.FrameSource` (same ``read`` and
+    Stands in for :class:`tsfreq.training.data.frames.FrameSource` (same ``read`` and
     ``bytes_read``); a WOD-E2E frame costs one ranged request of exactly its JPEG's bytes.
     """
 

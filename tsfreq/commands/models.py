@@ -13,7 +13,7 @@ def model_rows(preset: str | None = None) -> list[dict[str, Any]]:
     Counts are taken on the meta device, so listing the study's sizes allocates nothing.
     """
     from tsfreq.errors import OptionError
-    from tsfreq.training import registry
+    from tsfreq.training.harness import registry
     from tsfreq.training.models import STUDY_PARAMETERS, parameter_count
 
     rows = []

@@ -57,7 +57,7 @@ def register(app: typer.Typer) -> None:
 
     @app.command()
     def sweep(
-        config: Annotated[Path, typer.Argument(help="Sweep config TOML (see tsfreq.training.config)")],
+        config: Annotated[Path, typer.Argument(help="Sweep config TOML (see tsfreq.training.harness.config)")],
         quiet: Annotated[bool, typer.Option("--quiet", help="No progress bars")] = False,
         rerun_diverged: Annotated[bool, typer.Option(
             "--rerun-diverged", help="Run again the runs a previous call marked diverged")] = False,
@@ -78,7 +78,7 @@ def register(app: typer.Typer) -> None:
         from tsfreq.commands.shell import console, emit_json, out_console, run_guarded
 
         def work():
-            from tsfreq.training.sweep import run_sweep
+            from tsfreq.training.harness.sweep import run_sweep
 
             resources = {k: v for k, v in (("num_cpus", cpus_per_run), ("num_gpus", gpus_per_run)) if v is not None}
             return run_sweep(config, console=console, show_progress=not quiet and not as_json,
@@ -104,7 +104,7 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Tables (Markdown, CSV) and frequency-response curves, the best frequency marked."""
         from tsfreq.commands.shell import emit_json, out_console, run_guarded
-        from tsfreq.training.report import write_report
+        from tsfreq.training.harness.report import write_report
 
         def work() -> Any:
             from tsfreq.storage import local_copy

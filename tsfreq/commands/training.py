@@ -29,7 +29,7 @@ def register(app: typer.Typer) -> None:
             from tsfreq.manifests.layout import MANIFEST_FILE, list_partitions, parse_partition
             from tsfreq.manifests.roots import parse_roots
             from tsfreq.storage import location, readable_out, readable_partition
-            from tsfreq.training.export import export_autovla
+            from tsfreq.training.autovla.export import export_autovla
 
             where = location(out)  # a URL: its cached mirror (a partition URL: that partition's)
             folder = where if isinstance(where, Path) else readable_partition(where) if (

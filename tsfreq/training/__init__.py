@@ -1,8 +1,14 @@
-"""Training-side consumers of manifests: frames, samples, datasets, sharding, exports.
+"""The training side of tsfreq: consumers of manifests, in three tiers.
 
-Only this package imports torch, and only in the modules that need it (samples,
-datasets, sharding); frames, cache, anchors and export work without it. Names are
-resolved lazily so that ``import tsfreq.training`` itself imports nothing heavy.
+* :mod:`tsfreq.training.data` (bottom): anchors, frames, caches, samples, torch Datasets, sharding;
+* :mod:`tsfreq.training.harness`: the model registry, the protocol and config, one run, torchrun,
+  evaluation, results, sweeps, reports;
+* users of the harness (top): :mod:`tsfreq.training.models` (E2EDriver, BEV-E2EDriver, Tiny-SSR),
+  :mod:`tsfreq.training.autovla` (with the AutoVLA export) and :mod:`tsfreq.training.toy`.
+
+A module imports only from its own tier or those below (import-linter enforces it).
+The names below are this package's small public face; they are resolved lazily, so
+``import tsfreq.training`` itself imports nothing heavy (no torch).
 """
 
 from __future__ import annotations
@@ -11,17 +17,17 @@ import importlib
 from typing import Any
 
 _EXPORTS = {
-    "ManifestDataset": "tsfreq.training.datasets",
-    "IterableManifestDataset": "tsfreq.training.datasets",
-    "collate": "tsfreq.training.datasets",
-    "ShardedSampler": "tsfreq.training.sharding",
-    "epoch_order": "tsfreq.training.sharding",
-    "IMAGE_SPECS": "tsfreq.training.samples",
-    "ImageSpec": "tsfreq.training.frames",
-    "FrameReadError": "tsfreq.training.frames",
-    "normalize_images": "tsfreq.training.frames",
-    "FrameCache": "tsfreq.training.cache",
-    "export_autovla": "tsfreq.training.export",
+    "ManifestDataset": "tsfreq.training.data.datasets",
+    "IterableManifestDataset": "tsfreq.training.data.datasets",
+    "collate": "tsfreq.training.data.datasets",
+    "ShardedSampler": "tsfreq.training.data.sharding",
+    "epoch_order": "tsfreq.training.data.sharding",
+    "IMAGE_SPECS": "tsfreq.training.data.samples",
+    "ImageSpec": "tsfreq.training.data.frames",
+    "FrameReadError": "tsfreq.training.data.frames",
+    "normalize_images": "tsfreq.training.data.frames",
+    "FrameCache": "tsfreq.training.data.cache",
+    "export_autovla": "tsfreq.training.autovla.export",
 }
 
 __all__ = sorted(_EXPORTS)

@@ -24,7 +24,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from tsfreq.training.registry import ModelSpec, register
+from tsfreq.training.harness.registry import ModelSpec, register
 
 STUDY_PROTOCOL: dict[str, Any] = {"optimizer": "adamw", "lr": 2e-5, "weight_decay": 0.0, "batch_size": 1,
                                   "grad_accum": 4, "epochs": 5, "seeds": [42, 43, 44]}

@@ -4,7 +4,7 @@ Owns: the tokenizer and processor (a local model directory's, or a small one bui
 for the ``cpu`` preset), the action tokens added to the tokenizer, the prompt, and the
 collator :class:`SFTCollator`. Images come from tsfreq's own datasets (decoded, resized to
 about 28*28*128 pixels per frame with sides that are multiples of 28, CLIP-normalised, see
-:data:`tsfreq.training.samples.IMAGE_SPECS`): the processor only cuts them into patches
+:data:`tsfreq.training.data.samples.IMAGE_SPECS`): the processor only cuts them into patches
 (``do_resize=False``, and no second rescale/normalise for float32 images), so there is one
 image path.
 
@@ -39,9 +39,9 @@ import torch
 
 from tsfreq.errors import InputError, OptionError
 from tsfreq.schema import COMMANDS
-from tsfreq.training.anchors import INSTRUCTIONS
 from tsfreq.training.autovla.codebook import STEP_S, Codebook
-from tsfreq.training.export import DEFAULT_TEMPLATE, load_template
+from tsfreq.training.autovla.export import DEFAULT_TEMPLATE, load_template
+from tsfreq.training.data.anchors import INSTRUCTIONS
 
 ACTION_TOKEN = "<|act_{:04d}|>"
 IM_START, IM_END, PAD = "<|im_start|>", "<|im_end|>", "<|endoftext|>"
@@ -300,7 +300,7 @@ class SFTCollator:
                 {"role": "user", "content": user}]
 
     def __call__(self, samples: Any) -> dict[str, Any]:
-        from tsfreq.training.datasets import collate
+        from tsfreq.training.data.datasets import collate
 
         batch = collate(samples)
         if not batch["sample_id"]:
@@ -370,7 +370,7 @@ class SFTCollator:
 
 def _normalise(video: torch.Tensor) -> torch.Tensor:
     """uint8 frames -> CLIP-normalised float32, the datasets' own normalisation (same values as float32 batches)."""
-    from tsfreq.training.frames import CLIP_MEAN, CLIP_STD, normalize_images
+    from tsfreq.training.data.frames import CLIP_MEAN, CLIP_STD, normalize_images
 
     return normalize_images(video, CLIP_MEAN, CLIP_STD)
 

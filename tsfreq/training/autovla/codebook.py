@@ -508,7 +508,7 @@ class FutureSet:
 
 def read_futures(partition: Path | str) -> FutureSet:
     """x, y, heading of every row's future in an autovla partition (only the ``future`` column is read)."""
-    from tsfreq.training.anchors import TRAJECTORY_COLUMNS, _trajectories, open_partition
+    from tsfreq.training.data.anchors import TRAJECTORY_COLUMNS, _trajectories, open_partition
 
     part = open_partition(partition)
     contract = part.contract

@@ -1,4 +1,4 @@
-"""The study's reference models, registered with :mod:`tsfreq.training.registry` at import.
+"""The study's reference models, registered with :mod:`tsfreq.training.harness.registry` at import.
 
 =============  ==============  ===========  ==============================================
 name           contract        study size   what
@@ -20,10 +20,10 @@ from __future__ import annotations
 
 from typing import Any
 
+from tsfreq.training.harness.registry import ModelSpec, register
 from tsfreq.training.models import bev_e2edriver, e2edriver, tiny_ssr
 from tsfreq.training.models.losses import head_loss, tiny_ssr_loss
 from tsfreq.training.models.weights import parameter_count, with_init_from
-from tsfreq.training.registry import ModelSpec, register
 
 STUDY_PARAMETERS: dict[str, int] = {"e2edriver": 12_000_000, "bev-e2edriver": 10_000_000, "tiny-ssr": 18_000_000}
 """The parameter counts the study quotes; the ``study`` presets stay within 15 % of them."""

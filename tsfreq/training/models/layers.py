@@ -3,7 +3,7 @@
 The ego branch and the three trajectory heads are shared by E2EDriver and BEV-E2EDriver
 (the study compares their image encoders, so everything else must be identical); the
 camera projection and the sampling cross-attention are shared by BEV-E2EDriver and
-Tiny-SSR. Shapes follow :mod:`tsfreq.training.samples`.
+Tiny-SSR. Shapes follow :mod:`tsfreq.training.data.samples`.
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from tsfreq.errors import OptionError
-from tsfreq.training.frames import normalize_images
+from tsfreq.training.data.frames import normalize_images
 
 HEADS = ("deterministic", "gmm", "multimodal", "combined")
 """E2EDriver's trajectory heads: MSE regression, Gaussian mixture (NLL), winner-takes-all with mode probabilities."""

@@ -10,8 +10,8 @@ registers the model ``toy-bev`` with presets ``w16``, ``w48`` and ``w64``.
 
 from __future__ import annotations
 
-from tsfreq.training import registry
-from tsfreq.training.evaluation import register_kinematics
+from tsfreq.training.harness import registry
+from tsfreq.training.harness.evaluation import register_kinematics
 from tsfreq.training.toy.model import ToyBEVNet, toy_kinematics, toy_loss
 
 PRESETS: dict[str, dict[str, int]] = {f"w{w}": {"width": w} for w in (16, 48, 64)}

@@ -15,7 +15,7 @@ Data flow, the same as for the real datasets but small enough for a CPU:
    frame with render-space noise drawn from a generator seeded by (data seed, sequence,
    step, frame): the same anchor gets the same noisy images at every frequency.
 4. Train sets at every f in ``hz``, one val set and one holdout set at ``val_hz``
-   (10 Hz), run through :func:`tsfreq.training.sweep.execute` for each width W and seed:
+   (10 Hz), run through :func:`tsfreq.training.harness.sweep.execute` for each width W and seed:
    the same results file, resumption, baselines and report as ``tsfreq sweep``.
 
 Run length (``schedule``): ``"steps"`` (default) gives every run the same budget of
@@ -42,10 +42,10 @@ import torch
 from tsfreq.errors import InputError, OptionError
 from tsfreq.io import canonical_json, file_sha256
 from tsfreq.manifests.sampling import build_frame_index, canonical_hz, sample_anchors
-from tsfreq.training.config import ModelEntry, TrainProtocol
-from tsfreq.training.loop import RunData
-from tsfreq.training.sharding import epoch_order
-from tsfreq.training.sweep import RunPlan, SweepSummary, execute
+from tsfreq.training.data.sharding import epoch_order
+from tsfreq.training.harness.config import ModelEntry, TrainProtocol
+from tsfreq.training.harness.loop import RunData
+from tsfreq.training.harness.sweep import RunPlan, SweepSummary, execute
 from tsfreq.training.toy.raster import CHANNELS, MapSegments, RasterSpec, RenderNoise, rasterise
 from tsfreq.training.toy.scenario import Scenario, read_scenarios
 from tsfreq.training.toy.synthetic import MOVING_VEHICLES, VEHICLE, generate_shard
@@ -401,7 +401,7 @@ def run_toy(options: ToyOptions, console: Any = None, show_progress: bool = True
     summary = execute(plans(options, data), run_protocol(options), Path(options.out) / "results.parquet",
                       options.device, console, show_progress)
     if report and summary.rank == 0:  # under torchrun only rank 0 writes (the results and the report)
-        from tsfreq.training.report import write_report
+        from tsfreq.training.harness.report import write_report
 
         files = write_report(summary.results, Path(options.out) / "report")
         text = files.markdown.read_text()

@@ -34,7 +34,7 @@ import tomllib
 from tsfreq.errors import InputError, OptionError
 from tsfreq.io import atomic_write_bytes, atomic_write_json
 from tsfreq.manifests.roots import RootsLike
-from tsfreq.training.anchors import (
+from tsfreq.training.data.anchors import (
     INSTRUCTIONS,
     TRAJECTORY_COLUMNS,
     Anchor,
@@ -43,7 +43,7 @@ from tsfreq.training.anchors import (
     open_partition,
     resolve_root,
 )
-from tsfreq.training.frames import FrameSource
+from tsfreq.training.data.frames import FrameSource
 
 FORMAT = "tsfreq-autovla/1"
 VIEWS = ("front", "front_left", "front_right")

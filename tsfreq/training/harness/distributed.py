@@ -10,9 +10,9 @@ stays the *global* micro-batch; each of the ``W`` ranks takes its contiguous sha
 global batch (:func:`batch_share`, sizes differing by at most one), so the samples of every
 optimizer update, the number of updates, the learning-rate schedule and the seeds are
 those of the single-process run. The epoch order is the same pure function of
-(seed, epoch) (:func:`tsfreq.training.sharding.epoch_order`) on every rank, and each anchor
+(seed, epoch) (:func:`tsfreq.training.data.sharding.epoch_order`) on every rank, and each anchor
 is loaded by exactly one rank per epoch. (The epoch-contiguous
-:class:`~tsfreq.training.sharding.ShardedSampler` would give each rank the same number of
+:class:`~tsfreq.training.data.sharding.ShardedSampler` would give each rank the same number of
 anchors but other update compositions, hence other results than one process.)
 
 A rank whose share of a batch is empty (the last batch of an epoch holding fewer samples
@@ -36,7 +36,7 @@ import torch.distributed as dist
 from torch.utils.data import Sampler
 
 from tsfreq.errors import OptionError
-from tsfreq.training.sharding import epoch_order, shard_range
+from tsfreq.training.data.sharding import epoch_order, shard_range
 
 PAD_KEY = "ddp_pad"
 """A batch carrying ``PAD_KEY: True`` holds padding only: it runs forward/backward with weight zero."""

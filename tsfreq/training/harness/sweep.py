@@ -1,6 +1,6 @@
 """The frequency sweep: plan every (dataset, model, schedule, hz, seed) run, execute the unfinished ones.
 
-Owns: :class:`RunPlan`, :class:`ManifestRunData`, :func:`plan_sweep`, :func:`execute`,
+Owns: :class:`ManifestRunData`, :func:`plan_sweep`, :func:`execute`,
 :func:`run_sweep`, :func:`ensure_manifests`, :func:`val_partition` and :class:`SweepSummary`.
 
 What makes the numbers comparable across frequencies is that only the training
@@ -9,13 +9,13 @@ the validation anchors (one partition per dataset and contract, built at the hig
 frequency) are the same for every run. Each finished run appends one row to
 ``results.parquet`` (written atomically after every run, so an interrupted sweep loses at
 most the run in progress); before the first run on a val set, the kinematic baselines
-(:mod:`tsfreq.training.evaluation`) are scored on it and written as rows too.
+(:mod:`tsfreq.training.harness.evaluation`) are scored on it and written as rows too.
 
-A diverged run (:mod:`tsfreq.training.loop`) is written with ``diverged = true`` and the
+A diverged run (:mod:`tsfreq.training.harness.loop`) is written with ``diverged = true`` and the
 sweep goes on; a resume skips it like any finished run unless ``rerun_diverged`` is set.
 
 Determinism: every run seeds Python, NumPy and torch, orders each epoch by
-(seed, epoch) alone (:func:`tsfreq.training.sharding.epoch_order`), seeds the loader's
+(seed, epoch) alone (:func:`tsfreq.training.data.sharding.epoch_order`), seeds the loader's
 generator and workers, and runs with ``torch.use_deterministic_algorithms(True,
 warn_only=True)``; what still cannot be reproduced bit for bit is recorded in the row's
 ``deterministic`` and ``determinism_notes`` columns.
@@ -36,7 +36,7 @@ import torch
 
 from tsfreq.errors import InputError, OptionError
 from tsfreq.manifests.sampling import canonical_hz
-from tsfreq.training.config import (
+from tsfreq.training.harness.config import (
     SCHEDULE_EPOCHS,
     DatasetEntry,
     ModelEntry,
@@ -45,10 +45,10 @@ from tsfreq.training.config import (
     contract_family,
     load_config,
 )
-from tsfreq.training.evaluation import baseline_metrics
-from tsfreq.training.iteration import matched_schedule, pair_schedule
-from tsfreq.training.loop import RunData, resolve_device, train_and_evaluate
-from tsfreq.training.results import (
+from tsfreq.training.harness.evaluation import baseline_metrics
+from tsfreq.training.harness.iteration import matched_schedule, pair_schedule
+from tsfreq.training.harness.loop import RunData, RunPlan, resolve_device, train_and_evaluate
+from tsfreq.training.harness.results import (
     baseline_rows,
     config_record,
     read_results,
@@ -58,21 +58,6 @@ from tsfreq.training.results import (
     sha256,
     write_results,
 )
-
-
-@dataclass(frozen=True)
-class RunPlan:
-    """One run: which model on which data, for how long, with which seed."""
-
-    dataset: str
-    model: ModelEntry
-    hz: float
-    seed: int
-    schedule: str  # SCHEDULE_EPOCHS, "epochs@<E>" (a paired run) or IterationMatched.schedule
-    epochs: float | None  # None: ``steps`` alone sets the length
-    steps: int | None
-    data: Callable[[], RunData]  # built lazily, so skipped runs read nothing
-    pairs: tuple[str, ...] = ()  # labels of the iteration-matched pairs this run belongs to
 
 
 def _seed_worker(worker_id: int) -> None:
@@ -125,11 +110,11 @@ def keyframe_fraction(partition: Path) -> float | None:
 
 
 class ManifestRunData:
-    """Train and val manifest partitions read through :class:`~tsfreq.training.datasets.ManifestDataset`.
+    """Train and val manifest partitions read through :class:`~tsfreq.training.data.datasets.ManifestDataset`.
 
     Hashes, row and drop counts come from the partitions' sidecars; the datasets
     themselves are opened on first use, so a run the sweep skips reads no manifest rows.
-    ``collate`` is the loader's collate_fn (default :func:`tsfreq.training.datasets.collate`);
+    ``collate`` is the loader's collate_fn (default :func:`tsfreq.training.data.datasets.collate`);
     ``builder`` the sample builder's family for a user contract.
     """
 
@@ -158,9 +143,9 @@ class ManifestRunData:
         return None if isinstance(self._keyframes, bool) else self._keyframes
 
     def datasets(self) -> tuple[Any, Any]:
-        """(train, val) :class:`~tsfreq.training.datasets.ManifestDataset`, opened once."""
+        """(train, val) :class:`~tsfreq.training.data.datasets.ManifestDataset`, opened once."""
         if self._datasets is None:
-            from tsfreq.training.datasets import ManifestDataset
+            from tsfreq.training.data.datasets import ManifestDataset
 
             self._datasets = (ManifestDataset(self.paths[0], self.root, builder=self.builder),
                               ManifestDataset(self.paths[1], self.root, builder=self.builder))
@@ -169,7 +154,7 @@ class ManifestRunData:
     def _loader(self, dataset: Any, sampler: Any, batch_size: int, seed: int, num_workers: int) -> Any:
         from torch.utils.data import DataLoader
 
-        from tsfreq.training.datasets import collate
+        from tsfreq.training.data.datasets import collate
 
         return DataLoader(dataset, batch_size=batch_size, sampler=sampler, collate_fn=self.collate or collate,
                           num_workers=num_workers, worker_init_fn=_seed_worker,
@@ -181,7 +166,7 @@ class ManifestRunData:
     def train_batches(self, epoch: int, batch_size: int, seed: int, num_workers: int, rank: int = 0,
                       world_size: int = 1) -> Iterable[dict[str, Any]]:
         """The epoch's batches of ``batch_size``; with ``world_size > 1``, ``rank``'s share of each
-        (:class:`~tsfreq.training.distributed.GlobalBatchShards`, one item per global batch)."""
+        (:class:`~tsfreq.training.harness.distributed.GlobalBatchShards`, one item per global batch)."""
         train = self.datasets()[0]
         if world_size == 1:
             sampler = train.sampler(rank=0, world_size=1, seed=seed)
@@ -189,8 +174,8 @@ class ManifestRunData:
             return self._loader(train, sampler, batch_size, seed, num_workers)
         from torch.utils.data import DataLoader
 
-        from tsfreq.training.datasets import collate
-        from tsfreq.training.distributed import GlobalBatchShards, mark_padding
+        from tsfreq.training.data.datasets import collate
+        from tsfreq.training.harness.distributed import GlobalBatchShards, mark_padding
 
         shards = GlobalBatchShards(len(train), batch_size, rank, world_size, seed, epoch)
         loader = DataLoader(train, batch_sampler=shards, collate_fn=self.collate or collate, num_workers=num_workers,
@@ -275,7 +260,7 @@ def execute(plans: list[RunPlan], protocol: TrainProtocol, results: Path, device
     if executor == "ray":
         return _execute_ray(plans, protocol, Path(results), device_name, console, show_progress, rerun_diverged,
                             threads, resources)
-    from tsfreq.training import distributed
+    from tsfreq.training.harness import distributed
 
     ctx, device = distributed.init_from_env(resolve_device(device_name))
     ok = False
@@ -291,7 +276,7 @@ def _execute_local(plans: list[RunPlan], protocol: TrainProtocol, results: Path,
                    console: Any, show_progress: bool, rerun_diverged: bool, ctx: Any) -> SweepSummary:
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-    from tsfreq.training import distributed
+    from tsfreq.training.harness import distributed
 
     main = ctx is None or ctx.is_main
     if ctx is not None:  # refused before anything is written
@@ -357,7 +342,7 @@ def run_plan(plan: RunPlan, protocol: TrainProtocol, device_name: str, spec: Any
     ``spec``: the model spec, registered here when this process does not know the name
     (a model registered in the driver only).
     """
-    from tsfreq.training import registry
+    from tsfreq.training.harness import registry
 
     if spec is not None:
         try:
@@ -417,7 +402,7 @@ def _execute_ray(plans: list[RunPlan], protocol: TrainProtocol, results: Path, d
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     from tsfreq.errors import RunError
-    from tsfreq.training import distributed
+    from tsfreq.training.harness import distributed
 
     if distributed.launched():
         raise OptionError("--executor ray fans runs out as Ray tasks: do not launch it under torchrun")
@@ -620,7 +605,7 @@ def run_sweep(config: SweepConfig | Path, console: Any = None, show_progress: bo
     if executor != "local":
         return execute(plan_sweep(config), config.protocol, config.results, config.device, console, show_progress,
                        rerun, executor, config.threads, resources)
-    from tsfreq.training import distributed
+    from tsfreq.training.harness import distributed
 
     ctx, _ = distributed.init_from_env(resolve_device(config.device))
     ok = False

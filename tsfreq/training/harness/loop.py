@@ -1,6 +1,6 @@
 """One run: seed, build the model and optimizer, train for a fixed number of updates, evaluate.
 
-Owns: :class:`RunData` (what a run trains on), :class:`RunOutcome`,
+Owns: :class:`RunData` (what a run trains on), :class:`RunOutcome`, :class:`RunPlan` (one planned run),
 :func:`train_and_evaluate`, :func:`build_optimizer` (per-group lr and weight decay over
 the trainable parameters only), :func:`lr_lambda`, :func:`resolve_device`,
 :func:`seed_everything` and :func:`deterministic_mode`.
@@ -20,7 +20,7 @@ Early stopping (``protocol.early_stopping`` > 0 with ``eval_every``): every
 train, never val); the run stops after ``early_stopping`` evaluations without a new
 best, and the best weights are restored before the val evaluation.
 
-Distributed (``torchrun``, :mod:`tsfreq.training.distributed`): ``batch_size`` stays the
+Distributed (``torchrun``, :mod:`tsfreq.training.harness.distributed`): ``batch_size`` stays the
 global micro-batch; each rank trains on its share of every global batch, micro-batch
 losses are weighted by their share of the *global* update's samples (times the world size,
 which DDP's gradient average divides out again), so the update equals the single-process
@@ -46,9 +46,9 @@ import numpy as np
 import torch
 
 from tsfreq.errors import InputError, OptionError
-from tsfreq.training import distributed, registry
-from tsfreq.training.config import TrainProtocol
-from tsfreq.training.evaluation import autocast, batch_size_of, evaluate, to_device
+from tsfreq.training.harness import distributed, registry
+from tsfreq.training.harness.config import ModelEntry, TrainProtocol
+from tsfreq.training.harness.evaluation import autocast, batch_size_of, evaluate, to_device
 
 OPTIMIZERS: dict[str, Callable[..., torch.optim.Optimizer]] = {
     "adamw": torch.optim.AdamW,
@@ -161,6 +161,21 @@ class RunOutcome:
     eval_counts: dict[str, int] = field(default_factory=dict)
     best_step: int | None = None  # early stopping: the update whose weights were kept
     holdout_loss: float | None = None
+
+
+@dataclass(frozen=True)
+class RunPlan:
+    """One run: which model on which data, for how long, with which seed."""
+
+    dataset: str
+    model: ModelEntry
+    hz: float
+    seed: int
+    schedule: str  # SCHEDULE_EPOCHS, "epochs@<E>" (a paired run) or IterationMatched.schedule
+    epochs: float | None  # None: ``steps`` alone sets the length
+    steps: int | None
+    data: Callable[[], RunData]  # built lazily, so skipped runs read nothing
+    pairs: tuple[str, ...] = ()  # labels of the iteration-matched pairs this run belongs to
 
 
 def build_optimizer(model: torch.nn.Module, protocol: TrainProtocol) -> torch.optim.Optimizer:
@@ -305,7 +320,7 @@ def train_and_evaluate(spec: registry.ModelSpec, params: dict[str, Any], data: R
     Length: ``steps`` if given, else ``ceil(epochs * updates_per_epoch)``; a fractional
     epoch count ends inside an epoch. ``on_step(done, total)`` reports progress.
 
-    Under a distributed launch (:mod:`tsfreq.training.distributed`) the model is wrapped in
+    Under a distributed launch (:mod:`tsfreq.training.harness.distributed`) the model is wrapped in
     DistributedDataParallel, each rank trains on its share of every global batch of
     ``protocol.batch_size`` (which must divide by the world size), and rank 0 evaluates;
     every rank returns the same outcome.

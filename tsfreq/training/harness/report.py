@@ -14,7 +14,7 @@ of the means and counted (a dagger in the tables, like the paper's); a tie note 
 the best and second-best frequencies are within one standard deviation; the validity
 pass rate of every train partition (anchors kept by Valid_m over kept + dropped) and, on
 nuScenes, the share of train anchors that sit on keyframes (the 2 Hz grid lands on
-keyframes only); the paired iteration-matched table (:func:`tsfreq.training.iteration.paired_table`)
+keyframes only); the paired iteration-matched table (:func:`tsfreq.training.harness.iteration.paired_table`)
 and models' summed evaluation counts where any.
 
 Outputs in DIR: ``report.md``, ``summary.csv`` (one row per group and frequency, the
@@ -36,8 +36,8 @@ import polars as pl
 
 from tsfreq.errors import InputError, OptionError
 from tsfreq.io import atomic_write_bytes
-from tsfreq.training.config import METRIC_COLUMNS, SCHEDULE_EPOCHS
-from tsfreq.training.iteration import paired_table
+from tsfreq.training.harness.config import METRIC_COLUMNS, SCHEDULE_EPOCHS
+from tsfreq.training.harness.iteration import paired_table
 
 GROUP = ("dataset", "model", "schedule")
 

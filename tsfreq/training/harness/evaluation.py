@@ -25,8 +25,8 @@ from typing import Any, Protocol
 
 import torch
 
-from tsfreq.training.config import HORIZONS_S
-from tsfreq.training.metrics import DisplacementAccumulator
+from tsfreq.training.harness.config import HORIZONS_S
+from tsfreq.training.harness.metrics import DisplacementAccumulator
 
 BASELINES = ("standing-still", "constant-velocity", "constant-acceleration")
 

@@ -23,7 +23,7 @@ Config (TOML; relative paths are relative to the config file)::
     # contracts = "my-contracts.toml"  # user contracts (``[mine] extends = "e2edriver"``)
 
     [[model]]
-    name = "e2edriver"                 # a name in tsfreq.training.registry
+    name = "e2edriver"                 # a name in tsfreq.training.harness.registry
     preset = "cpu"                     # one of the spec's presets (optional)
     label = "e2edriver-cpu"            # how results and reports name it (default: name@preset)
     params = { width = 32 }            # overrides of the preset's factory arguments
@@ -66,7 +66,7 @@ from typing import Any
 from tsfreq.errors import InputError, OptionError
 from tsfreq.manifests.sampling import canonical_hz
 from tsfreq.storage import is_url
-from tsfreq.training import registry
+from tsfreq.training.harness import registry
 
 try:
     import tomllib
@@ -80,7 +80,7 @@ DEFAULT_MAX_LOSS = 1e4
 """A training loss above this bound marks a run diverged (the study's losses are O(1)-O(100))."""
 
 OPTIMIZERS = ("adamw", "adam", "sgd")
-"""torch.optim.AdamW, Adam and SGD (:func:`tsfreq.training.loop.build_optimizer`)."""
+"""torch.optim.AdamW, Adam and SGD (:func:`tsfreq.training.harness.loop.build_optimizer`)."""
 HORIZONS_S = (3.0, 5.0)
 METRIC_COLUMNS = tuple(
     f"{prefix}{kind}_{h:g}s" for prefix in ("", "min_") for h in HORIZONS_S for kind in ("ade", "fde")

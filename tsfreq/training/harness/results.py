@@ -30,11 +30,10 @@ from tsfreq.io import canonical_json, write_parquet
 from tsfreq.manifests.sampling import canonical_hz
 from tsfreq.storage import exists as storage_exists
 from tsfreq.storage import is_url, local_file_for, read_bytes
-from tsfreq.training.config import HORIZONS_S, METRIC_COLUMNS, TrainProtocol
+from tsfreq.training.harness.config import HORIZONS_S, METRIC_COLUMNS, TrainProtocol
 
 if TYPE_CHECKING:
-    from tsfreq.training.loop import RunData, RunOutcome
-    from tsfreq.training.sweep import RunPlan
+    from tsfreq.training.harness.loop import RunData, RunOutcome, RunPlan
 
 SCHEDULE_BASELINE = "baseline"
 

@@ -23,7 +23,7 @@ from typing import Any
 import polars as pl
 
 from tsfreq.manifests.sampling import canonical_hz
-from tsfreq.training.config import SCHEDULE_EPOCHS, IterationMatched, TrainProtocol
+from tsfreq.training.harness.config import SCHEDULE_EPOCHS, IterationMatched, TrainProtocol
 
 PAIR_METRICS = ("ade_3s", "fde_3s", "ade_5s", "fde_5s")
 _LABEL = re.compile(r"^(?P<hz>[0-9.]+)Hz x (?P<ep>[0-9.e+-]+)ep vs (?P<vs_hz>[0-9.]+)Hz x (?P<vs_ep>[0-9.e+-]+)ep$")

@@ -39,7 +39,7 @@ class ModelSpec:
     description: str = ""
     collate: Callable[[dict[str, Any]], Callable[[Any], dict[str, Any]]] | None = None
     """Given the model's resolved preset params, the DataLoader collate_fn for its batches
-    (default None: tsfreq.training.datasets.collate)."""
+    (default None: tsfreq.training.data.datasets.collate)."""
 
 
 _REGISTRY: dict[str, ModelSpec] = {}

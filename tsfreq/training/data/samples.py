@@ -9,7 +9,7 @@ Every sample has, besides its contract's keys listed below, ``sample_id`` (str),
 (int, the partition row), ``cache_hits`` and ``frames_decoded`` (ints, this sample's
 frames served from the frame cache or decoded). Images are RGB, ``[..., 3, H, W]``:
 float32 normalised with the contract's mean/std (``image_dtype="float32"``), or uint8
-(``"uint8"``) to be normalised on the GPU with :func:`tsfreq.training.frames.normalize_images`;
+(``"uint8"``) to be normalised on the GPU with :func:`tsfreq.training.data.frames.normalize_images`;
 uint8 images are channels-last in memory (a permuted view of ``[..., H, W, 3]``) so that
 no CPU time goes to transposing them. Cameras of one sample share a canvas (the largest
 camera's size, padded bottom/right with zeros); ``<key>_hw`` [..., 2] int64 gives each
@@ -61,9 +61,16 @@ from torch.utils.data import get_worker_info
 from tsfreq.errors import InputError
 from tsfreq.manifests.contracts import Contract
 from tsfreq.schema import COMMANDS
-from tsfreq.training.anchors import INSTRUCTIONS, TRAJECTORY_COLUMNS, Anchor, CameraRef
-from tsfreq.training.buffers import DEFAULT_MAX_SLOTS, BufferPool, install_reducer
-from tsfreq.training.frames import CLIP_MEAN, CLIP_STD, CameraGeometry, FrameLoader, FrameReadError, ImageSpec
+from tsfreq.training.data.anchors import INSTRUCTIONS, TRAJECTORY_COLUMNS, Anchor, CameraRef
+from tsfreq.training.data.buffers import DEFAULT_MAX_SLOTS, BufferPool, install_reducer
+from tsfreq.training.data.frames import (
+    CLIP_MEAN,
+    CLIP_STD,
+    CameraGeometry,
+    FrameLoader,
+    FrameReadError,
+    ImageSpec,
+)
 
 log = logging.getLogger("tsfreq.training")
 
@@ -293,12 +300,12 @@ class SampleAssembler:
 
     When every anchor of the batch has the same image layout, each key gets one
     ``[B, ...]`` buffer (shared memory inside a DataLoader worker) and the samples are
-    views into it, which :func:`tsfreq.training.datasets.collate` hands on without
+    views into it, which :func:`tsfreq.training.data.datasets.collate` hands on without
     copying. ``on_error="drop"`` turns a sample whose image cannot be read into None
     (counted in :attr:`dropped`, logged with its uri and sample id).
 
     ``reuse_buffers=K``: each process recycles up to K batch buffers through a
-    :class:`~tsfreq.training.buffers.BufferPool`, which writes a buffer again only once no
+    :class:`~tsfreq.training.data.buffers.BufferPool`, which writes a buffer again only once no
     tensor of it is alive in this process or in the DataLoader's main process (so batches
     may be kept as long as you like). Why: at full resolution, fresh shared memory for every
     batch costs about as much as decoding the images into it. 0 allocates every batch anew.
@@ -469,7 +476,7 @@ class SampleBatch(Sequence[dict[str, Any] | None]):
     ``data`` maps each key to a ``[B, ...]`` tensor, a NumPy array of per-sample scalars
     (``index``, ``cache_hits``, ``frames_decoded``; Python ints in a sample) or a list;
     ``kept[b]`` is False for a dropped sample (None in the sequence).
-    :func:`tsfreq.training.datasets.collate` turns the whole batch into the DataLoader's
+    :func:`tsfreq.training.data.datasets.collate` turns the whole batch into the DataLoader's
     batch dict without building the samples; any other collate function sees a sequence
     of sample dicts.
     """
