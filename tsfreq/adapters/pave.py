@@ -39,6 +39,7 @@ from tsfreq.adapters import IndexOptions, IndexResult
 from tsfreq.adapters.base import Adapter, Frames, Skips
 from tsfreq.adapters.options import AdapterOptions, option
 from tsfreq.errors import InputError
+from tsfreq.jpeg import jpeg_file_size
 from tsfreq.paths import Confinement
 from tsfreq.schema import CALIBRATION, CAMERA, TRAJECTORY_POINT
 
@@ -75,34 +76,6 @@ def find_data_json(root: Path, confinement: Confinement | None = None) -> Path:
     if not nested:
         raise InputError(f"{root}: no data.json here nor in a PAVE_*/ folder")
     raise InputError(f"{root}: several PAVE releases ({', '.join(str(p.parent.name) for p in nested)}); pick one")
-
-
-def jpeg_size(path: Path) -> tuple[int, int] | None:
-    """(width, height) from a JPEG's SOF marker, reading only the header."""
-    try:
-        with open(path, "rb") as handle:
-            head = handle.read(65536)
-    except OSError:
-        return None
-    if head[:2] != b"\xff\xd8":
-        return None
-    pos = 2
-    while pos + 9 < len(head):
-        if head[pos] != 0xFF:
-            return None
-        marker = head[pos + 1]
-        if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
-            pos += 2
-            continue
-        length = int.from_bytes(head[pos + 2 : pos + 4], "big")
-        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
-            height = int.from_bytes(head[pos + 5 : pos + 7], "big")
-            width = int.from_bytes(head[pos + 7 : pos + 9], "big")
-            return width, height
-        if marker == 0xDA:
-            return None
-        pos += 2 + length
-    return None
 
 
 def _numbers(value: Any, origin: str, name: str = "calibration") -> list[float] | None:
@@ -380,7 +353,7 @@ def _read(inputs: PaveInputs, gap_s: float, skip: Skips) -> Frames:
                 skip("image_file_missing")
                 continue
             if uri not in size_cache:
-                size_cache[uri] = jpeg_size(base / uri)
+                size_cache[uri] = jpeg_file_size(base / uri)
             size = size_cache[uri]
             if size is None:
                 skip("image_not_jpeg")

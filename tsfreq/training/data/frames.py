@@ -30,6 +30,7 @@ import cv2
 import numpy as np
 
 from tsfreq.errors import InputError
+from tsfreq.jpeg import jpeg_size
 from tsfreq.paths import Confinement, open_regular
 from tsfreq.training.data.anchors import CameraRef
 from tsfreq.training.data.cache import FrameCache
@@ -60,7 +61,6 @@ _INTERPOLATION = {
 }
 _CV2_REDUCED = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4,
                 8: cv2.IMREAD_REDUCED_COLOR_8}
-_SOF_MARKERS = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}
 
 
 class FrameReadError(InputError):
@@ -186,35 +186,6 @@ def _rescale_intrinsics(k: np.ndarray, sx: float, sy: float, x0: float, y0: floa
 
 
 # --------------------------------------------------------------------------- decoding
-
-
-def jpeg_size(data: bytes | memoryview) -> tuple[int, int]:
-    """(width, height) from a JPEG's start-of-frame marker; ValueError if there is none."""
-    view = memoryview(data)
-    if len(view) < 4 or view[0] != 0xFF or view[1] != 0xD8:
-        raise ValueError("not a JPEG (no start-of-image marker)")
-    pos = 2
-    while pos + 4 <= len(view):
-        if view[pos] != 0xFF:
-            raise ValueError(f"corrupt JPEG header at byte {pos}")
-        marker = view[pos + 1]
-        if marker == 0xFF:  # fill byte
-            pos += 1
-            continue
-        if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
-            pos += 2
-            continue
-        length = (view[pos + 2] << 8) | view[pos + 3]
-        if marker in _SOF_MARKERS:
-            if pos + 9 > len(view):
-                break
-            height = (view[pos + 5] << 8) | view[pos + 6]
-            width = (view[pos + 7] << 8) | view[pos + 8]
-            return width, height
-        if marker == 0xDA:  # start of scan before any frame header
-            break
-        pos += 2 + length
-    raise ValueError("corrupt JPEG header (no start-of-frame marker)")
 
 
 class JpegDecoder:
