@@ -8,4 +8,4 @@ if [ -x scripts/install_nuscenes_devkit.sh ]; then
 fi
 .venv/bin/ruff check tsfreq tests benchmarks
 .venv/bin/mypy
-.venv/bin/python -m pytest -q "$@"
+.venv/bin/python -m pytest -q -m "" "$@"

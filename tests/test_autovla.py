@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from lanes import examples
 
 os.environ["HF_HUB_OFFLINE"] = "1"  # nothing is ever fetched from a hub
 os.environ["TRANSFORMERS_OFFLINE"] = "1"
@@ -99,7 +100,7 @@ def test_densify_is_exact_on_a_constant_velocity_line_and_keeps_the_true_poses()
     np.testing.assert_allclose(dense[0, 5::5], future[0], atol=1e-12)  # the 0.5 s poses are kept exactly
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=examples(60), deadline=None)
 @given(st.lists(st.floats(-50, 50), min_size=6, max_size=6), st.floats(-3.1, 3.1), st.floats(-3.1, 3.1))
 def test_placing_a_pose_and_reading_it_back_is_the_identity(xy: list[float], h1: float, h2: float) -> None:
     base = np.array([xy[0], xy[1], h1])
@@ -107,7 +108,7 @@ def test_placing_a_pose_and_reading_it_back_is_the_identity(xy: list[float], h1:
     np.testing.assert_allclose(cb.relative(base, cb.compose(base, local)), local, atol=1e-9)
 
 
-@settings(max_examples=40, deadline=None)
+@settings(max_examples=examples(40), deadline=None)
 @given(st.floats(0, 25), st.floats(-0.4, 0.4), st.floats(-4, 2))
 def test_densified_sub_poses_pass_through_every_true_pose(speed: float, yaw: float, accel: float) -> None:
     future = _rollout(speed, yaw, accel)[None]

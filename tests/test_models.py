@@ -15,7 +15,6 @@ torch = pytest.importorskip("torch")
 from typer.testing import CliRunner  # noqa: E402
 
 from tsfreq.errors import InputError, OptionError  # noqa: E402
-from tsfreq.manifests.builder import BuildOptions, build_manifests  # noqa: E402
 from tsfreq.training.data.datasets import ManifestDataset, collate  # noqa: E402
 from tsfreq.training.harness import registry  # noqa: E402
 from tsfreq.training.harness.metrics import DisplacementAccumulator  # noqa: E402
@@ -157,10 +156,9 @@ def test_projection_hits_the_image_centre_and_masks_points_behind_outside_and_in
 
 
 @pytest.fixture(scope="module")
-def batches(pave_root: Path, tmp_path_factory: pytest.TempPathFactory) -> dict[str, dict[str, Any]]:
+def batches(pave_root: Path, build_factory: Any) -> dict[str, dict[str, Any]]:
     """One 6-sample batch per contract from the bundled PAVE sample at 10 Hz."""
-    out = tmp_path_factory.mktemp("models-manifests")
-    build_manifests(BuildOptions(dataset="pave", hz=[10.0], out=out, root=pave_root, models=list(MODELS)))
+    out = build_factory("pave", [10.0])
     found = {}
     for model in MODELS:
         ds = ManifestDataset(out / f"dataset=pave/model={model}/split=train/hz=10", pave_root)

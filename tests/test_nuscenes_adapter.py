@@ -20,6 +20,7 @@ import polars as pl
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from lanes import examples
 
 from tsfreq.adapters import IndexOptions, IndexResult, nuscenes, nuscenes_fixture
 from tsfreq.adapters.base import digest_name, file_digest
@@ -494,7 +495,7 @@ def test_fixture_is_deterministic(tmp_path: Path) -> None:
     assert jpeg[:2] == b"\xff\xd8"
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=examples(60), deadline=None)
 @given(
     st.lists(st.integers(0, 3_000_000), min_size=1, max_size=40, unique=True),
     st.lists(st.integers(0, 3_000_000), min_size=0, max_size=40, unique=True),

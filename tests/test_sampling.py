@@ -7,6 +7,7 @@ import polars as pl
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from lanes import examples
 
 from tsfreq.errors import OptionError
 from tsfreq.manifests.builder import parse_hz
@@ -68,7 +69,7 @@ def test_no_frame_is_used_twice() -> None:
     assert set(dropped["reason"].unique()) <= {"no_native_frame", "duplicate_snap"}
 
 
-@settings(max_examples=40, deadline=None)
+@settings(max_examples=examples(40), deadline=None)
 @given(
     hz=st.sampled_from([2.0, 3.0, 4.0, 6.0, 7.5, 8.0, 10.0, 12.0, 15.0, 18.0, 20.0]),
     n=st.integers(min_value=61, max_value=400),

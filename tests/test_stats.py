@@ -26,6 +26,7 @@ import pyarrow.parquet as pq
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from lanes import examples
 from typer.testing import CliRunner
 
 from tsfreq.cli import app
@@ -321,7 +322,7 @@ def toy_partition(draw: st.DrawFn) -> tuple[list[dict[str, Any]], list[dict[str,
     return anchors, dropped
 
 
-@settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=examples(8), deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(toy_partition())
 def test_sql_statistics_match_numpy_for_any_gaps_replicas_and_drops(
     partition: tuple[list[dict[str, Any]], list[dict[str, Any]]],

@@ -15,16 +15,14 @@ from multiprocessing.reduction import ForkingPickler  # noqa: E402
 from torch.utils.data import DataLoader, Dataset, get_worker_info  # noqa: E402
 from torch.utils.data._utils.collate import default_collate  # noqa: E402
 
-from tsfreq.manifests.builder import BuildOptions, build_manifests  # noqa: E402
 from tsfreq.training.data import buffers  # noqa: E402
 from tsfreq.training.data.buffers import BufferPool  # noqa: E402
 from tsfreq.training.data.datasets import ManifestDataset, collate  # noqa: E402
 
 
 @pytest.fixture(scope="module")
-def e2e_part(pave_root: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    out = tmp_path_factory.mktemp("buffers-manifests")
-    build_manifests(BuildOptions(dataset="pave", hz=[10.0], out=out, root=pave_root, models=["e2edriver"]))
+def e2e_part(build_factory: Any) -> Path:
+    out: Path = build_factory("pave", [10.0])
     return out / "dataset=pave/model=e2edriver/split=train/hz=10"
 
 

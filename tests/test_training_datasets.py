@@ -16,6 +16,7 @@ import pyarrow.parquet as pq
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from lanes import examples
 
 torch = pytest.importorskip("torch")
 
@@ -300,7 +301,7 @@ def test_decoders_agree_and_reduce_in_the_dct_domain(tmp_path: Path) -> None:
     assert np.abs(a.astype(int) - b).max() <= 3
 
 
-@settings(max_examples=200, deadline=None)
+@settings(max_examples=examples(200), deadline=None)
 @given(st.integers(16, 4000), st.integers(16, 3000), st.floats(0.05, 1.0))
 def test_reduction_is_the_largest_that_still_covers_the_target(w: int, h: int, scale: float) -> None:
     g = ImageSpec(scale=scale).geometry(w, h)
@@ -382,7 +383,7 @@ def test_resume_at_a_step_gives_the_rest_of_the_epoch(pave_out: Path, pave_root:
     assert _ids(DataLoader(it, batch_size=4, num_workers=2, collate_fn=collate)) == stream[20:]
 
 
-@settings(max_examples=100, deadline=None)
+@settings(max_examples=examples(100), deadline=None)
 @given(st.integers(0, 500), st.integers(1, 8), st.integers(1, 4), st.integers(0, 10**6), st.integers(0, 50))
 def test_shards_partition_the_epoch_order(n: int, ranks: int, workers: int, seed: int, epoch: int) -> None:
     order = epoch_order(n, seed, epoch)
@@ -395,7 +396,7 @@ def test_shards_partition_the_epoch_order(n: int, ranks: int, workers: int, seed
         assert sum(worker_owns_batch(batch, 3, w, workers) for w in range(workers)) == (batch >= 3)
 
 
-@settings(max_examples=100, deadline=None)
+@settings(max_examples=examples(100), deadline=None)
 @given(st.lists(st.integers(), max_size=300), st.integers(0, 64), st.integers(0, 1000))
 def test_shuffle_buffer_is_a_deterministic_permutation(items: list[int], size: int, seed: int) -> None:
     out = list(shuffle_buffer(items, size, np.random.default_rng(seed)))

@@ -20,6 +20,7 @@ import pyarrow as pa
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from lanes import examples
 
 from tsfreq.adapters import IndexOptions, IndexResult, waymo, waymo_fixture
 from tsfreq.errors import InputError, OptionError
@@ -206,7 +207,7 @@ def test_bad_options_are_refused(tiny: Path) -> None:
 # --------------------------------------------------------------------------- wire format
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=examples(60), deadline=None)
 @given(st.integers(min_value=-(2**63), max_value=2**64 - 1))
 def test_varints_round_trip(value: int) -> None:
     data = encode_varint(value)
@@ -215,7 +216,7 @@ def test_varints_round_trip(value: int) -> None:
     assert decoded == (value & (2**64 - 1))
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=examples(60), deadline=None)
 @given(
     st.lists(st.floats(width=32, allow_nan=False), max_size=40),
     st.lists(st.booleans(), min_size=1, max_size=6),

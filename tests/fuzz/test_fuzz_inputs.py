@@ -24,6 +24,7 @@ import pyarrow.compute as pc
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from lanes import examples
 
 from tsfreq.adapters import IndexOptions, index_dataset, nuscenes_fixture, waymo_fixture
 from tsfreq.errors import TsfreqError
@@ -55,7 +56,7 @@ _BASE = settings(
 
 def fuzz(cases: int) -> settings:
     """Derandomised (a fixed seed from the test's name), no deadline, at most ``cases`` cases."""
-    return settings(_BASE, max_examples=cases)
+    return settings(_BASE, max_examples=examples(cases))
 
 
 def _count(counts: dict[str, int], target: str, outcome: str) -> None:

@@ -13,8 +13,7 @@ The names below are this package's small public face; they are resolved lazily, 
 
 from __future__ import annotations
 
-import importlib
-from typing import Any
+from tsfreq.lazy import lazy_names
 
 _EXPORTS = {
     "ManifestDataset": "tsfreq.training.data.datasets",
@@ -32,8 +31,4 @@ _EXPORTS = {
 
 __all__ = sorted(_EXPORTS)
 
-
-def __getattr__(name: str) -> Any:
-    if name not in _EXPORTS:
-        raise AttributeError(f"module 'tsfreq.training' has no attribute {name!r}")
-    return getattr(importlib.import_module(_EXPORTS[name]), name)
+__getattr__ = lazy_names(__name__, _EXPORTS)

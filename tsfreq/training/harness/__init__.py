@@ -21,8 +21,7 @@ a sweep file) does not import torch.
 
 from __future__ import annotations
 
-import importlib
-from typing import Any
+from tsfreq.lazy import lazy_names
 
 _EXPORTS = {
     "HORIZONS_S": "tsfreq.training.harness.config",
@@ -67,8 +66,4 @@ _EXPORTS = {
 
 __all__ = sorted(_EXPORTS)
 
-
-def __getattr__(name: str) -> Any:
-    if name not in _EXPORTS:
-        raise AttributeError(f"module 'tsfreq.training.harness' has no attribute {name!r}")
-    return getattr(importlib.import_module(_EXPORTS[name]), name)
+__getattr__ = lazy_names(__name__, _EXPORTS)
