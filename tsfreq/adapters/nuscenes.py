@@ -67,6 +67,7 @@ import polars as pl
 import pyarrow as pa
 import pyarrow.compute as pc
 
+from tsfreq import geometry
 from tsfreq.adapters import ADAPTERS, IndexOptions, IndexResult
 from tsfreq.adapters.base import Adapter, Frames, Skips, digest_name, file_digest, new_digest
 from tsfreq.adapters.nuscenes_splits import official_splits
@@ -97,7 +98,11 @@ _SCENE_SHIFT = 42  # (scene << 42) + µs since the scene's base time: one sortab
 _SCENE_MARGIN_US = 1 << 34  # ~4.8 h of room before a scene's first record (CAN runs a little early)
 _SCENE_SPAN_US = 1 << 41  # a scene may span ~25 days before its keys would collide
 
-_YAW_SQL = "atan2(2 * (r[1] * r[4] + r[2] * r[3]), r[1] * r[1] + r[2] * r[2] - r[3] * r[3] - r[4] * r[4])"
+# yaw = atan2(YAW_Y, YAW_X) of the rotation quaternion (w, x, y, z) = r[1..4]: the scan does the
+# products and sums (IEEE operations, one vectorised operator each), tsfreq.geometry the atan2
+# (DuckDB's atan2 is the C library's, whose last bits differ between machines)
+_YAW_Y_SQL = "2 * (r[1] * r[4] + r[2] * r[3])"
+_YAW_X_SQL = "r[1] * r[1] + r[2] * r[2] - r[3] * r[3] - r[4] * r[4]"
 
 _COLUMNS: dict[str, dict[str, str]] = {
     "sensor": {"token": "VARCHAR", "channel": "VARCHAR", "modality": "VARCHAR"},
@@ -496,7 +501,8 @@ def _scan(
         select = (
             f"SELECT {_key('token', hashed, 'key')}, timestamp, CASE WHEN {ok} THEN translation[1] END AS x, "
             f"CASE WHEN {ok} THEN translation[2] END AS y, CASE WHEN {ok} THEN translation[3] END AS z, "
-            f"CASE WHEN {ok} THEN {_YAW_SQL} END AS yaw FROM (SELECT *, rotation AS r FROM {source})"
+            f"CASE WHEN {ok} THEN {_YAW_Y_SQL} END AS yaw_y, CASE WHEN {ok} THEN {_YAW_X_SQL} END AS yaw_x "
+            f"FROM (SELECT *, rotation AS r FROM {source})"
         )
     else:
         select = f"SELECT *, {_key('token', hashed, 'key')} FROM {source}"
@@ -507,6 +513,8 @@ def _scan(
             con.register("camera_cs", pa.table({"token": camera_cs}))
         reader = con.sql(select).to_arrow_reader(1 << 24)  # one chunk: zero-copy NumPy views
         result = pa.Table.from_batches(list(reader), schema=reader.schema)
+        if table == "ego_pose":
+            result = _with_yaw(result)
     except duckdb.Error as exc:
         raise InputError(f"{path}: cannot read as a nuScenes table ({_first_line(exc)})") from None
     finally:
@@ -515,6 +523,15 @@ def _scan(
     _require_fields(result, path, table)
     _check_values(result, path, table)
     return result
+
+
+def _with_yaw(table: pa.Table) -> pa.Table:
+    """The scanned ego_pose table with ``yaw`` (null where the pose is unusable) for yaw_y, yaw_x."""
+    y, x = (table[c].combine_chunks() for c in ("yaw_y", "yaw_x"))
+    valid = y.is_valid()
+    yaw = geometry.atan2(y.to_numpy(zero_copy_only=False), x.to_numpy(zero_copy_only=False))
+    yaw_array = pa.array(yaw, pa.float64(), mask=pc.invert(valid).to_numpy(zero_copy_only=False))
+    return table.drop_columns(["yaw_y", "yaw_x"]).append_column("yaw", yaw_array)
 
 
 MAX_TIMESTAMP_US = 4_102_444_800_000_000  # 2100-01-01; nuScenes times are Unix microseconds
@@ -1004,9 +1021,8 @@ def _pose_differences(
         vx, vy = (x2 - x0) / span, (y2 - y0) / span
         ax = ((x2 - x1) / h2 - (x1 - x0) / h1) * (2 / span)
         ay = ((y2 - y1) / h2 - (y1 - y0) / h1) * (2 / span)
-    yaw = poses.yaw[rows]
-    cos, sin = np.cos(yaw), np.sin(yaw)
-    return cos * vx + sin * vy, cos * vy - sin * vx, cos * ax + sin * ay, cos * ay - sin * ax
+    sin, cos = geometry.sincos(poses.yaw[rows])  # into the ego frame: a rotation by -yaw
+    return (*geometry.rotate(vx, vy, cos, -sin), *geometry.rotate(ax, ay, cos, -sin))
 
 
 def _commands(
@@ -1023,7 +1039,7 @@ def _commands(
     target = t + round(settings.command_horizon_s * 1e6)
     future = _interp(poses.key, poses.t, [poses.x, poses.y], clock.key(scene, target), target)
     fx, fy = future.values
-    lateral = np.cos(yaw) * (fy - y) - np.sin(yaw) * (fx - x)
+    lateral = geometry.to_frame(fx - x, fy - y, yaw)[1]
     threshold = settings.command_threshold_m
     code = np.where(lateral >= threshold, COMMANDS.index("left"), COMMANDS.index("straight"))
     code = np.where(lateral <= -threshold, COMMANDS.index("right"), code)
@@ -1172,7 +1188,7 @@ def _timeline(
     # frames sit on their CAM_FRONT record's own pose, so this interpolation hits poses exactly
     state = _interp(poses.key, poses.t, list(pose_state.values()), records.clock.key(scene, t), t).values
     ego = dict(zip(pose_state, state, strict=True))
-    ego["speed"] = np.hypot(ego["vx"], ego["vy"])
+    ego["speed"] = geometry.hypot(ego["vx"], ego["vy"])
     command = _commands(scene, t, x, y, yaw, poses, records.clock, settings)
     camera_list, calibration_list = lists
     n = len(anchor)
@@ -1267,7 +1283,8 @@ def _calibration_matrices(cs: pa.Table, cs_rows: np.ndarray, path: Path) -> tupl
         if not finite.all():
             token = frame["token"][int(np.argmin(finite))]
             raise InputError(f"{path}: camera calibration {token!r} has a non-finite value in {column!r}")
-    norm = np.linalg.norm(arrays["rotation"], axis=1, keepdims=True)
+    q = arrays["rotation"]  # |q| summed in a fixed order (a library norm's reduction order is its own)
+    norm = np.sqrt(((q[:, 0] * q[:, 0] + q[:, 1] * q[:, 1]) + q[:, 2] * q[:, 2]) + q[:, 3] * q[:, 3])[:, None]
     k = arrays["camera_intrinsic"]
     for wrong, problem in (
         (norm[:, 0] <= 1e-6, "a zero quaternion in 'rotation'"),

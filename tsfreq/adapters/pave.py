@@ -35,6 +35,7 @@ import numpy as np
 import orjson
 import pyarrow as pa
 
+from tsfreq import geometry
 from tsfreq.adapters import IndexOptions, IndexResult
 from tsfreq.adapters.base import Adapter, Frames, Skips
 from tsfreq.adapters.options import AdapterOptions, option
@@ -206,9 +207,9 @@ def _derive_heading(dt_s: np.ndarray, x: np.ndarray, y: np.ndarray, starts: np.n
     dx, dy = x[nxt] - x[prev], y[nxt] - y[prev]
     span = dt_s[nxt] - dt_s[prev]
     with np.errstate(invalid="ignore", divide="ignore"):
-        speed = np.hypot(dx, dy) / span
+        speed = geometry.hypot(dx, dy) / span
     reliable = np.isfinite(speed) & (speed >= SLOW_SPEED_MPS)
-    raw = np.arctan2(dy, dx)
+    raw = geometry.heading(dx, dy)
     # hold the last reliable heading through slow stretches (forward, then backward fill)
     idx = np.where(reliable, np.arange(n), -1)
     seg_start = starts[group]
@@ -454,7 +455,7 @@ def _read(inputs: PaveInputs, gap_s: float, skip: Skips) -> Frames:
     future = pa.ListArray.from_arrays(
         pa.array(np.concatenate([[0], np.cumsum(future_counts)]).astype(np.int32)), point_struct.take(future_idx)
     )
-    speed = np.hypot(ego["vx"], ego["vy"])
+    speed = geometry.hypot(ego["vx"], ego["vy"])
     table = pa.table(
         {
             "dataset": pa.array(["pave"] * n, pa.string()),

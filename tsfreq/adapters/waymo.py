@@ -59,6 +59,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
+from tsfreq import geometry
 from tsfreq.adapters import IndexOptions, IndexResult
 from tsfreq.adapters.base import Adapter, Frames, Skips, report_progress
 from tsfreq.adapters.options import SPLIT_MODES, AdapterOptions, option
@@ -185,6 +186,15 @@ OPTICAL_TO_WAYMO_CAMERA = np.array(
 )
 
 
+def _to_optical(matrix: np.ndarray) -> np.ndarray:
+    """``matrix @ OPTICAL_TO_WAYMO_CAMERA``, done as the column permutation and negation it is.
+
+    Exact, and the same bits everywhere: a BLAS product's zero signs depend on how it
+    accumulates (``+ 0.0`` gives every exact zero the sign a sum from +0 gives it).
+    """
+    return np.column_stack([-matrix[:, 1], -matrix[:, 2], matrix[:, 0], matrix[:, 3]]) + 0.0
+
+
 def decode_calibration(buf: bytes | memoryview) -> Calibration:
     """A CameraCalibration message: K from f_u, f_v, c_u, c_v; distortion k1..k3; extrinsic 4x4."""
     groups = group_fields(buf)
@@ -214,7 +224,7 @@ def decode_calibration(buf: bytes | memoryview) -> Calibration:
         # Waymo's camera frame is x forward, y left, z up; the timeline's convention is the
         # optical frame (x right, y down, z along the optical axis), so that K projects
         # points taken through the inverse extrinsic directly.
-        extrinsic = tuple(float(v) for v in (matrix.reshape(4, 4) @ OPTICAL_TO_WAYMO_CAMERA).ravel())
+        extrinsic = tuple(float(v) for v in _to_optical(matrix.reshape(4, 4)).ravel())
     width = _varint(groups, CAL_WIDTH, "width", None)
     height = _varint(groups, CAL_HEIGHT, "height", None)
     for side, value in (("width", width), ("height", height)):
@@ -358,10 +368,6 @@ def parse_frame_name(name: str) -> tuple[str, int]:
 # --------------------------------------------------------------------------- trajectories
 
 
-def _wrap(angle: np.ndarray) -> np.ndarray:
-    return (angle + np.pi) % (2 * np.pi) - np.pi
-
-
 def derive_heading(x: np.ndarray, y: np.ndarray, vx: np.ndarray, vy: np.ndarray, past: bool) -> np.ndarray:
     """Heading (radians, relative to dt = 0) per state; arrays are (records, steps).
 
@@ -383,19 +389,19 @@ def derive_heading(x: np.ndarray, y: np.ndarray, vx: np.ndarray, vy: np.ndarray,
             dx, dy = prev_x - x[:, k], prev_y - y[:, k]
         else:
             dx, dy = x[:, k] - prev_x, y[:, k] - prev_y
-        speed = np.hypot(vx[:, k], vy[:, k])
+        speed = geometry.hypot(vx[:, k], vy[:, k])
         from_disp = ~np.isfinite(speed)
         mx = np.where(from_disp, dx, vx[:, k])
         my = np.where(from_disp, dy, vy[:, k])
-        magnitude = np.where(from_disp, np.hypot(dx, dy) / STATE_STEP_S, speed)
-        turn = _wrap(np.arctan2(my, mx) - prev)
-        turn = np.where(np.abs(turn) > np.pi / 2, _wrap(turn - np.pi), turn)  # velocity behind: reversing
+        magnitude = np.where(from_disp, geometry.hypot(dx, dy) / STATE_STEP_S, speed)
+        turn = geometry.wrap_angle(geometry.heading(mx, my) - prev)
+        turn = np.where(np.abs(turn) > np.pi / 2, geometry.wrap_angle(turn - np.pi), turn)  # velocity behind: reversing
         with np.errstate(invalid="ignore"):
             moving = magnitude >= HEADING_MIN_SPEED
         prev = np.where(moving, prev + turn, prev)
         heading[:, k] = prev
         prev_x, prev_y = x[:, k], y[:, k]
-    return _wrap(heading)
+    return geometry.wrap_angle(heading)
 
 
 def trajectory_column(states: list[States | None], past: bool) -> tuple[pa.Array, np.ndarray]:
@@ -565,7 +571,7 @@ class _ShardRows:
         vx, vy, ax, ay = (
             pa.array(current[:, i], pa.float64(), mask=np.isnan(current[:, i])) for i in (3, 4, 5, 6)
         )
-        speed = np.hypot(current[:, 3], current[:, 4])
+        speed = geometry.hypot(current[:, 3], current[:, 4])
         commands = pa.array(["unknown", *INTENT_COMMANDS.values()])
         intent = np.array(self.intent, dtype=np.int64)
         command_index = np.where(np.isin(intent, list(INTENT_COMMANDS)), intent + 1, 0)

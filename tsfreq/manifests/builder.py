@@ -571,17 +571,20 @@ def _build_into(
 
 
 def build_record(options: BuildOptions) -> dict[str, Any]:
-    """``build.json``: the options (:meth:`BuildOptions.as_record`) plus the dataset root read.
+    """``build.json``: the options (:meth:`BuildOptions.as_record`) plus the dataset root read,
+    and the numeric libraries and CPU features of the build (:func:`tsfreq.geometry.numeric_environment`).
 
     The root is an absolute path (None for the bundled sample), so ``export``,
     ``ManifestDataset`` and ``verify --rebuild`` find the inputs without being told
     (:mod:`tsfreq.manifests.roots`). It is kept out of the sidecars, whose options stay
     free of machine-specific paths.
     """
+    from tsfreq.geometry import numeric_environment
     from tsfreq.storage import location
 
     root = None if options.root is None else location(options.root)  # a URL root stays a URL
-    return {**options.as_record(), "root": root if isinstance(root, str) else str(Path(root).resolve()) if root else None}
+    return {**options.as_record(), "root": root if isinstance(root, str) else str(Path(root).resolve()) if root else None,
+            "environment": numeric_environment()}  # informational: libraries and CPU features, never hashed
 
 
 def yield_warnings(summaries: list[PartitionSummary]) -> list[str]:

@@ -24,6 +24,7 @@ import polars as pl
 import pyarrow as pa
 import pyarrow.compute as pc
 
+from tsfreq import geometry
 from tsfreq.manifests.contracts import Contract
 from tsfreq.manifests.sampling import FrameIndex, snap_times
 from tsfreq.schema import CAMERA_ROLES, CONTEXT_FRAME, TRAJECTORY_FIELDS, TRAJECTORY_POINT
@@ -137,8 +138,8 @@ def _segment_interp(
 
 def _interp_heading(values: np.ndarray, heading_col: int) -> np.ndarray:
     """Columns to interpolate: heading replaced by its (cos, sin) pair, appended."""
-    h = values[:, heading_col]
-    return np.column_stack([values, np.cos(h), np.sin(h)])
+    sin, cos = geometry.sincos(values[:, heading_col])
+    return np.column_stack([values, cos, sin])
 
 
 def embedded_points(timeline: pa.Table, offsets: list[float]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -174,7 +175,7 @@ def embedded_points(timeline: pa.Table, offsets: list[float]) -> tuple[np.ndarra
     points[:, 0] = q
     points[:, 1:] = out[:, : len(TRAJECTORY_FIELDS) - 1]
     h = TRAJECTORY_FIELDS.index("heading")
-    points[:, h] = np.arctan2(out[:, -1], out[:, -2])
+    points[:, h] = geometry.atan2(out[:, -1], out[:, -2])
     return points.reshape(n, k, -1), covered.reshape(n, k), available
 
 
@@ -224,7 +225,7 @@ def pose_points(
     yaw = track["yaw"].to_numpy()
     # unwrap yaw per scene
     dyaw = np.diff(yaw, prepend=yaw[:1] if len(yaw) else yaw)
-    dyaw = (dyaw + np.pi) % (2 * np.pi) - np.pi
+    dyaw = geometry.wrap_angle(dyaw)
     dyaw[starts[:-1][starts[:-1] < len(yaw)]] = 0.0
     seg_base = np.repeat(yaw[np.clip(starts[:-1], 0, max(len(yaw) - 1, 0))], np.diff(starts)) if len(yaw) else yaw
     yaw_u = seg_base + _segmented_cumsum(dyaw, starts)
@@ -238,30 +239,32 @@ def pose_points(
     at_q, covered = _segment_interp(t_s, data, starts, seg, q)
     at_0, covered0 = _segment_interp(t_s, data, starts, scene_idx.astype(np.int64), frame_t)
     at_0 = np.repeat(at_0, k, axis=0)
-    c, s = np.cos(-at_0[:, 2]), np.sin(-at_0[:, 2])
+    s, c = geometry.sincos(at_0[:, 2])
 
-    def to_ego(u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        return c * u - s * v, s * u + c * v
+    def to_ego(u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # a rotation by -yaw
+        return geometry.rotate(u, v, c, -s)
 
     px, py = to_ego(at_q[:, 0] - at_0[:, 0], at_q[:, 1] - at_0[:, 1])
     pvx, pvy = to_ego(at_q[:, 3], at_q[:, 4])
     pax, pay = to_ego(at_q[:, 5], at_q[:, 6])
-    heading = (at_q[:, 2] - at_0[:, 2] + np.pi) % (2 * np.pi) - np.pi
+    heading = geometry.wrap_angle(at_q[:, 2] - at_0[:, 2])
     points = np.column_stack([np.tile(np.asarray(offsets, float), n), px, py, heading, pvx, pvy, pax, pay])
     return points.reshape(n, k, -1), (covered & np.repeat(covered0, k)).reshape(n, k)
 
 
 def _segmented_cumsum(values: np.ndarray, starts: np.ndarray) -> np.ndarray:
-    """Cumulative sums restarting at each segment, each summed on its own.
+    """Cumulative sums restarting at each segment, each summed on its own, left to right.
 
     (A global cumsum minus the sum before the segment rounds differently depending on the
-    segments before it, i.e. on how the scenes were chunked.)
+    segments before it, i.e. on how the scenes were chunked.) NumPy's accumulate adds in
+    index order by definition (only reductions such as ``np.sum`` are pairwise / SIMD), so the
+    result does not depend on threads or vector width; one call per scene.
     """
-    if not len(values):
-        return np.cumsum(values)
-    seg = np.repeat(np.arange(len(starts) - 1), np.diff(starts))
-    frame = pl.DataFrame({"seg": seg, "v": np.asarray(values, np.float64)})
-    return frame.select(pl.col("v").cum_sum().over("seg"))["v"].to_numpy()
+    values = np.asarray(values, np.float64)
+    out = np.empty_like(values)
+    for lo, hi in zip(starts[:-1].tolist(), starts[1:].tolist(), strict=True):
+        np.cumsum(values[lo:hi], out=out[lo:hi])
+    return out
 
 
 def consumed_finite(
