@@ -134,7 +134,7 @@ def nuscenes_timeline(work: Path, root: Path | None) -> Path:
         if not (root / ".complete").is_file():
             shutil.rmtree(root, ignore_errors=True)
             run_process(python_argv(
-                "import sys; from pathlib import Path; from tsfreq.adapters.nuscenes_fixture import generate; "
+                "import sys; from pathlib import Path; from tsfreq.sample_data.nuscenes import generate; "
                 f"generate(Path({str(root)!r}), scenes=85, scene_seconds=20.5, images=False, "
                 "image_size=(1600, 900), version='v1.0-trainval')"))
             (root / ".complete").write_text("")

@@ -365,7 +365,7 @@ def part_a(tmp: Path, scenes: int, rounds: int) -> dict[str, Any]:
 
 
 def part_b(tmp: Path, sequences: int, rounds: int) -> dict[str, Any]:
-    from tsfreq.adapters import waymo_fixture
+    from tsfreq.sample_data import waymo as waymo_fixture
 
     env = child_env()
     t0 = time.perf_counter()

@@ -471,7 +471,7 @@ RELEASE_SIZE = (1440, 1080)
 
 def pave_release_size_source(tmp: Path) -> tuple[Path, Path, list[bytes]]:
     """The fixture's scenes at the PAVE release's image size: one 2 s drive (about 240 JPEGs)."""
-    from tsfreq.adapters import pave_fixture
+    from tsfreq.sample_data import pave as pave_fixture
 
     drive = pave_fixture.Drive("bench", 1_714_557_600_000, 2.0, "straight", 12.0, "a")
     root = pave_fixture.generate(tmp / "pave-1080-data", image_size=RELEASE_SIZE, drives=(drive,))

@@ -1,6 +1,6 @@
 """nuScenes indexing as a whole command: ``tsfreq index`` against nuscenes-devkit, paired, at 85 and 850 scenes.
 
-Tables come from ``tsfreq.adapters.nuscenes_fixture.generate`` (scenes of 20.5 s, the
+Tables come from ``tsfreq.sample_data.nuscenes.generate`` (scenes of 20.5 s, the
 trainval layout, no images): 850 scenes is trainval scale (~2.6 M sample_data and as many
 ego_pose records, ~1.9 GB of JSON), 85 a tenth of it. They are generated once (in a child
 process) and reused from ``--work``. Every side is a whole process, from interpreter start to
@@ -86,7 +86,7 @@ FLOOR_COLUMNS = {
 
 
 def child_generate(root: Path, scenes: int) -> dict[str, Any]:
-    from tsfreq.adapters.nuscenes_fixture import generate
+    from tsfreq.sample_data.nuscenes import generate
 
     start = time.perf_counter()
     generate(root, scenes=scenes, scene_seconds=SCENE_SECONDS, images=False, image_size=(1600, 900),

@@ -217,7 +217,7 @@ def main() -> None:
     if args.quick:
         args.sequences, args.seconds, args.shards, args.chunk_frames, args.rounds = 12, 10.0, 16, 300, 2
 
-    from tsfreq.adapters import waymo_fixture
+    from tsfreq.sample_data import waymo as waymo_fixture
 
     work = Path(tempfile.mkdtemp(prefix="tsfreq-bench-scale-"))
     env = child_env()

@@ -1,7 +1,7 @@
 """Index once, build many: a second ``build-manifest`` that reuses the timeline in OUT against re-indexing.
 
 nuScenes tables at 85 and 850 scenes (850 = trainval scale: ~2.6 M sample_data, ~1.9 GB of
-JSON) from ``tsfreq.adapters.nuscenes_fixture.generate``, made once and kept in ``--work``
+JSON) from ``tsfreq.sample_data.nuscenes.generate``, made once and kept in ``--work``
 (shared with ``bench_nuscenes_index.py``, which makes them the same way). Per scene count, one
 first build puts the timeline into OUT; then, in paired rounds (order rotating each round,
 ``_common.paired_rounds``), whole ``tsfreq build-manifest`` processes of three sides:

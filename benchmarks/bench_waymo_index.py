@@ -55,7 +55,8 @@ from _common import (
     tsfreq_argv,
 )
 
-from tsfreq.adapters import IndexOptions, waymo, waymo_fixture
+from tsfreq.adapters import IndexOptions, waymo
+from tsfreq.sample_data import waymo as waymo_fixture
 from tsfreq.tfrecord import masked_crc32c
 from tsfreq.timeline import IndexResult
 

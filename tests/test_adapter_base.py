@@ -8,11 +8,13 @@ from pathlib import Path
 
 import pytest
 
-from tsfreq.adapters import IndexOptions, index_dataset, input_fingerprint, nuscenes_fixture, waymo_fixture
+from tsfreq.adapters import IndexOptions, index_dataset, input_fingerprint
 from tsfreq.adapters.base import Adapter
 from tsfreq.adapters.nuscenes_splits import MINI_TRAIN, MINI_VAL, devkit_split_lists, official_splits
 from tsfreq.errors import InputError, OptionError
 from tsfreq.sample_data import bundled_root
+from tsfreq.sample_data import nuscenes as nuscenes_fixture
+from tsfreq.sample_data import waymo as waymo_fixture
 
 DATASETS = ("pave", "nuscenes", "waymo")
 

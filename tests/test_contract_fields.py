@@ -13,9 +13,9 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 import pytest
 
-from tsfreq.adapters.waymo_fixture import generate
 from tsfreq.manifests.builder import BuildOptions, build_manifests
 from tsfreq.manifests.contracts import load_contracts
+from tsfreq.sample_data.waymo import generate
 
 
 @pytest.fixture(scope="module")

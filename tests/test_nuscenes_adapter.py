@@ -1,6 +1,6 @@
 """nuScenes adapter: frames, gaps, poses, ego state, commands, splits, errors, and the devkit cross-check.
 
-Everything reads the generated native layout (tsfreq.adapters.nuscenes_fixture), whose quirks
+Everything reads the generated native layout (tsfreq.sample_data.nuscenes), whose quirks
 are the real ones: dropped sweeps, per-camera offsets, interleaved lidar/radar poses, a camera
 missing for a stretch, CAN-bus files for some scenes only. Expectations are computed from the
 raw JSON independently of the adapter (brute-force distance matrices, np.interp), and the
@@ -22,10 +22,11 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from lanes import examples
 
-from tsfreq.adapters import IndexOptions, IndexResult, nuscenes, nuscenes_fixture
+from tsfreq.adapters import IndexOptions, IndexResult, nuscenes
 from tsfreq.adapters.base import digest_name, file_digest
 from tsfreq.errors import InputError, OptionError
 from tsfreq.hashing import content_hash
+from tsfreq.sample_data import nuscenes as nuscenes_fixture
 from tsfreq.schema import POSES, TIMELINE
 from tsfreq.splits import default_splits
 

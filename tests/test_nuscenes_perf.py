@@ -15,11 +15,12 @@ from pathlib import Path
 import pyarrow.parquet as pq
 import pytest
 
-from tsfreq.adapters import IndexOptions, input_fingerprint, nuscenes_fixture
+from tsfreq.adapters import IndexOptions, input_fingerprint
 from tsfreq.adapters import base as adapter_base
 from tsfreq.adapters.nuscenes import index_dataset
 from tsfreq.hashing import content_hash
 from tsfreq.io import file_sha256
+from tsfreq.sample_data import nuscenes as nuscenes_fixture
 from tsfreq.timeline import write_index
 
 

@@ -11,9 +11,9 @@ import polars as pl
 import pytest
 
 from tsfreq.adapters import IndexOptions, index_dataset
-from tsfreq.adapters.pave_fixture import DRIVES
 from tsfreq.errors import InputError
 from tsfreq.jpeg import jpeg_file_size as jpeg_size
+from tsfreq.sample_data.pave import DRIVES
 
 
 @pytest.fixture(scope="module")

@@ -189,8 +189,6 @@ for d in sys.argv[2:]:
 """
 
 
-@pytest.mark.xfail(strict=True, reason="the fixture generators still call np.sin / np.cos / np.arctan2 (libm): "
-                   "a machine whose libm differs in a last bit writes a different sample; to move to tsfreq.geometry")
 def test_one_ulp_changes_no_byte_of_the_generated_samples(tmp_path: Path) -> None:
     site = tmp_path / "site"
     site.mkdir()

@@ -18,8 +18,10 @@ import numpy as np
 import pyarrow as pa
 import pytest
 
-from tsfreq.adapters import IndexOptions, index_dataset, nuscenes_fixture, waymo, waymo_fixture
+from tsfreq.adapters import IndexOptions, index_dataset, waymo
 from tsfreq.errors import InputError, OptionError
+from tsfreq.sample_data import nuscenes as nuscenes_fixture
+from tsfreq.sample_data import waymo as waymo_fixture
 from tsfreq.schema import TIMELINE
 from tsfreq.tfrecord import encode_record, field_bytes, field_double, field_string, field_varint
 from tsfreq.timeline import finalize_timeline

@@ -1,6 +1,6 @@
 """WOD-E2E adapter: TFRecord framing and CRCs, wire decoding, order, byte ranges, values.
 
-Most tests read the generated fixture (tsfreq.adapters.waymo_fixture); one wraps the real
+Most tests read the generated fixture (tsfreq.sample_data.waymo); one wraps the real
 Perception Frame from ../shared/data/waymo into E2EDFrame records so real JPEGs and
 calibrations go through the reader (skipped where ../shared is absent).
 """
@@ -22,8 +22,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from lanes import examples
 
-from tsfreq.adapters import IndexOptions, IndexResult, waymo, waymo_fixture
+from tsfreq.adapters import IndexOptions, IndexResult, waymo
 from tsfreq.errors import InputError, OptionError
+from tsfreq.sample_data import waymo as waymo_fixture
 from tsfreq.tfrecord import (
     BufferSource,
     ShardFile,

@@ -7,9 +7,10 @@ from pathlib import Path
 
 import pytest
 
-from tsfreq.adapters import IndexOptions, index_dataset, waymo, waymo_fixture
+from tsfreq.adapters import IndexOptions, index_dataset, waymo
 from tsfreq.adapters.waymo import POOL_START_S, RECORD_S, ShardTask, auto_workers
 from tsfreq.errors import OptionError
+from tsfreq.sample_data import waymo as waymo_fixture
 from tsfreq.tfrecord import encode_record
 
 

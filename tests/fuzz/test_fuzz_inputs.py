@@ -26,8 +26,10 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from lanes import examples
 
-from tsfreq.adapters import IndexOptions, index_dataset, nuscenes_fixture, waymo_fixture
+from tsfreq.adapters import IndexOptions, index_dataset
 from tsfreq.errors import TsfreqError
+from tsfreq.sample_data import nuscenes as nuscenes_fixture
+from tsfreq.sample_data import waymo as waymo_fixture
 from tsfreq.tfrecord import (
     BufferSource,
     ShardFile,

@@ -4,10 +4,10 @@ Each dataset lives in its own module, ``tsfreq.adapters.<name>``, exposing
 
 * ``ADAPTER``, an instance of a :class:`tsfreq.adapters.base.Adapter` subclass (the hooks and
   the typed options class; the shared tail lives in the base),
-* ``index_dataset(root: Path, options: IndexOptions) -> IndexResult`` and
-* a fixture generator module ``tsfreq.adapters.<name>_fixture`` with
-  ``generate(out: Path) -> Path`` that writes a small dataset in the *native* layout
-  (used by the tests and the bundled sample data) and returns the dataset root.
+* ``index_dataset(root: Path, options: IndexOptions) -> IndexResult``.
+
+A native dataset's sample generator (the small dataset in its native layout that the
+tests and the bundled samples use) lives one layer up, in :mod:`tsfreq.sample_data`.
 
 Modules are imported lazily through :data:`ADAPTERS`, so adding a dataset touches one
 place and a missing optional dependency of one adapter does not break the others.
@@ -105,13 +105,6 @@ def adapter_module(name: str) -> ModuleType:
     dataset_info(name)
     return importlib.import_module(f"tsfreq.adapters.{name}")
 
-
-def fixture_module(name: str) -> ModuleType:
-    """Import ``tsfreq.adapters.<name>_fixture`` (the native-layout generator)."""
-    dataset_info(name)
-    if importlib.util.find_spec(f"tsfreq.adapters.{name}_fixture") is None:
-        raise OptionError(f"--dataset {name} has no bundled sample: give its --root")
-    return importlib.import_module(f"tsfreq.adapters.{name}_fixture")
 
 
 def index_dataset(name: str, root: Path, options: IndexOptions | None = None) -> IndexResult:

@@ -19,14 +19,15 @@ from tsfreq.adapters import ADAPTERS, dataset_info
 from tsfreq.io import atomic_write_json
 from tsfreq.manifests.builder import BuildOptions, build_manifests
 from tsfreq.manifests.sampling import canonical_hz
+from tsfreq.sample_data import GENERATORS
 
 
 def available_datasets() -> list[str]:
-    """Datasets whose reader and fixture generator are both installed."""
+    """Datasets whose reader and sample generator are both installed."""
     return [
         d
         for d in sorted(ADAPTERS)
-        if importlib.util.find_spec(f"tsfreq.adapters.{d}_fixture") is not None
+        if d in GENERATORS
         and importlib.util.find_spec(f"tsfreq.adapters.{d}") is not None
     ]
 

@@ -27,7 +27,9 @@ import cv2
 import numpy as np
 import orjson
 
-GENERATOR_VERSION = 2
+from tsfreq import geometry
+
+GENERATOR_VERSION = 3
 FPS = 30.0
 GNSS_HZ = 20.0
 PAST_S, FUTURE_S = 6.0, 5.0
@@ -66,36 +68,36 @@ def _kinematics(drive: Drive, t: np.ndarray) -> dict[str, np.ndarray]:
     same continuous path whatever times it asks for.
     """
     fine = np.arange(-10.0, drive.duration_s + 10.0, 0.001)
-    speed = drive.speed_mps + 0.4 * np.sin(0.3 * fine)
+    speed = drive.speed_mps + 0.4 * geometry.sin(0.3 * fine)
     step = np.full_like(fine, 0.001)
     if drive.manoeuvre in ("left_turn", "right_turn"):
         sign = 1.0 if drive.manoeuvre == "left_turn" else -1.0
         s = np.clip((fine - 2.0) / 4.0, 0.0, 1.0)  # a 90 degree turn between 2 s and 6 s
-        yaw_rate = sign * (np.pi / 2) / 4.0 * 2.0 * np.sin(np.pi * s) ** 2
+        yaw_rate = sign * (np.pi / 2) / 4.0 * 2.0 * geometry.sin(np.pi * s) ** 2
         yaw = np.cumsum(yaw_rate * step)
-        x = np.cumsum(speed * np.cos(yaw) * step)
-        y = np.cumsum(speed * np.sin(yaw) * step)
+        x = np.cumsum(speed * geometry.cos(yaw) * step)
+        y = np.cumsum(speed * geometry.sin(yaw) * step)
     else:
         x = np.cumsum(speed * step)
         if drive.manoeuvre == "lane_change_left":
             s = np.clip((fine - 5.0) / 4.0, 0.0, 1.0)
-            y = 3.5 * (s - np.sin(2 * np.pi * s) / (2 * np.pi))
+            y = 3.5 * (s - geometry.sin(2 * np.pi * s) / (2 * np.pi))
         else:
-            y = 0.05 * np.sin(0.5 * fine)
-        yaw = np.arctan2(np.gradient(y, fine), np.gradient(x, fine))
+            y = 0.05 * geometry.sin(0.5 * fine)
+        yaw = geometry.atan2(np.gradient(y, fine), np.gradient(x, fine))
     return {"x": np.interp(t, fine, x), "y": np.interp(t, fine, y), "yaw": np.interp(t, fine, np.unwrap(yaw))}
 
 
 def _bumper_track(drive: Drive, t: np.ndarray) -> dict[str, np.ndarray]:
     """Front-bumper position with its velocity and acceleration in the global frame."""
     k = _kinematics(drive, t)
-    bx = k["x"] + BUMPER_OFFSET_M * np.cos(k["yaw"])
-    by = k["y"] + BUMPER_OFFSET_M * np.sin(k["yaw"])
+    bx = k["x"] + BUMPER_OFFSET_M * geometry.cos(k["yaw"])
+    by = k["y"] + BUMPER_OFFSET_M * geometry.sin(k["yaw"])
     eps = 0.01
     ahead, behind = _kinematics(drive, t + eps), _kinematics(drive, t - eps)
 
     def bumper(k: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-        return k["x"] + BUMPER_OFFSET_M * np.cos(k["yaw"]), k["y"] + BUMPER_OFFSET_M * np.sin(k["yaw"])
+        return k["x"] + BUMPER_OFFSET_M * geometry.cos(k["yaw"]), k["y"] + BUMPER_OFFSET_M * geometry.sin(k["yaw"])
 
     (fx, fy), (rx, ry) = bumper(ahead), bumper(behind)
     vx, vy = (fx - rx) / (2 * eps), (fy - ry) / (2 * eps)
@@ -139,7 +141,7 @@ def _calibration(camera: int, style: int, size: tuple[int, int] = (IMAGE_W, IMAG
     fx = (2800.0 if CAMERAS[camera] == "front_tele" else 1400.0) * scale
     k = [[round(fx, 6), 0.0, size[0] / 2.0], [0.0, round(fx, 6), size[1] / 2.0], [0.0, 0.0, 1.0]]
     yaw = {0: 0.0, 1: 0.0, 2: 0.9, 3: -0.9}[camera]
-    c, s = float(np.cos(yaw)), float(np.sin(yaw))
+    c, s = float(geometry.cos(yaw)), float(geometry.sin(yaw))
     # camera (z forward, x right, y down) to vehicle (x forward, y left, z up)
     rot = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]) @ np.array([[0, 0, 1], [-1, 0, 0], [0, -1, 0]])
     ext = np.eye(4)
@@ -180,7 +182,7 @@ def _drive_groups(drive: Drive, drive_index: int, image_dir: Path, rng: np.rando
         half_step = 1000.0 / GNSS_HZ
         window = (gnss_t > t_ms - PAST_S * 1000 - half_step) & (gnss_t < t_ms + FUTURE_S * 1000 + half_step)
         yaw0 = frame_track["yaw"][i]
-        c, s = np.cos(-yaw0), np.sin(-yaw0)
+        c, s = float(geometry.cos(-yaw0)), float(geometry.sin(-yaw0))
         dx = track["x"][window] - frame_track["x"][i]
         dy = track["y"][window] - frame_track["y"][i]
 
@@ -203,7 +205,7 @@ def _drive_groups(drive: Drive, drive_index: int, image_dir: Path, rng: np.rando
             }
             if drive.layout == "b":
                 point["z_m"] = 0.0
-                point["speed_mps"] = round(float(np.hypot(pvx[j], pvy[j])), 3)
+                point["speed_mps"] = round(float(geometry.hypot(pvx[j], pvy[j])), 3)
             trajectory.append(point)
         frames = []
         for cam, camera in enumerate(CAMERAS):

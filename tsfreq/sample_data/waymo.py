@@ -33,7 +33,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from tsfreq.adapters.waymo import CAMERA_NAMES, FRAME_PERIOD_US, STATE_STEP_S
+from tsfreq import geometry
 from tsfreq.tfrecord import (
     encode_record,
     field_bytes,
@@ -44,7 +44,15 @@ from tsfreq.tfrecord import (
     field_varint,
 )
 
-GENERATOR_VERSION = 1
+GENERATOR_VERSION = 2
+
+# The release's facts (shared/docs/formats.md), written here rather than imported from the
+# adapter, so that a wrong constant in the reader cannot be wrong in its test data as well.
+FRAME_PERIOD_US = 100_000  # camera frames at 10 Hz
+STATE_STEP_S = 0.25  # past and future states at 4 Hz
+CAMERA_NAMES = {1: "FRONT", 2: "FRONT_LEFT", 3: "FRONT_RIGHT", 4: "SIDE_LEFT", 5: "SIDE_RIGHT",
+                6: "REAR_LEFT", 7: "REAR", 8: "REAR_RIGHT"}
+"""CameraName.Name enum values -> names, as in the release's protobuf."""
 SAMPLE_FOLDER = "WOD_E2E_sample"
 PAST_STEPS, FUTURE_STEPS = 16, 20
 INTENT_STRAIGHT, INTENT_LEFT, INTENT_RIGHT = 1, 2, 3
@@ -92,13 +100,13 @@ ROLE_COLOURS = {
 def _bump(t: np.ndarray, start: float, end: float) -> np.ndarray:
     """Raised-cosine bump: 0 outside [start, end], 1 at the middle; its integral is (end - start) / 2."""
     phase = np.clip((t - start) / (end - start), 0.0, 1.0)
-    return 0.5 - 0.5 * np.cos(2 * np.pi * phase)
+    return 0.5 - 0.5 * geometry.cos(2 * np.pi * phase)
 
 
 def _ramp(t: np.ndarray, start: float, end: float) -> np.ndarray:
     """Smooth step from 0 (before ``start``) to 1 (after ``end``)."""
     phase = np.clip((t - start) / (end - start), 0.0, 1.0)
-    return 0.5 - 0.5 * np.cos(np.pi * phase)
+    return 0.5 - 0.5 * geometry.cos(np.pi * phase)
 
 
 @dataclass(frozen=True)
@@ -134,7 +142,7 @@ class Motion:
         t = np.arange(-4.5, seconds + 5.5, self.STEP)
         if manoeuvre == "straight_stop":
             speed = 8.0 * (1.0 - _ramp(t, 6.0, 9.0) + _ramp(t, 11.0, 14.0))
-            curvature = 0.002 * np.sin(0.3 * t)
+            curvature = 0.002 * geometry.sin(0.3 * t)
         elif manoeuvre in ("left", "right"):
             sign = 1.0 if manoeuvre == "left" else -1.0
             speed = np.full_like(t, 7.0)
@@ -146,8 +154,8 @@ class Motion:
             [[0.0], np.cumsum(0.5 * (speed * curvature)[1:] + 0.5 * (speed * curvature)[:-1])]
         )
         yaw *= self.STEP
-        x = np.concatenate([[0.0], np.cumsum(speed[1:] * np.cos(yaw[1:]))]) * self.STEP
-        y = np.concatenate([[0.0], np.cumsum(speed[1:] * np.sin(yaw[1:]))]) * self.STEP
+        x = np.concatenate([[0.0], np.cumsum(speed[1:] * geometry.cos(yaw[1:]))]) * self.STEP
+        y = np.concatenate([[0.0], np.cumsum(speed[1:] * geometry.sin(yaw[1:]))]) * self.STEP
         self.t, self.x, self.y, self.yaw, self.speed = t, x, y, yaw, speed
         self.accel = np.gradient(speed, self.STEP)
         self.curvature = curvature
@@ -165,12 +173,12 @@ class Motion:
         now = self.sample(np.array([t0]))
         at = self.sample(t0 + dts)
         yaw0 = float(now["yaw"][0])
-        cos0, sin0 = math.cos(-yaw0), math.sin(-yaw0)
+        cos0, sin0 = float(geometry.cos(-yaw0)), float(geometry.sin(-yaw0))
         dx, dy = at["x"] - now["x"][0], at["y"] - now["y"][0]
         heading = at["yaw"] - yaw0
-        gvx, gvy = at["speed"] * np.cos(at["yaw"]), at["speed"] * np.sin(at["yaw"])
-        gax = at["accel"] * np.cos(at["yaw"]) - at["lateral"] * np.sin(at["yaw"])
-        gay = at["accel"] * np.sin(at["yaw"]) + at["lateral"] * np.cos(at["yaw"])
+        gvx, gvy = at["speed"] * geometry.cos(at["yaw"]), at["speed"] * geometry.sin(at["yaw"])
+        gax = at["accel"] * geometry.cos(at["yaw"]) - at["lateral"] * geometry.sin(at["yaw"])
+        gay = at["accel"] * geometry.sin(at["yaw"]) + at["lateral"] * geometry.cos(at["yaw"])
         return {
             "x": cos0 * dx - sin0 * dy,
             "y": sin0 * dx + cos0 * dy,
@@ -236,9 +244,10 @@ def _transform(matrix: np.ndarray, packed: bool) -> bytes:
 def camera_extrinsic(number: int) -> np.ndarray:
     """Camera-to-vehicle 4x4 (Waymo camera frame: x along the optical axis, y left, z up)."""
     yaw = math.radians(CAMERA_YAW_DEG[number])
+    c, s = float(geometry.cos(yaw)), float(geometry.sin(yaw))
     matrix = np.eye(4)
-    matrix[:2, :2] = [[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]]
-    matrix[:3, 3] = [1.5 * math.cos(yaw) + 1.0, 0.9 * math.sin(yaw), 2.1]
+    matrix[:2, :2] = [[c, -s], [s, c]]
+    matrix[:3, 3] = [1.5 * c + 1.0, 0.9 * s, 2.1]
     return matrix
 
 
@@ -285,8 +294,9 @@ def realistic_jpeg(number: int, size: tuple[int, int], seed: int = 0) -> bytes:
 
 
 def _pose_matrix(x: float, y: float, yaw: float) -> np.ndarray:
+    c, s = float(geometry.cos(yaw)), float(geometry.sin(yaw))
     matrix = np.eye(4)
-    matrix[:2, :2] = [[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]]
+    matrix[:2, :2] = [[c, -s], [s, c]]
     matrix[:2, 3] = [x, y]
     return matrix
 
