@@ -2,7 +2,7 @@
 # The whole test suite, with its own set-up: venv, package with extras, linters, pytest.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-scripts/bootstrap.sh train,plot,test,vla,scale
+scripts/bootstrap.sh train,plot,test,vla,scale,logs,wandb,mlflow
 if [ -x scripts/install_nuscenes_devkit.sh ]; then
   scripts/install_nuscenes_devkit.sh
 fi

@@ -11,6 +11,7 @@ bit for bit: compared with ``rel=1e-6, abs=1e-9`` (measured: relative difference
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import os
 import pickle
@@ -260,14 +261,20 @@ def test_torchrun_sweep_matches_one_process_and_only_rank_0_writes(pave_root: Pa
     finally:
         torch.set_num_threads(threads)
     two = tmp_path / "two.toml"
-    two.write_text(_toml(tmp_path / "two.parquet", pave_root, manifests, 6))
-    logs = tmp_path / "logs"
+    two.write_text(_toml(tmp_path / "two.parquet", pave_root, manifests, 6)
+                   + f'[logging]\ndir = "{tmp_path / "ddp-logs"}"\n')  # TensorBoard, where installed
+    logs = tmp_path / "rank-writes"  # (tmp_path / "logs" holds the one-process sweep's training logs)
     logs.mkdir()
     done = _torchrun(two, logs)
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     writes = {r: json.loads(Path(logs, f"rank{r}.json").read_text()) for r in range(2)}
     assert writes[1] == [] and writes[0] and all(p == str(tmp_path / "two.parquet") for p in writes[0])
     assert done.stdout.count("run(s) done") == 1  # rank 0 alone reports
+    if importlib.util.find_spec("tensorboard") is not None:  # training logs: rank 0 alone writes them
+        assert done.stderr.count("tensorboard --logdir") == 1
+        runs = sorted((tmp_path / "ddp-logs").glob("pave/*/*"))
+        assert [r.name for r in runs] == ["2Hz_seed0", "2Hz_seed1"]
+        assert all(len(list(r.glob("events.out.tfevents.*"))) == 1 for r in runs)
     key = ("model", "schedule", "hz", "seed")
     ref = {tuple(r[k] for k in key): r for r in read_results(tmp_path / "one.parquet")}
     got = {tuple(r[k] for k in key): r for r in read_results(tmp_path / "two.parquet")}

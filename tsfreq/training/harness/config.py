@@ -14,6 +14,8 @@ Config (TOML; relative paths are relative to the config file)::
     hz = [2, 4, 10]                    # training frequencies
     seeds = [0, 1, 2]
     rerun_diverged = false             # a resume skips diverged runs unless this is true
+    # [logging]                        # training logs: TensorBoard by default when installed,
+    # backends = ["tensorboard", "wandb", "mlflow"]  # see tsfreq.training.harness.logging
 
     [[dataset]]
     name = "pave"
@@ -67,6 +69,7 @@ from tsfreq.errors import InputError, OptionError
 from tsfreq.manifests.sampling import canonical_hz
 from tsfreq.storage import is_url
 from tsfreq.training.harness import registry
+from tsfreq.training.harness.logging import LogSettings, parse_settings
 
 try:
     import tomllib
@@ -286,6 +289,7 @@ class SweepConfig:
     threads: int | None = None  # torch intra-op threads; None: torch's default
     rerun_diverged: bool = False
     source: Path | None = None  # the config file, for error messages
+    logging: LogSettings = field(default_factory=LogSettings)  # [logging]: training logs (harness.logging)
 
 
 def _path(value: Any, base: Path, key: str, source: Path) -> Path:
@@ -334,7 +338,7 @@ def parse_config(data: dict[str, Any], base: Path, source: Path | str = "config"
     """A :class:`SweepConfig` from parsed TOML (see the module docstring); paths relative to ``base``."""
     source = Path(source)
     known = {"results", "device", "hz", "seeds", "dataset", "model", "protocol", "iteration_matched", "threads",
-             "rerun_diverged"}
+             "rerun_diverged", "logging"}
     _check_keys(data, known, "top level", source)
     datasets = []
     for item in _table_list(data, "dataset", source):
@@ -387,6 +391,7 @@ def parse_config(data: dict[str, Any], base: Path, source: Path | str = "config"
         results=_path(data.get("results", "results.parquet"), base, "results", source),
         device=str(data.get("device", "cpu")), iteration_matched=_matched(data, source),
         threads=_threads(data, source), rerun_diverged=rerun, source=source,
+        logging=parse_settings(data.get("logging"), base, source),
     )
 
 

@@ -47,6 +47,7 @@ import torch
 
 from tsfreq.errors import InputError, OptionError
 from tsfreq.training.harness import distributed, registry
+from tsfreq.training.harness import logging as runlog
 from tsfreq.training.harness.config import ModelEntry, TrainProtocol
 from tsfreq.training.harness.evaluation import autocast, batch_size_of, evaluate, to_device
 
@@ -238,14 +239,15 @@ def run_length(rows: int, protocol: TrainProtocol, epochs: float | None, steps: 
 def accumulate_gradients(model: torch.nn.Module, loss: Callable[[dict[str, Any], dict[str, Any]], torch.Tensor],
                          micro: list[dict[str, Any]], device: torch.device, precision: str = "fp32",
                          scaler: Any = None, weights: list[float] | None = None, grad_scale: float = 1.0,
-                         no_sync: Callable[[], Any] | None = None) -> float:
+                         no_sync: Callable[[], Any] | None = None, terms: dict[str, float] | None = None) -> float:
     """Forward and backward over the micro-batches of one update; returns the update's sample-weighted loss.
 
     Gradients are accumulated into ``.grad`` (the caller zeroes them before and steps after).
     ``weights`` (default: each micro-batch's share of the update's samples) weight the
     losses; the backward pass uses ``weight * grad_scale`` (DDP: the world size, undoing
     its average). ``no_sync`` (DDP's) wraps every backward but the last, so gradients are
-    reduced across ranks once per update.
+    reduced across ranks once per update. ``terms``: the weighted sums of the loss terms a
+    combined loss puts into ``output["loss_terms"]`` are added to it (training logs).
     """
     if weights is None:
         sizes = [batch_size_of(b) for b in micro]
@@ -262,6 +264,9 @@ def accumulate_gradients(model: torch.nn.Module, loss: Callable[[dict[str, Any],
             weighted = part.float() * (w * grad_scale)
             (scaler.scale(weighted) if scaler is not None else weighted).backward()
         value += float(part.detach()) * w
+        if terms is not None:  # training logs: each term of a combined loss
+            for name, term in output.get("loss_terms", {}).items():
+                terms[name] = terms.get(name, 0.0) + float(term.detach()) * w
     return value
 
 
@@ -314,11 +319,13 @@ def _wrap_ddp(model: torch.nn.Module, device: torch.device, seed: int,
 
 def train_and_evaluate(spec: registry.ModelSpec, params: dict[str, Any], data: RunData, protocol: TrainProtocol,
                        seed: int, device: torch.device, epochs: float | None = None, steps: int | None = None,
-                       on_step: Callable[[int, int], None] | None = None) -> RunOutcome:
+                       on_step: Callable[[int, int], None] | None = None,
+                       log: runlog.RunLog | None = None) -> RunOutcome:
     """Train ``spec``'s model on ``data`` for ``steps`` (or ``epochs``) optimizer updates, then evaluate.
 
     Length: ``steps`` if given, else ``ceil(epochs * updates_per_epoch)``; a fractional
-    epoch count ends inside an epoch. ``on_step(done, total)`` reports progress.
+    epoch count ends inside an epoch. ``on_step(done, total)`` reports progress; ``log``
+    receives the training logs (:mod:`tsfreq.training.harness.logging`; default none).
 
     Under a distributed launch (:mod:`tsfreq.training.harness.distributed`) the model is wrapped in
     DistributedDataParallel, each rank trains on its share of every global batch of
@@ -327,6 +334,7 @@ def train_and_evaluate(spec: registry.ModelSpec, params: dict[str, Any], data: R
     """
     if data.train_rows == 0:
         raise InputError("the training partition has no anchors")
+    log = runlog.NULL if log is None else log  # training logs
     if protocol.precision == "fp16" and device.type != "cuda":
         raise OptionError("protocol.precision = 'fp16' needs a CUDA device (use bf16 on the CPU)")
     early = protocol.early_stopping > 0 and protocol.eval_every > 0
@@ -360,6 +368,7 @@ def train_and_evaluate(spec: registry.ModelSpec, params: dict[str, Any], data: R
         holdout_loss: float | None = None
         since_best = 0
         start = time.perf_counter()
+        log.begin()
         train_model.train()
         micro: list[dict[str, Any]] = []
         sizes: list[tuple[int, int]] = []  # (this rank's samples, the global batch's samples) per micro-batch
@@ -383,13 +392,17 @@ def train_and_evaluate(spec: registry.ModelSpec, params: dict[str, Any], data: R
                 tick = time.perf_counter()
                 optimizer.zero_grad(set_to_none=True)
                 update_samples = sum(g for _, g in sizes)
+                terms: dict[str, float] = {}
                 if ctx is None:
-                    loss_value = accumulate_gradients(model, spec.loss, micro, device, protocol.precision, scaler)
+                    loss_value = accumulate_gradients(model, spec.loss, micro, device, protocol.precision, scaler,
+                                                      terms=terms)
                 else:
                     local = accumulate_gradients(train_model, spec.loss, micro, device, protocol.precision, scaler,
                                                  [k / update_samples for k, _ in sizes], float(ctx.world_size),
-                                                 train_model.no_sync)  # type: ignore[arg-type]
+                                                 train_model.no_sync, terms)  # type: ignore[arg-type]
                     loss_value = distributed.all_reduce_sum([local], ctx)[0]
+                    if terms:  # training logs: the global update's terms
+                        terms = dict(zip(terms, distributed.all_reduce_sum(list(terms.values()), ctx), strict=True))
                 samples += update_samples
                 micro, sizes = [], []
                 if not math.isfinite(loss_value) or loss_value > protocol.max_loss:
@@ -400,13 +413,15 @@ def train_and_evaluate(spec: registry.ModelSpec, params: dict[str, Any], data: R
                     break
                 if scaler is not None:
                     scaler.unscale_(optimizer)
+                grad_norm = None
                 if protocol.grad_clip > 0:
-                    torch.nn.utils.clip_grad_norm_(trainable, protocol.grad_clip)
+                    grad_norm = torch.nn.utils.clip_grad_norm_(trainable, protocol.grad_clip)
                 if scaler is not None:
                     scaler.step(optimizer)
                     scaler.update()
                 else:
                     optimizer.step()
+                log.update(step + 1, loss_value, terms, optimizer, grad_norm, trainable, update_samples, tick)
                 scheduler.step()
                 compute_s += time.perf_counter() - tick
                 step += 1
@@ -415,6 +430,7 @@ def train_and_evaluate(spec: registry.ModelSpec, params: dict[str, Any], data: R
                 if early and step % protocol.eval_every == 0:
                     value = _holdout_loss(spec, model, data, protocol, device, ctx)
                     holdout_loss = value
+                    log.evaluation(step, {"loss": value}, "holdout")
                     if best is None or value < best[0]:
                         best = (value, step, copy.deepcopy(model.state_dict()))
                         since_best = 0
@@ -443,6 +459,7 @@ def train_and_evaluate(spec: registry.ModelSpec, params: dict[str, Any], data: R
                                              data.val_batches(protocol.eval_batch_size, protocol.num_workers),
                                              device, protocol.precision)
             metrics, val_samples = acc.result(), acc.samples
+            log.evaluation(step, {"loss": val_loss, **metrics}, "val")
         if ctx is not None and not diverged:  # rank 0 evaluated: every rank returns its numbers
             val_loss, metrics, val_samples, counts = distributed.broadcast((val_loss, metrics, val_samples, counts),
                                                                           ctx)

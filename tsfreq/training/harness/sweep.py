@@ -36,6 +36,7 @@ import torch
 
 from tsfreq.errors import InputError, OptionError
 from tsfreq.manifests.sampling import canonical_hz
+from tsfreq.training.harness import logging as runlog
 from tsfreq.training.harness.config import (
     SCHEDULE_EPOCHS,
     DatasetEntry,
@@ -228,6 +229,7 @@ class SweepSummary:
     baselines: int = 0  # baseline rows written by this call
     rows: int = 0
     rank: int = 0  # under torchrun: this process's rank (only rank 0 writes results)
+    logs: str | None = None  # the training logs' folder (None: no logs written)
 
 
 EXECUTORS = ("local", "ray")
@@ -248,24 +250,26 @@ def _plan_label(plan: RunPlan) -> str:
 def execute(plans: list[RunPlan], protocol: TrainProtocol, results: Path, device_name: str = "cpu",
             console: Any = None, show_progress: bool = True, rerun_diverged: bool = False,
             executor: str = "local", threads: int | None = None,
-            resources: dict[str, float] | None = None) -> SweepSummary:
+            resources: dict[str, float] | None = None, logs: runlog.LogSettings | None = None) -> SweepSummary:
     """Run every plan not already finished in ``results``, appending one row per run (see module docstring).
 
     ``executor``: see :data:`EXECUTORS`; ``threads`` and ``resources`` (``num_cpus``,
     ``num_gpus`` per run) matter to the Ray executor only. Under torchrun (the local
     executor) every rank executes the same plans in step; rank 0 alone writes the results.
+    ``logs``: training logs (:mod:`tsfreq.training.harness.logging`, its ``dir`` resolved; None: none).
     """
     if executor not in EXECUTORS:
         raise OptionError(f"executor: {executor!r} is not one of {', '.join(EXECUTORS)}")
     if executor == "ray":
         return _execute_ray(plans, protocol, Path(results), device_name, console, show_progress, rerun_diverged,
-                            threads, resources)
+                            threads, resources, logs)
     from tsfreq.training.harness import distributed
 
     ctx, device = distributed.init_from_env(resolve_device(device_name))
     ok = False
     try:
-        summary = _execute_local(plans, protocol, Path(results), device, console, show_progress, rerun_diverged, ctx)
+        summary = _execute_local(plans, protocol, Path(results), device, console, show_progress, rerun_diverged, ctx,
+                                 logs)
         ok = True
     finally:
         distributed.finish(ctx, ok)
@@ -273,7 +277,8 @@ def execute(plans: list[RunPlan], protocol: TrainProtocol, results: Path, device
 
 
 def _execute_local(plans: list[RunPlan], protocol: TrainProtocol, results: Path, device: torch.device,
-                   console: Any, show_progress: bool, rerun_diverged: bool, ctx: Any) -> SweepSummary:
+                   console: Any, show_progress: bool, rerun_diverged: bool, ctx: Any,
+                   logs: runlog.LogSettings | None = None) -> SweepSummary:
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     from tsfreq.training.harness import distributed
@@ -287,6 +292,7 @@ def _execute_local(plans: list[RunPlan], protocol: TrainProtocol, results: Path,
     if ctx is not None:  # every rank must run the same plans: rank 0's view of the results decides
         done = distributed.broadcast(done, ctx)
     summary = SweepSummary(results, rank=0 if ctx is None else ctx.rank)
+    summary.logs = _logs_dir(logs) if main else None
     columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
     with Progress(*columns, console=console, disable=not (show_progress and main), transient=False) as progress:
         runs_task = progress.add_task("sweep", total=len(plans))
@@ -315,8 +321,13 @@ def _execute_local(plans: list[RunPlan], protocol: TrainProtocol, results: Path,
                 progress.update(steps_task, completed=step, total=total)
 
             wall = time.perf_counter()
-            outcome = train_and_evaluate(spec, plan.model.resolved_params(), data, protocol, plan.seed, device,
-                                         plan.epochs, plan.steps, on_step)
+            log = _open_log(logs, plan, run_id, record) if main else runlog.NULL  # training logs (rank 0)
+            try:
+                outcome = train_and_evaluate(spec, plan.model.resolved_params(), data, protocol, plan.seed, device,
+                                             plan.epochs, plan.steps, on_step, log)
+                log.finish(outcome)
+            finally:
+                log.close()
             if main:
                 row = result_row(plan, contract, data, outcome, run_id, config_hash, record, device,
                                  time.perf_counter() - wall)
@@ -335,12 +346,23 @@ def _execute_local(plans: list[RunPlan], protocol: TrainProtocol, results: Path,
 # --------------------------------------------------------------------------- the Ray executor
 
 
+def _logs_dir(logs: runlog.LogSettings | None) -> str | None:
+    """The training logs' folder, or None when no backend writes."""
+    return str(logs.dir) if logs is not None and logs.chosen() else None
+
+
+def _open_log(logs: runlog.LogSettings | None, plan: RunPlan, run_id: str, record: dict[str, Any]) -> runlog.RunLog:
+    return runlog.open_run(logs, dataset=plan.dataset, model=plan.model.display, hz=canonical_hz(plan.hz),
+                           seed=plan.seed, schedule=plan.schedule, run_id=run_id, record=record)
+
+
 def run_plan(plan: RunPlan, protocol: TrainProtocol, device_name: str, spec: Any = None,
-             threads: int | None = None) -> dict[str, Any]:
+             threads: int | None = None, logs: runlog.LogSettings | None = None) -> dict[str, Any]:
     """One run from its plan to its results row (what a Ray task executes; writes nothing).
 
     ``spec``: the model spec, registered here when this process does not know the name
-    (a model registered in the driver only).
+    (a model registered in the driver only). ``logs``: the run's training logs, written by
+    the task (on a cluster: the worker's file system, unless ``logging.dir`` is shared).
     """
     from tsfreq.training.harness import registry
 
@@ -357,8 +379,13 @@ def run_plan(plan: RunPlan, protocol: TrainProtocol, device_name: str, spec: Any
     config_hash = sha256(record)
     run_id = run_identity(plan, data.train_hash, data.val_hash, config_hash)
     wall = time.perf_counter()
-    outcome = train_and_evaluate(plan.model.spec(), plan.model.resolved_params(), data, protocol, plan.seed, device,
-                                 plan.epochs, plan.steps)
+    log = _open_log(logs, plan, run_id, record)  # training logs
+    try:
+        outcome = train_and_evaluate(plan.model.spec(), plan.model.resolved_params(), data, protocol, plan.seed,
+                                     device, plan.epochs, plan.steps, log=log)
+        log.finish(outcome)
+    finally:
+        log.close()
     return result_row(plan, plan.model.partition_contract, data, outcome, run_id, config_hash, record, device,
                       time.perf_counter() - wall)
 
@@ -397,7 +424,7 @@ def _start_ray() -> tuple[Any, bool]:
 
 def _execute_ray(plans: list[RunPlan], protocol: TrainProtocol, results: Path, device_name: str, console: Any,
                  show_progress: bool, rerun_diverged: bool, threads: int | None,
-                 resources: dict[str, float] | None) -> SweepSummary:
+                 resources: dict[str, float] | None, logs: runlog.LogSettings | None = None) -> SweepSummary:
     """Every unfinished plan as one Ray task; each finished task's row is written at once, by this driver."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
@@ -417,7 +444,7 @@ def _execute_ray(plans: list[RunPlan], protocol: TrainProtocol, results: Path, d
         rows = read_results(results)
         diverged_ids = {r["run_id"] for r in rows if r.get("diverged")}
         done = {r["run_id"] for r in rows} - (diverged_ids if rerun_diverged else set())
-        summary = SweepSummary(results)
+        summary = SweepSummary(results, logs=_logs_dir(logs))
         failures: list[tuple[str, BaseException]] = []
         columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
         with Progress(*columns, console=console, disable=not show_progress, transient=False) as progress:
@@ -437,7 +464,7 @@ def _execute_ray(plans: list[RunPlan], protocol: TrainProtocol, results: Path, d
                     progress.advance(runs_task)
                     continue
                 submitted.add(run_id)
-                ref = remote.remote(plan, protocol, task_device, plan.model.spec(), threads)
+                ref = remote.remote(plan, protocol, task_device, plan.model.spec(), threads, logs)
                 pending[ref] = (plan, run_id)
             while pending:
                 ready, _ = ray.wait(list(pending), num_returns=1)
@@ -598,13 +625,16 @@ def run_sweep(config: SweepConfig | Path, console: Any = None, show_progress: bo
     if config.threads is not None:
         torch.set_num_threads(config.threads)  # spinning thread pools are slow on shared cores
     rerun = config.rerun_diverged if rerun_diverged is None else rerun_diverged
+    logs = runlog.resolve_settings(config.logging, config.results, config.source.parent if config.source else None)
+    logs.chosen()  # a selected backend that is not installed fails here, before any manifest is built
     if executor not in EXECUTORS:
         raise OptionError(f"executor: {executor!r} is not one of {', '.join(EXECUTORS)}")
     if executor == "ray":
         import ray  # noqa: F401  (a missing 'scale' extra fails here, before any manifest is built)
     if executor != "local":
+        _print_logs(console, logs)
         return execute(plan_sweep(config), config.protocol, config.results, config.device, console, show_progress,
-                       rerun, executor, config.threads, resources)
+                       rerun, executor, config.threads, resources, logs)
     from tsfreq.training.harness import distributed
 
     ctx, _ = distributed.init_from_env(resolve_device(config.device))
@@ -615,11 +645,21 @@ def run_sweep(config: SweepConfig | Path, console: Any = None, show_progress: bo
         plans = plan_sweep(config)
         if ctx is not None and ctx.is_main:
             distributed.barrier(ctx)
-        summary = execute(plans, config.protocol, config.results, config.device, console, show_progress, rerun)
+        if ctx is None or ctx.is_main:
+            _print_logs(console, logs)
+        summary = execute(plans, config.protocol, config.results, config.device, console, show_progress, rerun,
+                          logs=logs)
         ok = True
     finally:
         distributed.finish(ctx, ok)
     return summary
+
+
+def _print_logs(console: Any, logs: runlog.LogSettings) -> None:
+    """Where the training logs go, and the ``tensorboard --logdir`` line (on the sweep's console)."""
+    line = runlog.logs_line(logs)
+    if console is not None and line:
+        console.print(line, highlight=False, soft_wrap=True, markup=False)
 
 
 def with_protocol(config: SweepConfig, **changes: Any) -> SweepConfig:

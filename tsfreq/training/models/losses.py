@@ -109,14 +109,17 @@ def head_loss(batch: dict[str, Any], output: dict[str, Any], class_weight: float
     ``l_mse * MSE(trajectory) + l_gmm * GMM-NLL + l_mnll * (winner-takes-all + mode
     classification)`` with ``(l_mse, l_gmm, l_mnll) = output["loss_weights"]``;
     ``sigmas`` present: Gaussian mixture NLL; ``modes`` present: winner-takes-all with
-    mode classification; otherwise MSE on ``trajectory``.
+    mode classification; otherwise MSE on ``trajectory``. The combined objective puts its
+    three weighted terms into ``output["loss_terms"]`` (the training logs show each).
     """
     target, mask = batch["future"], batch.get("future_mask")
     if "gmm_modes" in output:
         w_mse, w_gmm, w_mnll = output.get("loss_weights", (1.0, 1.0, 1.0))
-        return (w_mse * mse_loss(output["trajectory"], target, mask)
-                + w_gmm * gmm_nll(output["gmm_modes"], output["gmm_sigmas"], output["gmm_logits"], target, mask)
-                + w_mnll * wta_loss(output["modes"], output["mode_logits"], target, mask, class_weight))
+        terms = {"mse": w_mse * mse_loss(output["trajectory"], target, mask),
+                 "gmm": w_gmm * gmm_nll(output["gmm_modes"], output["gmm_sigmas"], output["gmm_logits"], target, mask),
+                 "mnll": w_mnll * wta_loss(output["modes"], output["mode_logits"], target, mask, class_weight)}
+        output["loss_terms"] = terms  # the weighted terms, for the training logs
+        return terms["mse"] + terms["gmm"] + terms["mnll"]
     if "sigmas" in output:
         return gmm_nll(output["modes"], output["sigmas"], output["mode_logits"], target, mask)
     if "modes" in output:
@@ -128,5 +131,7 @@ def tiny_ssr_loss(batch: dict[str, Any], output: dict[str, Any], recon_weight: f
     """Command-masked L1 imitation plus ``recon_weight`` x next-step BEV reconstruction MSE."""
     loss = command_l1_loss(output["per_command"], batch["command"], batch["future"], batch.get("future_mask"))
     if "bev_predicted" in output and "bev_target" in output:
-        loss = loss + recon_weight * bev_reconstruction_loss(output["bev_predicted"], output["bev_target"])
+        recon = recon_weight * bev_reconstruction_loss(output["bev_predicted"], output["bev_target"])
+        output["loss_terms"] = {"imitation": loss, "recon": recon}  # for the training logs
+        loss = loss + recon
     return loss
