@@ -31,7 +31,9 @@ from tsfreq.commands.shell import (
     progress_enabled,
     run_guarded,
 )
+from tsfreq.commands.typer_tweaks import install as _install_typer_tweaks
 
+_install_typer_tweaks()  # plain values without pydantic (start-up time), list types in help: commands.typer_tweaks
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="Temporal sampling frequency for E2E driving data.")
 
 COMMAND_MODULES = ("stats", "training", "sweep", "models", "codebook")
@@ -437,7 +439,9 @@ def run() -> None:
     - pyarrow imports pandas, where it is installed, the first time it builds an array from
       NumPy (to check whether it was handed a pandas object): 0.25-0.4 s. No command hands
       pyarrow pandas objects, so pyarrow is let decide once, with pandas hidden, that there is
-      none (``pyarrow_without_pandas``). pandas itself stays importable.
+      none (``pyarrow_without_pandas``), right after pyarrow is first imported (a command
+      that never reads Arrow data, ``--help`` or ``--version``, never imports pyarrow).
+      pandas itself stays importable.
     - after a command that returned normally (with any exit status), the process exits without
       the interpreter's teardown of every module and object (0.1-0.3 s after indexing
       trainval): ``atexit`` handlers run and the output streams (Python's and C's) are flushed
@@ -445,7 +449,7 @@ def run() -> None:
       the ordinary way. Output that cannot be written (a full disk, a closed pipe) is an error
       and exit status 120, as at Python's own exit.
     """
-    pyarrow_without_pandas()
+    _when_pyarrow_loads(pyarrow_without_pandas)
     try:
         main()
     except SystemExit as exc:
@@ -491,6 +495,40 @@ def pyarrow_without_pandas() -> None:
         pa.array([0])  # the first array built runs pyarrow's one-time pandas check
     finally:
         sys.meta_path.remove(finder)
+
+
+class _AfterImport:
+    """A meta-path finder that runs ``hook`` once, right after ``name`` is first imported, then leaves."""
+
+    def __init__(self, name: str, hook: Any) -> None:
+        self.name, self.hook = name, hook
+
+    def find_spec(self, name: str, path: Any = None, target: Any = None) -> Any:
+        if name != self.name:
+            return None
+        import importlib.util
+
+        sys.meta_path.remove(self)
+        spec = importlib.util.find_spec(name)
+        loader = getattr(spec, "loader", None)
+        if loader is None or not hasattr(loader, "exec_module"):
+            return spec
+        exec_module, hook = loader.exec_module, self.hook
+
+        def exec_then_hook(module: Any) -> None:
+            exec_module(module)
+            hook()
+
+        loader.exec_module = exec_then_hook
+        return spec
+
+
+def _when_pyarrow_loads(hook: Any) -> None:
+    """``hook()`` now if pyarrow is imported already, else right after its first import."""
+    if "pyarrow" in sys.modules:
+        hook()
+    else:
+        sys.meta_path.insert(0, _AfterImport("pyarrow", hook))
 
 
 def _fast_exit(code: int) -> None:

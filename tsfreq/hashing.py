@@ -18,11 +18,17 @@ from __future__ import annotations
 import hashlib
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.compute as pc
+
+from tsfreq.lazy import lazy_module
+
+if TYPE_CHECKING:
+    import pyarrow.compute as pc
+else:  # imported on first use (start-up time of commands that never need it)
+    pc = lazy_module("pyarrow.compute")
 
 HASH_VERSION = 2
 HASH_BLOCK_ROWS = 16_384  # rows per hashed block (a logical unit, independent of row groups)

@@ -23,10 +23,16 @@ import threading
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import pyarrow as pa
-import pyarrow.parquet as pq
+
+from tsfreq.lazy import lazy_module
+
+if TYPE_CHECKING:
+    import pyarrow.parquet as pq
+else:  # imported on first use (start-up time of commands that never need it)
+    pq = lazy_module("pyarrow.parquet")
 
 # Chosen by benchmarks/bench_codec.py (docs/benchmarks.md, "Parquet codec and parallel encode"):
 # on manifests, dropped tables, timeline and poses of nuScenes at 85 scenes, zstd level 1 without

@@ -10,18 +10,24 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import polars as pl
 import pyarrow as pa
-import pyarrow.compute as pc
 
 from tsfreq import __version__
 from tsfreq.errors import InputError
 from tsfreq.hashing import HASH_VERSION, content_hash
 from tsfreq.io import atomic_write_json, file_sha256, write_parquet
+from tsfreq.lazy import lazy_module
 from tsfreq.schema import TIMELINE, TIMELINE_SCHEMA_VERSION, TRAJECTORY_FIELDS
+
+if TYPE_CHECKING:
+    import polars as pl
+    import pyarrow.compute as pc
+else:
+    pl = lazy_module("polars")  # imported on first use (start-up time)
+    pc = lazy_module("pyarrow.compute")
 
 
 @dataclass

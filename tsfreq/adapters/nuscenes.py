@@ -58,12 +58,11 @@ from collections.abc import Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import duckdb
 import numpy as np
 import orjson
-import polars as pl
 import pyarrow as pa
 import pyarrow.compute as pc
 
@@ -72,9 +71,15 @@ from tsfreq.adapters.base import Adapter, Frames, Skips, digest_name, file_diges
 from tsfreq.adapters.nuscenes_splits import official_splits
 from tsfreq.adapters.options import SPLIT_MODES, AdapterOptions, option
 from tsfreq.errors import InputError
+from tsfreq.lazy import lazy_module
 from tsfreq.paths import Confinement
 from tsfreq.schema import CALIBRATION, CAMERA, COMMANDS, POSES, TIMELINE, TRAJECTORY_POINT
 from tsfreq.timeline import finalize_timeline
+
+if TYPE_CHECKING:
+    import polars as pl
+else:
+    pl = lazy_module("polars")  # imported on first use (start-up time)
 
 DATASET = "nuscenes"
 NOMINAL_PERIOD_S = 1.0 / 12.0

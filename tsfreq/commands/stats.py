@@ -11,11 +11,17 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from pathlib import Path
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
-import pyarrow as pa
 import typer
 from rich.table import Table
+
+from tsfreq.lazy import lazy_module
+
+if TYPE_CHECKING:
+    import pyarrow as pa
+else:
+    pa = lazy_module("pyarrow")  # imported on first use: --help and --version never need it
 
 OutArg = Annotated[Path, typer.Argument(help="Manifest folder (or a release bundle .tar.gz)")]
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print machine-readable JSON")]

@@ -7,13 +7,20 @@ split, hz) are in the partition's path, not in its files.
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
-import polars as pl
 import pyarrow as pa
 import pyarrow.compute as pc
 
+from tsfreq.lazy import lazy_module
 from tsfreq.manifests.layout import DROPPED_STORED, MANIFEST_STORED
 from tsfreq.manifests.validity import FrameValidity
+
+if TYPE_CHECKING:
+    import polars as pl
+else:
+    pl = lazy_module("polars")  # imported on first use (start-up time)
 
 _BASE_COLUMNS = (
     "dataset", "split", "scene_id", "frame", "t_us", "source_id", "command", "command_source",

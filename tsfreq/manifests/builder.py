@@ -24,10 +24,9 @@ import shutil
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import polars as pl
 import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
@@ -38,6 +37,7 @@ from tsfreq.errors import InputError, OptionError
 from tsfreq.executors import ExecutorSpec, current_executor, open_executor
 from tsfreq.hashing import HASH_VERSION, content_hash_parquet
 from tsfreq.io import PartitionWriter, atomic_write_json, close_writers, file_sha256, output_errors
+from tsfreq.lazy import lazy_module
 from tsfreq.manifests.assemble import assemble
 from tsfreq.manifests.contracts import Contract, resolve_contracts
 from tsfreq.manifests.layout import (
@@ -66,6 +66,11 @@ from tsfreq.manifests.sampling import (
 from tsfreq.manifests.validity import evaluate_frames
 from tsfreq.schema import MANIFEST_SCHEMA_VERSION, POSES, TIMELINE, TIMELINE_SCHEMA_VERSION
 from tsfreq.timeline import native_rate_hz, timeline_dir, write_index
+
+if TYPE_CHECKING:
+    import polars as pl
+else:
+    pl = lazy_module("polars")  # imported on first use (start-up time)
 
 TRAIN, VAL = "train", "val"
 __all__ = ["BuildOptions", "BuildReport", "PartitionSummary", "build_manifests", "list_partitions", "parse_hz",

@@ -16,10 +16,15 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-
-import polars as pl
+from typing import TYPE_CHECKING
 
 from tsfreq.errors import OptionError
+from tsfreq.lazy import lazy_module
+
+if TYPE_CHECKING:
+    import polars as pl
+else:
+    pl = lazy_module("polars")  # imported on first use (start-up time)
 
 DEFAULT_TOLERANCE_FACTOR = 0.55
 NATIVE_RATE_SLACK = 1.02  # millisecond clocks make 30 fps read as up to ~30.3 Hz

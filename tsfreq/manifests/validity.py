@@ -17,16 +17,21 @@ never extrapolated: a window the trajectory does not cover drops the anchor.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import polars as pl
 import pyarrow as pa
 import pyarrow.compute as pc
 
+from tsfreq.lazy import lazy_module
 from tsfreq.manifests.contracts import Contract
 from tsfreq.manifests.sampling import FrameIndex, snap_times
 from tsfreq.schema import CAMERA_ROLES, CONTEXT_FRAME, TRAJECTORY_FIELDS, TRAJECTORY_POINT
+
+if TYPE_CHECKING:
+    import polars as pl
+else:
+    pl = lazy_module("polars")  # imported on first use (start-up time)
 
 COVERAGE_EPS_S = 1e-6
 _ROLE_BIT = {role: 1 << i for i, role in enumerate(CAMERA_ROLES)}

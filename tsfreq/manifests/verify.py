@@ -25,24 +25,15 @@ import tempfile
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import pyarrow as pa
-import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from tsfreq.errors import InputError, OutputError
 from tsfreq.hashing import HASH_VERSION, content_hash_parquet
 from tsfreq.io import canonical_json, file_sha256
-from tsfreq.manifests.builder import (
-    TIMELINE_FILES,
-    VAL,
-    BuildOptions,
-    build_manifests,
-    list_partitions,
-    reason_counts,
-    release_record,
-)
+from tsfreq.lazy import lazy_module
 from tsfreq.manifests.layout import (
     DROPPED_FILE,
     MANIFEST_FILE,
@@ -56,6 +47,14 @@ from tsfreq.manifests.publish import JOURNAL_NAME, lock_holder, locked, recover
 from tsfreq.manifests.roots import RootsLike, dataset_root
 from tsfreq.manifests.sampling import canonical_hz
 from tsfreq.timeline import timeline_dir
+
+if TYPE_CHECKING:
+    import pyarrow.compute as pc
+
+    from tsfreq.manifests import builder
+else:  # imported on first use: `tsfreq query` reads release.json through load_release alone (start-up time)
+    pc = lazy_module("pyarrow.compute")
+    builder = lazy_module("tsfreq.manifests.builder")
 
 BUNDLE_OMITS = ("timeline.parquet", "poses.parquet")
 """Timeline files a release bundle leaves out (their sha256 stays in release.json)."""
@@ -168,7 +167,7 @@ def _check_partition(out: Path, rel: str, entry: dict[str, Any], release: dict[s
         if dropped.metadata.num_rows != sidecar.get("dropped_rows"):
             fail(f"dropped.parquet has {dropped.metadata.num_rows} rows, the sidecar says "
                  f"{sidecar.get('dropped_rows')}")
-        by_reason = reason_counts(dropped)
+        by_reason = builder.reason_counts(dropped)
         if by_reason != sidecar.get("dropped_by_reason"):
             fail(f"dropped_by_reason {sidecar.get('dropped_by_reason')} in the sidecar, the rows give {by_reason}")
     contract = sidecar.get("contract", {})
@@ -177,7 +176,7 @@ def _check_partition(out: Path, rel: str, entry: dict[str, Any], release: dict[s
     options = sidecar.get("options")
     if options is None:  # a sidecar not written by build-manifest records no options to check
         options = {"dataset": keys["dataset"], "hz": [keys["hz"]], "val_hz": keys["hz"], "models": None}
-    hz_options = [options.get("val_hz") or max(options.get("hz", ["0"]), key=float)] if keys["split"] == VAL \
+    hz_options = [options.get("val_hz") or max(options.get("hz", ["0"]), key=float)] if keys["split"] == builder.VAL \
         else options.get("hz", [])
     if options.get("dataset") != keys["dataset"] or keys["hz"] not in hz_options:
         fail(f"the sidecar's options (dataset {options.get('dataset')!r}, hz {hz_options}) do not produce this "
@@ -196,7 +195,7 @@ def _check_timeline(out: Path, name: str, meta: dict[str, Any], bundle: bool,
     files = meta.get("files") or {}
     for file, digest in sorted(files.items()):
         path = folder / file
-        if file not in TIMELINE_FILES:
+        if file not in builder.TIMELINE_FILES:
             fail(f"release.json lists {file}, not a timeline file")
         elif not path.is_file():
             if not (bundle and file in BUNDLE_OMITS):
@@ -257,10 +256,10 @@ def _table_facts(path: Path, fail: Callable[[str], None]) -> tuple[int, int, str
 
 def _check_release_bytes(out: Path, release: dict[str, Any], bundle: bool, fail: Callable[[str], None]) -> None:
     """``release.json`` must be exactly what the sidecars and timeline files on disk give."""
-    sources = {rel: out / rel for rel in list_partitions(out)}
+    sources = {rel: out / rel for rel in builder.list_partitions(out)}
     datasets = {p["dataset"] for p in release.get("partitions", []) if isinstance(p, dict) and "dataset" in p}
     try:
-        expected = release_record(sources, {d: timeline_dir(out, d) for d in datasets})
+        expected = builder.release_record(sources, {d: timeline_dir(out, d) for d in datasets})
     except (InputError, KeyError, TypeError, ValueError, OSError) as exc:
         fail(f"cannot be rebuilt from the sidecars ({exc})")
         return
@@ -289,7 +288,7 @@ def verify_hashes(out: Path, bundle: bool | None = None) -> VerifyReport:
         raise
     report = VerifyReport()
     listed = {p.get("path"): p for p in release.get("partitions", []) if isinstance(p, dict)}
-    on_disk = set(list_partitions(out))
+    on_disk = set(builder.list_partitions(out))
     for rel in sorted(on_disk - set(listed)):
         report.failures.append(f"{rel}: partition on disk but not in release.json")
     versions: set[str] = set()
@@ -374,10 +373,10 @@ def verify_rebuild(out: Path, roots: RootsLike = None, reindex: bool = False) ->
                 contracts_file = Path(scratch) / "contracts.toml"
                 unique = {sidecars[r]["contract"]["name"]: sidecars[r]["contract"] for r in rels}
                 contracts_file.write_text(contracts_toml(list(unique.values())))
-            options = BuildOptions.from_record(record, Path(scratch) / "out", root, contracts_file)
+            options = builder.BuildOptions.from_record(record, Path(scratch) / "out", root, contracts_file)
             if from_timeline:
                 options.timeline = stored
-            rebuilt = build_manifests(options)
+            rebuilt = builder.build_manifests(options)
             by_path = {p.path: p for p in rebuilt.partitions}
             for rel in rels:
                 report.checked += 1
