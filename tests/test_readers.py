@@ -98,3 +98,21 @@ def test_hugging_face_datasets_reads_the_model_tree(out: Path, expected: dict[tu
     one = datasets.load_dataset("parquet", cache_dir=str(tmp_path / "hf"),
                                 data_files=str(tree / "split=train/hz=10/manifest.parquet"))
     assert one["train"].num_rows == expected[("train", 10.0)]
+
+
+def test_hugging_face_data_dir_fails_on_the_underscore_files_as_the_readme_says(out: Path, tmp_path: Path) -> None:
+    """README: ``load_dataset("parquet", data_dir=TREE)`` fails (``datasets`` reads ``_`` files); the
+    ``data_files`` call above is the one to use. Should a ``datasets`` release skip them, this fails
+    and the README's note is to be changed."""
+    datasets = pytest.importorskip("datasets")
+
+    with pytest.raises(Exception) as caught:
+        datasets.load_dataset("parquet", cache_dir=str(tmp_path / "hf"), data_dir=str(out / MODEL_TREE))
+    chain = []
+    error: BaseException | None = caught.value
+    while error is not None:
+        chain.append(f"{type(error).__name__}: {error}")
+        error = error.__cause__ or error.__context__
+    assert type(caught.value).__name__ == "DatasetGenerationError", chain
+    assert any("_manifest.json" in c or "_dropped.parquet" in c or "magic bytes" in c or "schema" in c.lower()
+               for c in chain), chain

@@ -109,3 +109,28 @@ def test_the_cli_default_chunk_is_the_library_default() -> None:
     from tsfreq.manifests.builder import DEFAULT_CHUNK_FRAMES
 
     assert inspect.signature(build_manifest).parameters["chunk_frames"].default == DEFAULT_CHUNK_FRAMES
+
+
+def test_timeline_accepts_the_out_folder_tsfreq_index_wrote(tmp_path: Path) -> None:
+    """``--timeline OUT`` (the folder the user gave ``tsfreq index --out``) finds the dataset inside it."""
+    from typer.testing import CliRunner
+
+    from tsfreq.cli import app
+
+    runner = CliRunner()
+    for dataset in ("pave", "waymo"):
+        assert runner.invoke(app, ["index", "-d", dataset, "--out", str(tmp_path / "t")]).exit_code == 0
+    built = runner.invoke(app, ["build-manifest", "-d", "pave", "--hz", "2", "--model", "autovla", "--out",
+                                str(tmp_path / "m"), "--timeline", str(tmp_path / "t"), "--json"])
+    assert built.exit_code == 0, built.output
+    direct = build_manifests(BuildOptions("pave", [2.0], tmp_path / "d", models=["autovla"],
+                                          timeline=tmp_path / "t/timeline/dataset=pave"))
+    assert [p["content_hash"] for p in json.loads(built.stdout[built.stdout.index("{"):])["partitions"]] == \
+        [p.content_hash for p in direct.partitions]
+    with pytest.raises(OptionError, match=r"without a timeline of 'nuscenes'; it holds pave, waymo"):
+        build_manifests(BuildOptions("nuscenes", [2.0], tmp_path / "n", timeline=tmp_path / "t"))
+    assert not (tmp_path / "n" / "release.json").exists()
+    only = tmp_path / "only"
+    shutil.copytree(tmp_path / "t/timeline/dataset=waymo", only / "timeline/dataset=waymo")
+    with pytest.raises(OptionError, match="a timeline of 'waymo', not 'pave'"):  # one dataset: named as before
+        build_manifests(BuildOptions("pave", [2.0], tmp_path / "p", timeline=only))

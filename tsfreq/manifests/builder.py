@@ -469,7 +469,21 @@ class TimelineSource:
 
     @classmethod
     def stored(cls, folder: Path, options: BuildOptions) -> TimelineSource:
-        """A timeline folder, checked: complete, unchanged since indexing, same dataset and index options."""
+        """A timeline folder, checked: complete, unchanged since indexing, same dataset and index options.
+
+        ``folder`` may also be the OUT folder ``tsfreq index --out`` wrote (or a manifest OUT):
+        its ``timeline/dataset=<dataset>`` is used; an OUT without that dataset's timeline is an
+        error listing the datasets it holds.
+        """
+        if not (folder / "index.json").is_file() and (folder / "timeline").is_dir():
+            held = sorted(p.name.removeprefix("dataset=") for p in (folder / "timeline").glob("dataset=*")
+                          if (p / "index.json").is_file())
+            if options.dataset in held or len(held) == 1:
+                folder = timeline_dir(folder, options.dataset if options.dataset in held else held[0])
+            else:
+                raise OptionError(f"--timeline {folder}: an index OUT folder without a timeline of "
+                                  f"{options.dataset!r}; it holds {', '.join(held) or 'no timeline'} "
+                                  f"(pass --dataset one of them, or {folder / 'timeline' / 'dataset=<name>'})")
         index_path, timeline_path = folder / "index.json", folder / "timeline.parquet"
         if not index_path.is_file() or not timeline_path.is_file():
             raise InputError(f"--timeline {folder}: no timeline.parquet and index.json here (run `tsfreq index`)")
