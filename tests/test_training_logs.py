@@ -228,3 +228,51 @@ def test_run_folders_stay_inside_the_log_folder(tmp_path: Path) -> None:
     assert folder.resolve().parent.parent.parent == tmp_path.resolve()
     assert folder.name == "2Hz_seed0_iteration_matched@10Hz"
     assert runlog.run_folder(tmp_path, "..", ".", "2", 1).relative_to(tmp_path).parts[:2] == ("_", "_")
+
+
+class _Recorder(runlog._Backend):
+    def __init__(self) -> None:
+        self.points: list[tuple[int, dict[str, float]]] = []
+        self.final: tuple[dict[str, Any], dict[str, float], int] | None = None
+        self.closed = False
+
+    def scalars(self, values: dict[str, float], step: int) -> None:
+        self.points.append((step, dict(values)))
+
+    def hparams(self, params: dict[str, Any], metrics: dict[str, float], step: int) -> None:
+        self.final = (params, metrics, step)
+
+    def close(self) -> None:
+        self.closed = True
+
+
+def test_the_run_log_samples_every_n_updates_and_keeps_evaluation_time_out_of_data_wait() -> None:
+    from types import SimpleNamespace
+
+    recorder = _Recorder()
+    log = runlog.RunLog([recorder], every=2, params={"protocol/lr": 0.1})
+    optimizer = SimpleNamespace(param_groups=[{"name": "default", "lr": 0.1}, {"name": "head.*", "lr": 0.05}])
+    log.begin()
+    for step in (1, 2, 3, 4):
+        import time
+
+        start = time.perf_counter()
+        log.update(step, float(step), {"a": step / 2}, optimizer, 1.5, [], 8, start)
+        if step == 2:
+            log.evaluation(step, {"loss": 0.5, "nan": float("nan")}, "holdout")
+    steps = [s for s, _ in recorder.points]
+    assert steps == [2, 2, 4]  # updates 1 and 3 are not sampled; the holdout point at 2
+    update = recorder.points[0][1]
+    assert update["train/loss"] == 2.0 and update["train/loss_a"] == 1.0 and update["train/grad_norm"] == 1.5
+    assert update["train/lr/default"] == 0.1 and update["train/lr/head.*"] == 0.05
+    assert 0.0 <= update["train/data_wait_share"] <= 1.0 and update["train/samples_per_s"] > 0
+    assert recorder.points[1][1] == {"holdout/loss": 0.5}  # a NaN is left out
+    log.finish(SimpleNamespace(metrics={"ade_3s": 1.25}, val_loss=0.75, final_train_loss=float("nan"), steps=4,
+                               diverged=False))
+    assert recorder.final is not None
+    params, metrics, step = recorder.final
+    assert params == {"protocol/lr": 0.1} and step == 4
+    assert metrics == {"final/ade_3s": 1.25, "final/val_loss": 0.75, "final/steps": 4.0, "final/diverged": 0.0}
+    log.close()
+    assert recorder.closed and not log.active
+    runlog.NULL.update(1, 1.0, {}, optimizer, None, [], 1, 0.0)  # writes nothing, needs no gradients
