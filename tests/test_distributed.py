@@ -266,7 +266,9 @@ def test_torchrun_sweep_matches_one_process_and_only_rank_0_writes(pave_root: Pa
     done = _torchrun(two, logs)
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     writes = {r: json.loads(Path(logs, f"rank{r}.json").read_text()) for r in range(2)}
-    assert writes[1] == [] and writes[0] and all(p == str(tmp_path / "two.parquet") for p in writes[0])
+    assert writes[1] == [] and writes[0]
+    assert all(p == str(tmp_path / "two.parquet") for p in writes[0] if not p.startswith("anchors:"))
+    assert len([p for p in writes[0] if p.startswith("anchors:")]) == 2 + 3  # 2 runs, 3 baselines: rank 0 only
     assert done.stdout.count("run(s) done") == 1  # rank 0 alone reports
     key = ("model", "schedule", "hz", "seed")
     ref = {tuple(r[k] for k in key): r for r in read_results(tmp_path / "one.parquet")}
@@ -280,6 +282,13 @@ def test_torchrun_sweep_matches_one_process_and_only_rank_0_writes(pave_root: Pa
                 assert row[m] is None, (k, m)
             else:
                 assert row[m] == pytest.approx(ref[k][m], rel=REL, abs=ABS), (k, m)
+    from tsfreq.training.harness.evidence import anchor_errors
+
+    for k, row in got.items():  # per-anchor files from rank 0: the same anchors, the one-process errors
+        anchors, _, errors = anchor_errors(tmp_path / "two.parquet", row)
+        ref_anchors, _, ref_errors = anchor_errors(tmp_path / "one.parquet", ref[k])
+        assert anchors == ref_anchors
+        np.testing.assert_allclose(errors["ade_3s"], ref_errors["ade_3s"], rtol=REL, atol=ABS)
 
 
 def _worker_main(config: str, logs: str) -> None:
@@ -298,6 +307,14 @@ def _worker_main(config: str, logs: str) -> None:
         original(path, rows)
 
     sweep.write_results = recording  # type: ignore[assignment]
+    original_anchors = sweep.write_anchor_file
+
+    def recording_anchors(path: Path, run_id: str, data: bytes) -> dict[str, str]:
+        written.append(f"anchors:{run_id}")
+        Path(logs, f"rank{rank}.json").write_text(json.dumps(written))
+        return original_anchors(path, run_id, data)
+
+    sweep.write_anchor_file = recording_anchors  # type: ignore[assignment]
     Path(logs, f"rank{rank}.json").write_text("[]")
     sys.argv = ["tsfreq", "sweep", config, "--quiet"]
     main()

@@ -210,7 +210,9 @@ def test_the_report_table_matches_the_results_file(sweep: dict[str, Any], tmp_pa
     tiny = summary.filter((pl.col("model") == "test-history-mlp@tiny") & (pl.col("schedule") == "epochs")
                           & (pl.col("hz") == 2.0)).row(0, named=True)
     assert f"{tiny['ade_3s_mean']:.3f} ± {tiny['ade_3s_std']:.3f}" in text
-    assert len(files.plots) == 6 + 3 and all(p.stat().st_size > 1000 for p in files.plots)
+    # 6 per-group curves, 3 capacity plots and 3 per-dataset frequency responses (one per schedule)
+    assert len(files.plots) == 6 + 3 + 3 and all(p.stat().st_size > 1000 for p in files.plots)
+    assert len(files.response_plots) == 3
 
 
 def test_config_errors_name_the_key(tmp_path: Path) -> None:

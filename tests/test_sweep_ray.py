@@ -112,6 +112,18 @@ def test_a_ray_sweep_writes_the_local_executors_rows(ray_local: Any, local_rows:
     assert len([k for k in rows if k[1] != "baseline"]) == 2
     _assert_same_runs(rows, local_rows["rows"])  # same thread count: bit for bit
     assert {r["device"] for k, r in rows.items() if k[1] != "baseline"} == {"cpu"}
+    _assert_anchor_files(config.results, rows, local_rows["rows"])
+
+
+def _assert_anchor_files(results: Path, rows: dict[tuple[Any, ...], dict[str, Any]],
+                         want: dict[tuple[Any, ...], dict[str, Any]]) -> None:
+    """Every row (runs and baselines) points to its per-anchor file, whose hash checks and equals the local one."""
+    from tsfreq.training.harness.evidence import read_anchor_file
+
+    for key, row in rows.items():
+        table = read_anchor_file(results, row)  # checks the sha256
+        assert table.num_rows == row["val_samples"] if key[1] != "baseline" else table.num_rows > 0
+        assert row["anchors_sha256"] == want[key]["anchors_sha256"], key  # the driver wrote the task's bytes
 
 
 def test_a_failed_ray_sweep_keeps_the_finished_runs_and_resumes_only_the_missing_one(
@@ -132,6 +144,7 @@ def test_a_failed_ray_sweep_keeps_the_finished_runs_and_resumes_only_the_missing
     seed0 = next(r["run_id"] for k, r in want.items() if k[1] != "baseline" and k[3] == 0)
     assert again.ran == [seed1] and again.skipped == [seed0]
     _assert_same_runs(_by_key(read_results(config.results)), want)
+    _assert_anchor_files(config.results, _by_key(read_results(config.results)), want)  # kept across the resume
 
 
 def test_a_missing_ray_is_the_one_line_extra_message(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:

@@ -97,26 +97,40 @@ def register(app: typer.Typer) -> None:
 
     @app.command()
     def report(
-        results: Annotated[Path, typer.Argument(help="results.parquet written by tsfreq sweep or tsfreq toy")],
-        to: Annotated[Path, typer.Option("--to", help="Folder for report.md, CSVs and PNG curves")],
+        results: Annotated[list[Path], typer.Argument(
+            help="results.parquet file(s) written by tsfreq sweep or tsfreq toy, or folder(s) of them")],
+        to: Annotated[Path, typer.Option("--to", help="Folder for report.md, CSVs, LaTeX tables and PNG curves")],
         metric: Annotated[str | None, typer.Option("--metric", help="Primary metric, e.g. ade_5s (default ade_3s)")] = None,
+        resamples: Annotated[int, typer.Option(
+            "--resamples", help="Paired bootstrap resamples (scenes and seeds)")] = 2000,
+        bootstrap_seed: Annotated[int, typer.Option(
+            "--bootstrap-seed", help="Seed of the paired bootstrap (the same seed gives the same intervals)")] = 0,
+        compare: Annotated[str | None, typer.Option(
+            "--compare", help="paper: the study paper's published numbers beside the reproduction")] = None,
+        html: Annotated[bool, typer.Option(
+            "--html", help="Also write report.html: one self-contained page (tables, figures, provenance)")] = False,
         as_json: JsonOpt = False,
     ) -> None:
-        """Tables (Markdown, CSV) and frequency-response curves, the best frequency marked."""
+        """Tables (Markdown, CSV, LaTeX), paired verdicts and frequency-response curves, the best frequency marked."""
         from tsfreq.commands.shell import emit_json, out_console, run_guarded
         from tsfreq.training.harness.report import write_report
 
         def work() -> Any:
-            from tsfreq.storage import local_copy
+            import contextlib
 
-            with local_copy(results) as local:  # a URL: a temporary download
-                return write_report(local, to, metric)
+            from tsfreq.storage import is_url, local_copy
+
+            with contextlib.ExitStack() as stack:  # a URL: a temporary download
+                local = [stack.enter_context(local_copy(r)) if is_url(r) else r for r in results]
+                return write_report(local, to, metric, resamples=resamples, seed=bootstrap_seed, compare=compare,
+                                    html=html)
 
         files = run_guarded(work)
         if as_json:
             emit_json(report_record(files))
             return
-        out_console.print(f"wrote {files.markdown}, {files.summary_csv.name}, {files.best_csv.name} and "
+        extra = f" and {files.html.name}" if files.html else ""
+        out_console.print(f"wrote {files.markdown}, {files.summary_csv.name}, {files.best_csv.name}{extra} and "
                           f"{len(files.plots)} curve(s) to {to}", highlight=False, soft_wrap=True)
 
     @app.command()

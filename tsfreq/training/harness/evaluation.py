@@ -1,7 +1,11 @@
 """Evaluation on the shared val anchors: a model's ADE/FDE, its summed counts, and the kinematic baselines.
 
 Owns: :func:`evaluate` and the baselines
-(:data:`BASELINES`, :func:`baseline_metrics`, :func:`register_kinematics`).
+(:data:`BASELINES`, :func:`baseline_metrics`, :func:`baseline_accumulators`, :func:`register_kinematics`).
+
+Both keep every val anchor's errors (the accumulators' ``per_sample``), keyed by the
+batch's ``sample_id`` where the data gives one: the per-anchor files of
+:mod:`tsfreq.training.harness.results` are written from them.
 
 Baselines, on exactly the val anchors the models are scored on (ego frame at the anchor,
 x forward, y left; the anchor's velocity ``v`` and acceleration ``a`` from the sample):
@@ -87,10 +91,24 @@ def baseline_trajectories(velocity: torch.Tensor, acceleration: torch.Tensor, st
 def baseline_metrics(contract: str, data: ValData, batch_size: int = 64,
                      num_workers: int = 0) -> dict[str, dict[str, float]] | None:
     """Baseline name -> ADE/FDE dict over ``data``'s val set; None if ``contract`` has no kinematics."""
+    accs = baseline_accumulators(contract, data, batch_size, num_workers)
+    return None if accs is None else {name: acc.result() for name, acc in accs.items()}
+
+
+def batch_ids(batch: dict[str, Any]) -> list[str] | None:
+    """The batch's anchor keys (``sample_id``), or None when the data gives none."""
+    ids = batch.get("sample_id")
+    return [str(i) for i in ids] if isinstance(ids, (list, tuple)) else None
+
+
+def baseline_accumulators(contract: str, data: ValData, batch_size: int = 64,
+                          num_workers: int = 0) -> dict[str, DisplacementAccumulator] | None:
+    """Baseline name -> accumulator over ``data``'s val set (with per-anchor errors); None without kinematics."""
     kinematics = KINEMATICS.get(contract)
     if kinematics is None:
         return None
-    accs = {name: DisplacementAccumulator(data.future_step_s, data.future_steps, HORIZONS_S) for name in BASELINES}
+    accs = {name: DisplacementAccumulator(data.future_step_s, data.future_steps, HORIZONS_S, keep_samples=True)
+            for name in BASELINES}
     for batch in data.val_batches(batch_size, num_workers):
         future = batch.get("future")
         if not isinstance(future, torch.Tensor) or future.shape[0] == 0:
@@ -98,8 +116,8 @@ def baseline_metrics(contract: str, data: ValData, batch_size: int = 64,
         velocity, acceleration = kinematics(batch)
         preds = baseline_trajectories(velocity, acceleration, data.future_step_s, data.future_steps)
         for name, pred in preds.items():
-            accs[name].update(pred, future.double(), batch.get("future_mask"))
-    return {name: acc.result() for name, acc in accs.items()}
+            accs[name].update(pred, future.double(), batch.get("future_mask"), ids=batch_ids(batch))
+    return accs
 
 
 def autocast(device: torch.device, precision: str) -> Any:
@@ -133,7 +151,7 @@ def evaluate(loss: Callable[[dict[str, Any], dict[str, Any]], torch.Tensor], mod
     A model may return ``"counts": {name: int}`` (e.g. malformed generations); they are
     summed over the batches.
     """
-    acc = DisplacementAccumulator(data.future_step_s, data.future_steps, HORIZONS_S)
+    acc = DisplacementAccumulator(data.future_step_s, data.future_steps, HORIZONS_S, keep_samples=True)
     counts: dict[str, int] = {}
     was_training = model.training
     model.eval()
@@ -153,6 +171,6 @@ def evaluate(loss: Callable[[dict[str, Any], dict[str, Any]], torch.Tensor], mod
                 counts[str(key)] = counts.get(str(key), 0) + int(count)
             modes = output.get("modes")
             acc.update(output["trajectory"].float(), batch["future"], batch.get("future_mask"),
-                       None if modes is None else modes.float())
+                       None if modes is None else modes.float(), ids=batch_ids(batch))
     model.train(was_training)
     return (loss_sum / loss_n if loss_n else math.nan), acc, counts

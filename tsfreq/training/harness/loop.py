@@ -161,6 +161,7 @@ class RunOutcome:
     eval_counts: dict[str, int] = field(default_factory=dict)
     best_step: int | None = None  # early stopping: the update whose weights were kept
     holdout_loss: float | None = None
+    anchors: Any = None  # per-anchor val errors (results.anchor_table), on the rank that evaluated; None if diverged
 
 
 @dataclass(frozen=True)
@@ -438,11 +439,15 @@ def train_and_evaluate(spec: registry.ModelSpec, params: dict[str, Any], data: R
         metrics: dict[str, float] = {}
         val_loss, val_samples = math.nan, 0
         counts: dict[str, int] = {}
+        anchors = None
         if not diverged and (ctx is None or ctx.is_main):
             val_loss, acc, counts = evaluate(spec.loss, model, data,
                                              data.val_batches(protocol.eval_batch_size, protocol.num_workers),
                                              device, protocol.precision)
             metrics, val_samples = acc.result(), acc.samples
+            from tsfreq.training.harness.results import anchor_table
+
+            anchors = anchor_table(*acc.per_sample())
         if ctx is not None and not diverged:  # rank 0 evaluated: every rank returns its numbers
             val_loss, metrics, val_samples, counts = distributed.broadcast((val_loss, metrics, val_samples, counts),
                                                                           ctx)
@@ -450,4 +455,4 @@ def train_and_evaluate(spec: registry.ModelSpec, params: dict[str, Any], data: R
     deterministic = not any(n.startswith(("nondeterministic op", "CUDA without")) for n in notes)
     return RunOutcome(metrics, val_loss, loss_value, step / per_epoch, step, samples, val_samples, n_params,
                       train_s, compute_s, eval_s, deterministic, notes, diverged, reason, counts, best_step,
-                      holdout_loss)
+                      holdout_loss, anchors)

@@ -15,7 +15,9 @@ Definitions (shared/docs/models.md, Metrics), for a trajectory sampled at future
 
 Only x, y are compared (a heading column, if any, is ignored). Sums and counts are kept
 separately (:class:`DisplacementAccumulator`) so that metrics over a whole validation set
-do not depend on how it was batched.
+do not depend on how it was batched. With ``keep_samples`` the accumulator also keeps
+every sample's errors (NaN where a sample does not count), in val order: the per-anchor
+errors the paired statistics of :mod:`tsfreq.training.harness.evidence` work on.
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+import numpy as np
 import torch
 
 _EPS = 1e-6
@@ -100,6 +103,9 @@ class DisplacementAccumulator:
     _modes: dict[float, _Sums] = field(init=False)
     samples: int = field(init=False, default=0)
     has_modes: bool = field(init=False, default=False)
+    keep_samples: bool = False
+    _kept: dict[str, list[np.ndarray]] = field(init=False, default_factory=dict)
+    _ids: list[str] = field(init=False, default_factory=list)
 
     def __post_init__(self) -> None:
         self._k = {}
@@ -115,16 +121,43 @@ class DisplacementAccumulator:
         return sorted(self._k)
 
     def update(self, trajectory: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | None,
-               modes: torch.Tensor | None = None) -> None:
-        """Add one batch: ``trajectory`` [B, T, D], ``target`` [B, T, D], ``modes`` [B, M, T, D] or None."""
+               modes: torch.Tensor | None = None, ids: list[str] | None = None) -> None:
+        """Add one batch: ``trajectory`` [B, T, D], ``target`` [B, T, D], ``modes`` [B, M, T, D] or None.
+
+        ``ids``: the batch's anchor keys (kept with ``keep_samples``; default: the running
+        position in val order, ``#<i>``).
+        """
         trajectory, target = trajectory.detach(), target.detach()
-        self.samples += int(target.shape[0])
+        n = int(target.shape[0])
+        if self.keep_samples:
+            self._ids += [str(i) for i in ids] if ids is not None and len(ids) == n else [
+                f"#{i}" for i in range(self.samples, self.samples + n)]
+        self.samples += n
         for h, k in self._k.items():
-            self._best[h].add(*per_sample_errors(trajectory, target, mask, k))
+            errors = per_sample_errors(trajectory, target, mask, k)
+            self._best[h].add(*errors)
+            self._keep(f"{horizon_tag(h)}", errors)
             if modes is not None:
                 self.has_modes = True
                 ade, ade_valid, fde, fde_valid = per_sample_errors(modes.detach(), target, mask, k)
-                self._modes[h].add(ade.min(dim=1).values, ade_valid, fde.min(dim=1).values, fde_valid)
+                best_modes = (ade.min(dim=1).values, ade_valid, fde.min(dim=1).values, fde_valid)
+                self._modes[h].add(*best_modes)
+                self._keep(f"{horizon_tag(h)}", best_modes, "min_")
+
+    def _keep(self, tag: str, errors: tuple[torch.Tensor, ...], prefix: str = "") -> None:
+        if not self.keep_samples:
+            return
+        ade, ade_valid, fde, fde_valid = errors
+        for kind, value, valid in (("ade", ade, ade_valid), ("fde", fde, fde_valid)):
+            column = np.where(valid.cpu().numpy(), value.double().cpu().numpy(), np.nan)
+            self._kept.setdefault(f"{prefix}{kind}_{tag}", []).append(column)
+
+    def per_sample(self) -> tuple[list[str], dict[str, np.ndarray]]:
+        """(anchor keys, metric column -> per-sample errors, NaN where the sample does not count), in val order."""
+        if not self.keep_samples:
+            raise ValueError("per_sample() needs keep_samples=True")
+        columns = {name: np.concatenate(parts) if parts else np.zeros(0) for name, parts in self._kept.items()}
+        return list(self._ids), columns
 
     def result(self) -> dict[str, float]:
         """``ade_3s``, ``fde_3s``, ... and, if modes were given, ``min_ade_3s``, ``min_fde_3s``, ..."""

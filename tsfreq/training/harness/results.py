@@ -10,6 +10,14 @@ config hash). A row with the same :func:`row_key` but another ``run_id`` (the ma
 or the config changed) is replaced when the run is redone. Baseline rows have
 ``schedule = "baseline"`` and ``model_name = "baseline"``; a diverged run has
 ``diverged = true``, null metrics and the reason in ``diverged_reason``.
+
+Per-anchor errors: every evaluated run (and every baseline) also writes its val errors
+anchor by anchor (:data:`ANCHORS`: the manifest's ``sample_id``, its scene, ADE/FDE at each
+horizon and min-over-modes) to ``anchors/<results stem>/<run_id>.parquet`` beside the results file, before
+its row; the row records the relative path (``anchors_path``) and the file's sha256
+(``anchors_sha256``), and :func:`tsfreq.training.harness.evidence.read_anchor_file` checks that
+hash when a report reads it. A row written before per-anchor
+files existed has both null.
 """
 
 from __future__ import annotations
@@ -29,8 +37,10 @@ from tsfreq import __version__
 from tsfreq.io import canonical_json, write_parquet
 from tsfreq.manifests.sampling import canonical_hz
 from tsfreq.storage import exists as storage_exists
-from tsfreq.storage import is_url, local_file_for, read_bytes
+from tsfreq.storage import is_url, local_file_for, read_bytes, url_join
+from tsfreq.storage import write_bytes as storage_write_bytes
 from tsfreq.training.harness.config import HORIZONS_S, METRIC_COLUMNS, TrainProtocol
+from tsfreq.training.harness.evidence import ANCHORS, anchor_rel, scene_of
 
 if TYPE_CHECKING:
     from tsfreq.training.harness.loop import RunData, RunOutcome, RunPlan
@@ -82,10 +92,11 @@ RESULTS = pa.schema(
         pa.field("train_dropped", pa.int64()),  # anchors Valid_m dropped from the train partition
         pa.field("train_keyframe_fraction", pa.float64()),  # nuScenes: share of train anchors on keyframes
         pa.field("val_hz", pa.float64()),
+        pa.field("anchors_path", pa.string()),  # per-anchor val errors, relative to the results file's folder
+        pa.field("anchors_sha256", pa.string()),
     ]
 )
 """One row per finished run (``min_*`` columns are null for models without modes)."""
-
 
 def read_results(path: Path) -> list[dict[str, Any]]:
     """The rows of a results file (empty if it does not exist)."""
@@ -114,6 +125,43 @@ def write_results(path: Path, rows: list[dict[str, Any]]) -> None:
     table = pa.Table.from_pylist([{f.name: r.get(f.name) for f in RESULTS} for r in ordered], schema=RESULTS)
     with local_file_for(path) as target:  # a URL: written locally, then uploaded in one PUT (old or new, never part)
         write_parquet(Path(target), table)
+
+
+def anchor_table(ids: list[str], columns: dict[str, Any]) -> pa.Table:
+    """The :data:`ANCHORS` table of one evaluation (``ids`` and per-sample error arrays, NaN: not counted)."""
+    import numpy as np
+
+    data: dict[str, Any] = {"anchor": ids, "scene": [scene_of(i) for i in ids]}
+    for c in METRIC_COLUMNS:
+        values = columns.get(c)
+        if values is None or len(values) != len(ids):
+            data[c] = pa.nulls(len(ids), pa.float64())
+        else:
+            array = np.asarray(values, dtype=np.float64)
+            data[c] = pa.array(array, mask=np.isnan(array))
+    return pa.table(data, schema=ANCHORS)
+
+
+def anchor_bytes(table: pa.Table) -> bytes:
+    """``table`` as Parquet bytes (deterministic: no timestamps or writer-dependent metadata)."""
+    sink = pa.BufferOutputStream()
+    pq.write_table(table, sink, compression="zstd", write_statistics=False)
+    return bytes(sink.getvalue().to_pybytes())
+
+
+def write_anchor_file(results: Path, run_id: str, data: bytes) -> dict[str, str]:
+    """Write one run's per-anchor bytes beside ``results``; the row columns that point to them."""
+    rel = anchor_rel(str(results), run_id)
+    if is_url(results):
+        base = str(results).rstrip("/").rsplit("/", 1)[0]
+        storage_write_bytes(url_join(base, *rel.split("/")), data)
+    else:
+        from tsfreq.io import atomic_write_bytes
+
+        target = Path(results).parent / rel
+        target.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_bytes(target, data)
+    return {"anchors_path": rel, "anchors_sha256": hashlib.sha256(data).hexdigest()}
 
 
 def config_record(plan: RunPlan, protocol: TrainProtocol, device: torch.device) -> dict[str, Any]:
@@ -184,9 +232,12 @@ def baseline_run_id(dataset: str, contract: str, val_hash: str, name: str) -> st
     return sha256({"baseline": name, "dataset": dataset, "contract": contract, "val_hash": val_hash})[:20]
 
 
-def baseline_rows(dataset: str, contract: str, data: RunData, metrics: dict[str, dict[str, float]]
-                  ) -> list[dict[str, Any]]:
-    """One results row per baseline on ``data``'s val set (hz: the val frequency where known, else 0)."""
+def baseline_rows(dataset: str, contract: str, data: RunData, metrics: dict[str, dict[str, float]],
+                  anchors: dict[str, dict[str, str]] | None = None) -> list[dict[str, Any]]:
+    """One results row per baseline on ``data``'s val set (hz: the val frequency where known, else 0).
+
+    ``anchors``: baseline name -> its per-anchor columns (:func:`write_anchor_file`).
+    """
     val_hz = getattr(data, "val_hz", None)
     hz = float(val_hz) if val_hz else 0.0
     rows = []
@@ -197,7 +248,7 @@ def baseline_rows(dataset: str, contract: str, data: RunData, metrics: dict[str,
             "hz": hz, "hz_label": canonical_hz(hz), "seed": 0, "val_rows": data.val_rows, "val_hash": data.val_hash,
             "params": 0, "steps": 0, "diverged": False, "eval_counts": "{}", "pairs": "[]",
             "torch_version": torch.__version__, "tsfreq_version": __version__, "finished_at": _now(),
-            "val_hz": val_hz,
+            "val_hz": val_hz, **(anchors or {}).get(name, {}),
         }
         for key, value in values.items():
             row[key] = None if math.isnan(value) else value

@@ -11,6 +11,11 @@ frequency) are the same for every run. Each finished run appends one row to
 most the run in progress); before the first run on a val set, the kinematic baselines
 (:mod:`tsfreq.training.harness.evaluation`) are scored on it and written as rows too.
 
+Every evaluated run and baseline also writes its per-anchor val errors to
+``anchors/<results stem>/<run_id>.parquet`` beside the results file, before its row (which records the
+file's path and sha256; :mod:`tsfreq.training.harness.results`): under the Ray executor the
+task returns them and the driver writes them, under torchrun rank 0 does.
+
 A diverged run (:mod:`tsfreq.training.harness.loop`) is written with ``diverged = true`` and the
 sweep goes on; a resume skips it like any finished run unless ``rerun_diverged`` is set.
 
@@ -45,17 +50,21 @@ from tsfreq.training.harness.config import (
     contract_family,
     load_config,
 )
-from tsfreq.training.harness.evaluation import baseline_metrics
+from tsfreq.training.harness.evaluation import baseline_accumulators
 from tsfreq.training.harness.iteration import matched_schedule, pair_schedule
 from tsfreq.training.harness.loop import RunData, RunPlan, resolve_device, train_and_evaluate
 from tsfreq.training.harness.results import (
+    anchor_bytes,
+    anchor_table,
     baseline_rows,
+    baseline_run_id,
     config_record,
     read_results,
     result_row,
     row_key,
     run_identity,
     sha256,
+    write_anchor_file,
     write_results,
 )
 
@@ -299,7 +308,7 @@ def _execute_local(plans: list[RunPlan], protocol: TrainProtocol, results: Path,
             spec = plan.model.spec()
             contract = plan.model.partition_contract
             if main:
-                rows, added = _ensure_baselines(rows, plan.dataset, contract, data, protocol)
+                rows, added = _ensure_baselines(rows, plan.dataset, contract, data, protocol, results)
                 if added:
                     summary.baselines += added
                     write_results(results, rows)
@@ -320,6 +329,8 @@ def _execute_local(plans: list[RunPlan], protocol: TrainProtocol, results: Path,
             if main:
                 row = result_row(plan, contract, data, outcome, run_id, config_hash, record, device,
                                  time.perf_counter() - wall)
+                if outcome.anchors is not None:  # the per-anchor file first: a row never points to nothing
+                    row.update(write_anchor_file(results, run_id, anchor_bytes(outcome.anchors)))
                 rows = [r for r in rows if row_key(r) != row_key(row)] + [row]
                 write_results(results, rows)
             done.add(run_id)
@@ -336,8 +347,9 @@ def _execute_local(plans: list[RunPlan], protocol: TrainProtocol, results: Path,
 
 
 def run_plan(plan: RunPlan, protocol: TrainProtocol, device_name: str, spec: Any = None,
-             threads: int | None = None) -> dict[str, Any]:
-    """One run from its plan to its results row (what a Ray task executes; writes nothing).
+             threads: int | None = None) -> tuple[dict[str, Any], bytes | None]:
+    """One run from its plan to its results row and per-anchor Parquet bytes (what a Ray task executes;
+    writes nothing: the driver writes both).
 
     ``spec``: the model spec, registered here when this process does not know the name
     (a model registered in the driver only).
@@ -359,8 +371,9 @@ def run_plan(plan: RunPlan, protocol: TrainProtocol, device_name: str, spec: Any
     wall = time.perf_counter()
     outcome = train_and_evaluate(plan.model.spec(), plan.model.resolved_params(), data, protocol, plan.seed, device,
                                  plan.epochs, plan.steps)
-    return result_row(plan, plan.model.partition_contract, data, outcome, run_id, config_hash, record, device,
-                      time.perf_counter() - wall)
+    row = result_row(plan, plan.model.partition_contract, data, outcome, run_id, config_hash, record, device,
+                     time.perf_counter() - wall)
+    return row, None if outcome.anchors is None else anchor_bytes(outcome.anchors)
 
 
 def _ray_device(device_name: str, cluster_gpus: float) -> tuple[str, torch.device]:
@@ -427,7 +440,8 @@ def _execute_ray(plans: list[RunPlan], protocol: TrainProtocol, results: Path, d
                 data = plan.data()
                 run_id = run_identity(plan, data.train_hash, data.val_hash,
                                       sha256(config_record(plan, protocol, device)))
-                rows, added = _ensure_baselines(rows, plan.dataset, plan.model.partition_contract, data, protocol)
+                rows, added = _ensure_baselines(rows, plan.dataset, plan.model.partition_contract, data, protocol,
+                                                results)
                 if added:
                     summary.baselines += added
                     write_results(results, rows)
@@ -444,10 +458,12 @@ def _execute_ray(plans: list[RunPlan], protocol: TrainProtocol, results: Path, d
                 plan, run_id = pending.pop(ready[0])
                 progress.advance(runs_task)
                 try:
-                    row: dict[str, Any] = ray.get(ready[0])
+                    row, anchors = ray.get(ready[0])
                 except Exception as exc:  # the task's own error (RayTaskError wraps the cause)
                     failures.append((_plan_label(plan), exc))
                     continue
+                if anchors is not None:
+                    row.update(write_anchor_file(results, run_id, anchors))
                 rows = [r for r in rows if row_key(r) != row_key(row)] + [row]
                 write_results(results, rows)
                 summary.ran.append(run_id)
@@ -470,16 +486,20 @@ def _execute_ray(plans: list[RunPlan], protocol: TrainProtocol, results: Path, d
 
 
 def _ensure_baselines(rows: list[dict[str, Any]], dataset: str, contract: str, data: RunData,
-                      protocol: TrainProtocol) -> tuple[list[dict[str, Any]], int]:
-    """Add the baseline rows of ``data``'s val set unless the results already have them."""
+                      protocol: TrainProtocol, results: Path) -> tuple[list[dict[str, Any]], int]:
+    """Add the baseline rows of ``data``'s val set (and their per-anchor files) unless the results have them."""
     have = any(r["schedule"] == "baseline" and r.get("val_hash") == data.val_hash and r.get("contract") == contract
                and r["dataset"] == dataset for r in rows)
     if have:
         return rows, 0
-    metrics = baseline_metrics(contract, data, protocol.eval_batch_size, protocol.num_workers)
-    if metrics is None:
+    accs = baseline_accumulators(contract, data, protocol.eval_batch_size, protocol.num_workers)
+    if accs is None:
         return rows, 0
-    new = baseline_rows(dataset, contract, data, metrics)
+    metrics = {name: acc.result() for name, acc in accs.items()}
+    files = {name: write_anchor_file(results, baseline_run_id(dataset, contract, data.val_hash, name),
+                                     anchor_bytes(anchor_table(*acc.per_sample())))
+             for name, acc in accs.items()}
+    new = baseline_rows(dataset, contract, data, metrics, files)
     keys = {row_key(r) for r in new}
     return [r for r in rows if row_key(r) not in keys] + new, len(new)
 
