@@ -123,6 +123,14 @@ def test_verdict_words() -> None:
     assert verdict(-0.3, -0.1) == BETTER and verdict(0.1, 0.2) == WORSE and verdict(-0.1, 0.1) == SAME
 
 
+def test_one_scene_and_one_seed_give_no_interval_and_no_verdict() -> None:
+    a, b = np.array([[1.0, 2.0, 3.0]]), np.array([[2.0, 3.0, 4.0]])
+    res = paired_bootstrap(a, b, ["s", "s", "s"], 200)
+    assert res.diff == pytest.approx(-1.0) and np.isnan(res.lo) and res.verdict == SAME
+    two_seeds = paired_bootstrap(np.vstack([a, a + 0.1]), np.vstack([b, b]), ["s", "s", "s"], 200)
+    assert two_seeds.verdict == BETTER  # two seeds: the seeds are resampled
+
+
 def test_nan_anchors_are_left_out_of_both_sides() -> None:
     a = np.array([[1.0, np.nan, 3.0]])
     b = np.array([[2.0, 5.0, np.nan]])

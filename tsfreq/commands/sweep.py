@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Annotated, Any
@@ -52,6 +53,21 @@ def _ints(text: str, option: str) -> tuple[int, ...]:
     return values
 
 
+def _print_search(result: Any, as_json: bool) -> None:
+    from tsfreq.commands.shell import emit_json, out_console
+
+    if as_json:
+        emit_json(json.loads(result.report_json.read_text()))
+        return
+    for g in result.groups:
+        answer = "–" if g.answer is None else f"{g.answer:g} Hz"
+        out_console.print(f"{g.dataset} {g.model}: {answer} (set {', '.join(f'{h:g}' for h in g.answer_set)}); "
+                          f"{g.updates:,} of the full sweep's {g.full_updates:,} updates ({g.update_share:.1%}); "
+                          f"{g.stopped}", highlight=False, soft_wrap=True)
+    out_console.print(f"{result.ran} run(s) done, {result.skipped} already finished; search report: "
+                      f"{result.report_md}", highlight=False, soft_wrap=True)
+
+
 def register(app: typer.Typer) -> None:
     """Add ``sweep``, ``report`` and ``toy`` to ``app``."""
 
@@ -68,6 +84,9 @@ def register(app: typer.Typer) -> None:
             "--cpus-per-run", help="Ray: CPUs each run requests (default: the config's threads, else 1)")] = None,
         gpus_per_run: Annotated[float | None, typer.Option(
             "--gpus-per-run", help="Ray: GPUs each run requests (default: 1 on a CUDA device, else 0)")] = None,
+        search: Annotated[str | None, typer.Option(
+            "--search", help="racing: successive halving over the frequencies (the config's [search] table "
+                             "tunes it); full: the whole sweep even when the config has a [search] table")] = None,
         as_json: JsonOpt = False,
     ) -> None:
         """Train every (dataset, model, hz, seed) of CONFIG and append one row per run to its results file.
@@ -78,14 +97,27 @@ def register(app: typer.Typer) -> None:
         from tsfreq.commands.shell import console, emit_json, out_console, run_guarded
 
         def work():
+            from tsfreq.errors import OptionError
+            from tsfreq.training.harness.config import load_config
             from tsfreq.training.harness.sweep import run_sweep
 
             resources = {k: v for k, v in (("num_cpus", cpus_per_run), ("num_gpus", gpus_per_run)) if v is not None}
-            return run_sweep(config, console=console, show_progress=not quiet and not as_json,
+            if search not in (None, "racing", "full"):
+                raise OptionError(f"--search: {search!r} is not one of racing, full")
+            loaded = load_config(config)
+            if search == "racing" or (search is None and loaded.search is not None):
+                from tsfreq.training.harness.search import run_search
+
+                return run_search(loaded, console=console, show_progress=not quiet and not as_json,
+                                  executor=executor, resources=resources or None)
+            return run_sweep(loaded, console=console, show_progress=not quiet and not as_json,
                              rerun_diverged=True if rerun_diverged else None, executor=executor,
                              resources=resources or None)
 
         summary = run_guarded(work)
+        if not hasattr(summary, "rank"):  # a racing search
+            _print_search(summary, as_json)
+            return
         if summary.rank:  # torchrun: rank 0 reports for all
             return
         if as_json:

@@ -286,6 +286,7 @@ class SweepConfig:
     threads: int | None = None  # torch intra-op threads; None: torch's default
     rerun_diverged: bool = False
     source: Path | None = None  # the config file, for error messages
+    search: dict[str, Any] | None = None  # the [search] table, read by tsfreq.training.harness.search
 
 
 def _path(value: Any, base: Path, key: str, source: Path) -> Path:
@@ -334,7 +335,7 @@ def parse_config(data: dict[str, Any], base: Path, source: Path | str = "config"
     """A :class:`SweepConfig` from parsed TOML (see the module docstring); paths relative to ``base``."""
     source = Path(source)
     known = {"results", "device", "hz", "seeds", "dataset", "model", "protocol", "iteration_matched", "threads",
-             "rerun_diverged"}
+             "rerun_diverged", "search"}
     _check_keys(data, known, "top level", source)
     datasets = []
     for item in _table_list(data, "dataset", source):
@@ -387,6 +388,7 @@ def parse_config(data: dict[str, Any], base: Path, source: Path | str = "config"
         results=_path(data.get("results", "results.parquet"), base, "results", source),
         device=str(data.get("device", "cpu")), iteration_matched=_matched(data, source),
         threads=_threads(data, source), rerun_diverged=rerun, source=source,
+        search=dict(data["search"]) if isinstance(data.get("search"), dict) else None,
     )
 
 

@@ -13,7 +13,9 @@ metres and in percent of ``b``'s mean, with a percentile interval from a bootstr
   side's seeds are drawn on their own. With one seed the interval covers the val set's
   sampling only, not training noise (the report says how many seeds each comparison has);
 * is **seeded** (``seed`` and the comparison's names fix the generator), so a report is
-  reproducible.
+  reproducible;
+* gives no interval (NaN, verdict ``no detectable difference``) for one scene and one seed:
+  a single draw has nothing to resample.
 
 The verdict (:func:`verdict`) is ``better`` when the whole interval is below zero,
 ``worse`` when it is above, and ``no detectable difference`` otherwise. It replaces the
@@ -136,7 +138,8 @@ class Interval:
 
 
 def verdict(lo: float, hi: float) -> str:
-    """``better`` (interval below 0), ``worse`` (above 0) or ``no detectable difference``."""
+    """``better`` (interval below 0), ``worse`` (above 0) or ``no detectable difference`` (also without an
+    interval: one scene and one seed leave nothing to resample)."""
     if hi < 0:
         return BETTER
     if lo > 0:
@@ -200,6 +203,8 @@ def paired_bootstrap(a: np.ndarray, b: np.ndarray, clusters: np.ndarray | list[s
     lo, hi = np.percentile(diffs, q)
     plo, phi = np.percentile(pcts, q)
     point_a, point_b = float(a.mean()), float(b.mean())
+    if k < 2 and a.shape[0] < 2 and b.shape[0] < 2:  # one scene, one seed: nothing to resample, no interval
+        lo = hi = plo = phi = math.nan
     return Interval(point_a - point_b, float(lo), float(hi), 100.0 * (point_a - point_b) / point_b, float(plo),
                     float(phi), n, k, a.shape[0], paired_seeds)
 
@@ -248,7 +253,8 @@ def _stack(runs: list[RunErrors], seeds: list[int]) -> np.ndarray:
     return np.stack([by_seed[s] for s in seeds])
 
 
-def compare_runs(a: list[RunErrors], b: list[RunErrors], n_resamples: int, rng: np.random.Generator) -> Interval:
+def compare_runs(a: list[RunErrors], b: list[RunErrors], n_resamples: int, rng: np.random.Generator,
+                 level: float = LEVEL) -> Interval:
     """``a``'s frequency against ``b``'s: paired by seed where they share seeds, else unpaired."""
     common = sorted({r.seed for r in a} & {r.seed for r in b})
     if common:
@@ -257,7 +263,7 @@ def compare_runs(a: list[RunErrors], b: list[RunErrors], n_resamples: int, rng: 
         xa = np.stack([r.values for r in sorted(a, key=lambda r: r.seed)])
         xb = np.stack([r.values for r in sorted(b, key=lambda r: r.seed)])
         paired = False
-    return paired_bootstrap(xa, xb, a[0].scenes, n_resamples, rng, paired)
+    return paired_bootstrap(xa, xb, a[0].scenes, n_resamples, rng, paired, level)
 
 
 EVIDENCE_SCHEMA: dict[str, Any] = {

@@ -162,6 +162,7 @@ class RunOutcome:
     best_step: int | None = None  # early stopping: the update whose weights were kept
     holdout_loss: float | None = None
     anchors: Any = None  # per-anchor val errors (results.anchor_table), on the rank that evaluated; None if diverged
+    resumed_step: int = 0  # a warm start (tsfreq.training.harness.search): the update its checkpoint was taken at
 
 
 @dataclass(frozen=True)
@@ -177,6 +178,9 @@ class RunPlan:
     steps: int | None
     data: Callable[[], RunData]  # built lazily, so skipped runs read nothing
     pairs: tuple[str, ...] = ()  # labels of the iteration-matched pairs this run belongs to
+    stop_at: int | None = None  # racing: stop after this many updates of the full run's schedule
+    checkpoint: str | None = None  # racing: save the training state here at the end (a later rung continues it)
+    resume: str | None = None  # racing: continue from this checkpoint (same seed, same data order)
 
 
 def build_optimizer(model: torch.nn.Module, protocol: TrainProtocol) -> torch.optim.Optimizer:
@@ -313,9 +317,27 @@ def _wrap_ddp(model: torch.nn.Module, device: torch.device, seed: int,
     return wrapped
 
 
+def _save_state(path: str, model: torch.nn.Module, optimizer: torch.optim.Optimizer, scheduler: Any, scaler: Any,
+                step: int, epoch: int, in_epoch: int, samples: int, compute_s: float, loss_value: float) -> None:
+    """A warm-start checkpoint: weights, optimizer, lr schedule, RNG states and the position in the data order."""
+    from pathlib import Path
+
+    state = {"model": model.state_dict(), "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
+             "scaler": None if scaler is None else scaler.state_dict(), "step": step, "epoch": epoch,
+             "in_epoch": in_epoch, "samples": samples, "compute_s": compute_s, "loss": loss_value,
+             "rng": {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate(),
+                     "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None}}
+    target = Path(path)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tmp = target.with_name(f".{target.name}.tmp")
+    torch.save(state, tmp)
+    tmp.replace(target)
+
+
 def train_and_evaluate(spec: registry.ModelSpec, params: dict[str, Any], data: RunData, protocol: TrainProtocol,
                        seed: int, device: torch.device, epochs: float | None = None, steps: int | None = None,
-                       on_step: Callable[[int, int], None] | None = None) -> RunOutcome:
+                       on_step: Callable[[int, int], None] | None = None, stop_at: int | None = None,
+                       checkpoint: str | None = None, resume: str | None = None) -> RunOutcome:
     """Train ``spec``'s model on ``data`` for ``steps`` (or ``epochs``) optimizer updates, then evaluate.
 
     Length: ``steps`` if given, else ``ceil(epochs * updates_per_epoch)``; a fractional
@@ -325,6 +347,12 @@ def train_and_evaluate(spec: registry.ModelSpec, params: dict[str, Any], data: R
     DistributedDataParallel, each rank trains on its share of every global batch of
     ``protocol.batch_size`` (which must divide by the world size), and rank 0 evaluates;
     every rank returns the same outcome.
+
+    Racing (:mod:`tsfreq.training.harness.search`): ``stop_at`` ends training after that many
+    updates of the full run's lr schedule; ``checkpoint`` saves the whole training state at
+    the end, and ``resume`` continues from such a state (the consumed batches of its epoch are
+    skipped), so a continued run makes the updates the uninterrupted run would have made.
+    Neither is allowed with early stopping or a distributed launch.
     """
     if data.train_rows == 0:
         raise InputError("the training partition has no anchors")
@@ -340,6 +368,11 @@ def train_and_evaluate(spec: registry.ModelSpec, params: dict[str, Any], data: R
         distributed.per_rank_batch(protocol.batch_size, ctx.world_size)
     per_epoch = _steps_per_epoch(data.train_rows, protocol)
     total = run_length(data.train_rows, protocol, epochs, steps)
+    schedule_total = total
+    if stop_at is not None or checkpoint is not None or resume is not None:
+        if early or ctx is not None:
+            raise OptionError("racing warm starts need a run without early stopping, in one process")
+        total = min(total, stop_at) if stop_at is not None else total
     with deterministic_mode(device, protocol.num_workers) as notes:
         seed_everything(seed)
         model = spec.factory(**params).to(device)
@@ -347,7 +380,7 @@ def train_and_evaluate(spec: registry.ModelSpec, params: dict[str, Any], data: R
             model = _sync_batch_norm(model, device, notes)
         n_params = sum(p.numel() for p in model.parameters())
         optimizer = build_optimizer(model, protocol)
-        scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lr_lambda(protocol, total))
+        scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lr_lambda(protocol, schedule_total))
         scaler = torch.amp.GradScaler("cuda") if protocol.precision == "fp16" else None
         trainable = [p for p in model.parameters() if p.requires_grad]
         train_model = model if ctx is None else _wrap_ddp(model, device, seed, ctx)
@@ -367,11 +400,32 @@ def train_and_evaluate(spec: registry.ModelSpec, params: dict[str, Any], data: R
         stop = False
         if early:  # the untrained model is a candidate too: early stopping never keeps worse weights
             best = (_holdout_loss(spec, model, data, protocol, device, ctx), 0, copy.deepcopy(model.state_dict()))
+        skip = in_epoch = resumed_step = 0
+        if resume is not None:
+            state = torch.load(resume, map_location=device, weights_only=False)
+            model.load_state_dict(state["model"])
+            optimizer.load_state_dict(state["optimizer"])
+            scheduler.load_state_dict(state["scheduler"])
+            if scaler is not None and state["scaler"] is not None:
+                scaler.load_state_dict(state["scaler"])
+            step, epoch, skip, samples = state["step"], state["epoch"], state["in_epoch"], state["samples"]
+            compute_s, loss_value, resumed_step, in_epoch = state["compute_s"], state["loss"], state["step"], skip
+            torch.set_rng_state(state["rng"]["torch"])
+            np.random.set_state(state["rng"]["numpy"])
+            random.setstate(state["rng"]["python"])
+            if state["rng"]["cuda"] is not None and torch.cuda.is_available():
+                torch.cuda.set_rng_state_all(state["rng"]["cuda"])
         while step < total and not stop:
             produced = 0
+            exhausted = False
             for batch in _train_batches(data, epoch, protocol, seed, ctx):
+                if skip:  # a warm start: this epoch's batches before the checkpoint were already trained on
+                    skip -= 1
+                    produced += 1
+                    continue
                 if step >= total or stop:
                     break
+                in_epoch += 1
                 n = 0 if batch.get(distributed.PAD_KEY) else batch_size_of(batch)
                 n_global = n if ctx is None else round(distributed.all_reduce_sum([float(n)], ctx)[0])
                 if n_global == 0:
@@ -422,10 +476,18 @@ def train_and_evaluate(spec: registry.ModelSpec, params: dict[str, Any], data: R
                     else:
                         since_best += 1
                         stop = since_best >= protocol.early_stopping
+            else:
+                exhausted = True
             if produced == 0 and not stop:
                 raise InputError("an epoch produced no usable batch (every sample dropped?)")
+            if not exhausted:
+                break  # stopped inside this epoch: a warm start goes on from its next batch
             epoch += 1
+            in_epoch = 0
         train_s = time.perf_counter() - start
+        if checkpoint is not None and not diverged:
+            _save_state(checkpoint, model, optimizer, scheduler, scaler, step, epoch, in_epoch, samples, compute_s,
+                        loss_value)
         best_step = None
         if early and not diverged:
             if step % protocol.eval_every:  # the last weights were not scored yet
@@ -455,4 +517,4 @@ def train_and_evaluate(spec: registry.ModelSpec, params: dict[str, Any], data: R
     deterministic = not any(n.startswith(("nondeterministic op", "CUDA without")) for n in notes)
     return RunOutcome(metrics, val_loss, loss_value, step / per_epoch, step, samples, val_samples, n_params,
                       train_s, compute_s, eval_s, deterministic, notes, diverged, reason, counts, best_step,
-                      holdout_loss, anchors)
+                      holdout_loss, anchors, resumed_step)

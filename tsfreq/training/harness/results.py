@@ -94,6 +94,7 @@ RESULTS = pa.schema(
         pa.field("val_hz", pa.float64()),
         pa.field("anchors_path", pa.string()),  # per-anchor val errors, relative to the results file's folder
         pa.field("anchors_sha256", pa.string()),
+        pa.field("warm_start_step", pa.int64()),  # racing: continued from a checkpoint taken at this update
     ]
 )
 """One row per finished run (``min_*`` columns are null for models without modes)."""
@@ -170,7 +171,8 @@ def config_record(plan: RunPlan, protocol: TrainProtocol, device: torch.device) 
         "model": plan.model.name,
         "params": plan.model.resolved_params(),
         "protocol": protocol.as_record(),
-        "schedule": {"name": plan.schedule, "epochs": plan.epochs, "steps": plan.steps},
+        "schedule": {"name": plan.schedule, "epochs": plan.epochs, "steps": plan.steps,
+                     **({"stop_at": plan.stop_at} if getattr(plan, "stop_at", None) is not None else {})},
         "device": device.type,
         "horizons_s": list(HORIZONS_S),
     }
@@ -220,6 +222,7 @@ def result_row(plan: RunPlan, contract: str, data: RunData, outcome: RunOutcome,
         "diverged": outcome.diverged, "diverged_reason": outcome.diverged_reason or None,
         "eval_counts": json.dumps(dict(sorted(outcome.eval_counts.items()))),
         "pairs": json.dumps(list(plan.pairs)), "best_step": outcome.best_step, "holdout_loss": outcome.holdout_loss,
+        "warm_start_step": outcome.resumed_step if getattr(plan, "resume", None) else None,
         **_data_columns(data),
     }
     for key, value in outcome.metrics.items():

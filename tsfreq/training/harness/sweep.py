@@ -250,6 +250,12 @@ def _collate_for(model: ModelEntry) -> Callable[[Any], dict[str, Any]] | None:
     return None if make is None else make(model.resolved_params())
 
 
+def _racing(plan: RunPlan) -> dict[str, Any]:
+    """A racing run's stop, checkpoint and warm start (:mod:`tsfreq.training.harness.search`); empty otherwise."""
+    racing = {"stop_at": plan.stop_at, "checkpoint": plan.checkpoint, "resume": plan.resume}
+    return {k: v for k, v in racing.items() if v is not None}
+
+
 def _plan_label(plan: RunPlan) -> str:
     return f"{plan.dataset} {plan.model.display} {canonical_hz(plan.hz)} Hz seed {plan.seed}"
 
@@ -325,7 +331,7 @@ def _execute_local(plans: list[RunPlan], protocol: TrainProtocol, results: Path,
 
             wall = time.perf_counter()
             outcome = train_and_evaluate(spec, plan.model.resolved_params(), data, protocol, plan.seed, device,
-                                         plan.epochs, plan.steps, on_step)
+                                         plan.epochs, plan.steps, on_step, **_racing(plan))
             if main:
                 row = result_row(plan, contract, data, outcome, run_id, config_hash, record, device,
                                  time.perf_counter() - wall)
@@ -370,7 +376,7 @@ def run_plan(plan: RunPlan, protocol: TrainProtocol, device_name: str, spec: Any
     run_id = run_identity(plan, data.train_hash, data.val_hash, config_hash)
     wall = time.perf_counter()
     outcome = train_and_evaluate(plan.model.spec(), plan.model.resolved_params(), data, protocol, plan.seed, device,
-                                 plan.epochs, plan.steps)
+                                 plan.epochs, plan.steps, **_racing(plan))
     row = result_row(plan, plan.model.partition_contract, data, outcome, run_id, config_hash, record, device,
                      time.perf_counter() - wall)
     return row, None if outcome.anchors is None else anchor_bytes(outcome.anchors)
