@@ -135,7 +135,8 @@ def test_json_on_sample_data_plot_and_report(tmp_path: Path, pave_build: Any) ->
     assert doc["plots"] and all(Path(p).is_file() for p in doc["plots"])
     results = _results_file(tmp_path / "results.parquet")
     doc = _one_json(invoke("report", str(results), "--to", str(tmp_path / "r"), "--json"))
-    assert Path(doc["markdown"]).is_file() and len(doc["plots"]) == 3
+    assert Path(doc["markdown"]).is_file() and len(doc["plots"]) == 3 + 1  # + the per-dataset response figure
+    assert len(doc["response_plots"]) == 1
     best = {row["model"]: row for row in doc["best"]}
     assert best["toy-w64"]["best_hz"] == 6.0 and best["toy-w64"]["hz_label"] == "6"
     assert best["toy-w64"]["tie"] is False and best["toy-w64"]["beats_cv"] is True

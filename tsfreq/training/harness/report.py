@@ -376,7 +376,13 @@ def _evidence_lines(evidence: pl.DataFrame, notes: list[str]) -> list[str]:
                   f"**worse** when the whole interval is on one side of zero, else *no detectable difference*.", ""]
     for key, group in evidence.group_by(["dataset", "model", "schedule"], maintain_order=True):
         first = group.row(0, named=True)
-        lines += [f"### {' · '.join(str(k) for k in key)} ({_title(first['metric'])})", "",
+        scene_note = []
+        if first["scenes"] is not None and first["scenes"] == first["anchors"] and first["anchors"] > 1:
+            scene_note = ["The anchors carry no scene id (the data gave no `sample_id`): each anchor is its own "
+                          "cluster, so correlated anchors of one scene narrow these intervals.", ""]
+        elif first["scenes"] == 1:
+            scene_note = ["The val set has one scene: the intervals come from resampling the seeds alone.", ""]
+        lines += [f"### {' · '.join(str(k) for k in key)} ({_title(first['metric'])})", "", *scene_note,
                   "| hz | seeds | anchors (scenes) | Δ vs highest [95%] | verdict | Δ vs best [95%] | verdict |",
                   "|---:|---:|---:|---:|---|---:|---|"]
         for hz in sorted(set(group["hz"].to_list())):
