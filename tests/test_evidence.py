@@ -387,3 +387,26 @@ def test_the_report_command_takes_several_files_and_the_new_options(tmp_path: Pa
     assert pl.read_csv(out / "evidence.csv")["resamples"].unique().to_list() == [300]
     bad = CliRunner().invoke(app, ["report", str(results), "--to", str(out), "--compare", "nope"])
     assert bad.exit_code == 2 and "--compare" in bad.output
+
+
+def test_the_report_of_a_results_file_in_object_storage_reads_its_per_anchor_files(tmp_path: Path) -> None:
+    fsspec = pytest.importorskip("fsspec")
+    from typer.testing import CliRunner
+
+    from tsfreq.cli import app
+
+    fs = fsspec.filesystem("memory")
+    try:
+        url = Path("memory://bucket/evidence/results.parquet")
+        rng = np.random.default_rng(0)
+        make_results(url, {(hz, s): rng.gamma(3.0, 0.4, 20) * (1 + hz / 100) for hz in (2.0, 10.0) for s in (0, 1)},
+                     _scenes(5, 4))
+        assert fs.exists("/bucket/evidence/anchors/results")
+        done = CliRunner().invoke(app, ["report", "memory://bucket/evidence/results.parquet", "--to",
+                                        str(tmp_path / "r"), "--resamples", "100"])
+        assert done.exit_code == 0, done.output
+        assert pl.read_csv(tmp_path / "r" / "evidence.csv").height == 4
+    finally:
+        fs.store.clear()
+        fs.pseudo_dirs.clear()
+        fs.pseudo_dirs.append("")

@@ -53,6 +53,23 @@ def _ints(text: str, option: str) -> tuple[int, ...]:
     return values
 
 
+def _with_anchors(url: Any, local: Path) -> Path:
+    """Download the per-anchor files a results file at ``url`` points to, beside its local copy ``local``."""
+    from tsfreq.storage import read_bytes, url_join
+    from tsfreq.training.harness.evidence import anchor_path
+    from tsfreq.training.harness.results import read_results
+
+    base = str(url).rstrip("/").rsplit("/", 1)[0]
+    for row in read_results(local):
+        rel = row.get("anchors_path")
+        if not rel:
+            continue
+        target = anchor_path(local, row)  # refuses a path that leaves the anchors folder
+        target.parent.mkdir(parents=True, exist_ok=True)
+        target.write_bytes(read_bytes(url_join(base, *str(rel).split("/"))))
+    return local
+
+
 def _print_search(result: Any, as_json: bool) -> None:
     from tsfreq.commands.shell import emit_json, out_console
 
@@ -152,8 +169,8 @@ def register(app: typer.Typer) -> None:
 
             from tsfreq.storage import is_url, local_copy
 
-            with contextlib.ExitStack() as stack:  # a URL: a temporary download
-                local = [stack.enter_context(local_copy(r)) if is_url(r) else r for r in results]
+            with contextlib.ExitStack() as stack:  # a URL: a temporary download, with its per-anchor files
+                local = [_with_anchors(r, stack.enter_context(local_copy(r))) if is_url(r) else r for r in results]
                 return write_report(local, to, metric, resamples=resamples, seed=bootstrap_seed, compare=compare,
                                     html=html)
 

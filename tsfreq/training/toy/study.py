@@ -238,6 +238,9 @@ class SampleStore:
         self.history = torch.empty((n, options.history_steps, 4))
         self.future = torch.empty((n, options.future_steps, 2))
         noise = RenderNoise.at_level(options.noise)
+        # anchor keys for the per-anchor files: the scenario is the scene (the paired bootstrap's cluster)
+        self.ids = [f"toy/{seqs[s].scenario.scenario_id}/{seqs[s].scenario.tracks[seqs[s].track].id}@{step}"
+                    for s, step in self.keys]
         for i, (s, step) in enumerate(self.keys):
             seq = seqs[s]
             states = seq.scenario.tracks[seq.track].states
@@ -257,7 +260,8 @@ class SampleStore:
         idx = torch.from_numpy(rows)
         future = self.future[idx]
         return {"bev": self.bev[idx].float(), "history": self.history[idx], "future": future,
-                "future_mask": torch.ones(future.shape[:2], dtype=torch.bool)}
+                "future_mask": torch.ones(future.shape[:2], dtype=torch.bool),
+                "sample_id": [self.ids[i] for i in rows.tolist()]}
 
 
 class ToyRunData:
