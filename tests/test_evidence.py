@@ -410,3 +410,22 @@ def test_the_report_of_a_results_file_in_object_storage_reads_its_per_anchor_fil
         fs.store.clear()
         fs.pseudo_dirs.clear()
         fs.pseudo_dirs.append("")
+
+
+def test_the_iteration_matched_table_in_the_papers_form(tmp_path: Path) -> None:
+    rng = np.random.default_rng(1)
+    label = "6Hz x 8ep vs 10Hz x 5ep"
+    runs = {(6.0, 0): rng.gamma(3.0, 0.4, 12), (10.0, 0): rng.gamma(3.0, 0.4, 12) * 1.1}
+    extra = {(6.0, 0): {"pairs": f'["{label}"]', "epochs": 8.0, "steps": 480},
+             (10.0, 0): {"pairs": f'["{label}"]', "epochs": 5.0, "steps": 500}}
+    results = make_results(tmp_path / "results.parquet", runs, _scenes(4, 3), rows_extra=extra)
+    files = write_report(results, tmp_path / "report", plots=False, resamples=50)
+    table = pl.read_csv(files.iteration_csv).row(0, named=True)
+    a, b = float(runs[(6.0, 0)].mean()), float(runs[(10.0, 0)].mean())
+    assert (table["config"], table["vs_config"], table["updates"], table["vs_updates"]) == (
+        "6 Hz x 8 ep", "10 Hz x 5 ep", 480.0, 500.0)
+    assert table["ade"] == pytest.approx(a) and table["delta_ade_pct"] == pytest.approx(100 * (a - b) / b)
+    text = files.markdown.read_text()
+    assert "### Iteration-matched comparison (3 s)" in text and f"| **{a:.3f}** |" in text
+    tex = next(p for p in files.latex if p.name == "table_iteration_matched.tex").read_text()
+    assert "6 Hz $\\times$ 8 ep" in tex and f"\\textbf{{{a:.3f}}}" in tex and "\\%$" in tex

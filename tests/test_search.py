@@ -9,6 +9,7 @@ skips plans whose row exists, as the sweep's executor does.
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -182,36 +183,73 @@ def test_search_options_are_checked() -> None:
 
 
 def test_a_warm_started_run_equals_the_uninterrupted_run(pave_root: Path, tmp_path: Path) -> None:
-    from test_harness import HistoryMLP, mse  # noqa: F401  (registers test-history-mlp)
+    """Through the CLI and a [search] table: the promoted runs continue from their 40% checkpoints."""
+    import json
 
+    from test_harness import HistoryMLP, mse  # noqa: F401  (registers test-history-mlp)
+    from typer.testing import CliRunner
+
+    from tsfreq.cli import app
     from tsfreq.training.harness.sweep import run_sweep
 
-    data = {"hz": [2, 10], "seeds": [0], "threads": 1,
-            "dataset": [{"name": "pave", "root": str(pave_root), "manifests": str(tmp_path / "manifests")}],
-            "model": [{"name": "test-history-mlp", "preset": "tiny"}],
-            "protocol": {"lr": 1e-2, "batch_size": 16, "epochs": 3, "lr_schedule": "cosine"}}
+    common = f"""hz = [2, 10]
+seeds = [0]
+threads = 1
+[[dataset]]
+name = "pave"
+root = "{pave_root}"
+manifests = "{tmp_path / 'manifests'}"
+[[model]]
+name = "test-history-mlp"
+preset = "tiny"
+[protocol]
+lr = 1e-2
+batch_size = 16
+epochs = 3
+lr_schedule = "cosine"
+"""
+    (tmp_path / "cold.toml").write_text(f'results = "{tmp_path / "cold.parquet"}"\n' + common)
+    (tmp_path / "race.toml").write_text(f'results = "{tmp_path / "race.parquet"}"\n' + common
+                                        + "[search]\nfractions = [0.4, 1.0]\nseeds = [1, 1]\nresamples = 200\n")
     threads = torch.get_num_threads()
     try:
-        cold = parse_config({**data, "results": str(tmp_path / "cold.parquet")}, tmp_path)
-        run_sweep(cold, show_progress=False)
-        search = parse_config({**data, "results": str(tmp_path / "race.parquet")}, tmp_path)
-        options = SearchOptions(fractions=(0.4, 1.0), seeds=(1, 1), resamples=200, confidence=0.999)
-        result = run_search(search, options, show_progress=False)
+        run_sweep(tmp_path / "cold.toml", show_progress=False)
+        done = CliRunner().invoke(app, ["sweep", str(tmp_path / "race.toml"), "--json"])  # the table starts it
     finally:
         torch.set_num_threads(threads)
-    (g,) = result.groups
+    assert done.exit_code == 0, done.output
+    record = json.loads(done.stdout)
+    (g,) = record["groups"]
     race = {(r["schedule"], r["hz"]): r for r in read_results(tmp_path / "race.parquet") if r["schedule"] != "baseline"}
     ref = {r["hz"]: r for r in read_results(tmp_path / "cold.parquet") if r["schedule"] == "epochs"}
     finals = [r for (s, _), r in race.items() if s == "epochs"]
-    assert finals, race.keys()
+    assert len(finals) == 2, race.keys()  # one val scene, one seed: rung 0 has no interval and drops nothing
     for row in finals:  # continued from the 40% checkpoint: the same updates, the same weights
         partial = race[("racing@0.4", row["hz"])]
         assert row["warm_start_step"] == partial["steps"] > 0
         assert row["steps"] == ref[row["hz"]]["steps"] and row["run_id"] == ref[row["hz"]]["run_id"]
         for m in ("ade_3s", "fde_3s", "val_loss", "final_train_loss"):
             assert row[m] == ref[row["hz"]][m], m
-    assert g.warm_starts == len(finals)
-    assert g.updates == sum(r["steps"] for r in race.values() if r["schedule"] == "racing@0.4") + sum(
+    assert g["warm_starts"] == len(finals)
+    assert g["updates"] == sum(r["steps"] for r in race.values() if r["schedule"] == "racing@0.4") + sum(
         r["steps"] - r["warm_start_step"] for r in finals)
     assert not list((tmp_path / "checkpoints").rglob("*.pt"))  # removed once the search is decided
+    # extending into the full sweep re-uses both full runs
+    again = CliRunner().invoke(app, ["sweep", str(tmp_path / "race.toml"), "--search", "full", "--json"])
+    assert again.exit_code == 0 and json.loads(again.stdout)["ran"] == []
+    bad = CliRunner().invoke(app, ["sweep", str(tmp_path / "race.toml"), "--search", "nope"])
+    assert bad.exit_code == 2 and "--search" in bad.output
 
+
+def test_iteration_matched_racing_gives_every_frequency_the_same_updates_per_rung(tmp_path: Path) -> None:
+    config = _config(tmp_path)
+    trainer = FakeTrainer(PLANTED)
+    options = replace(OPTIONS, protocol="iteration_matched")
+    (g,) = run_search(config, options, runner=trainer, plans=_plans(config)).groups
+    rows = [r for r in read_results(config.results)]
+    reference = run_length(FakeData(10.0).train_rows, config.protocol, 4, None)
+    for schedule, fraction in (("racing-im@0.25", 0.25), ("racing-im@0.5", 0.5)):
+        steps = {r["steps"] for r in rows if r["schedule"] == schedule}
+        assert steps == {math.ceil(fraction * reference)}, schedule
+    assert {r["steps"] for r in rows if r["schedule"] == "racing-im@1"} <= {reference}
+    assert g.answer == 8.0
