@@ -223,8 +223,12 @@ def run_search(config: SweepConfig | Path, options: SearchOptions | None = None,
     ``runner`` and ``plans`` (the full sweep's epoch-protocol plans, default :func:`plan_sweep`'s)
     let a test drive the search with a fake trainer.
     """
+    from tsfreq.training.harness import distributed
     from tsfreq.training.harness.sweep import execute, plan_sweep
 
+    if distributed.launched():
+        raise OptionError("--search racing runs in one process (or fans rungs out with --executor ray); "
+                          "do not launch it under torchrun")
     if not isinstance(config, SweepConfig):
         config = load_config(Path(config))
     options = options or SearchOptions.parse(config.search, config.source or "config")
