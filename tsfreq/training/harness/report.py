@@ -705,6 +705,9 @@ def write_report(results: Path | list[Path], to: Path, metric: str | None = None
     labels = summary.select("hz", "hz_label").unique(subset="hz")
     best = best.join(labels.rename({"hz": "best_hz"}), on="best_hz", how="left")
     paired = paired_table(runs)
+    compared: tuple[pl.DataFrame, pl.DataFrame] | None = None
+    if compare == "paper":  # every input is read (and checked) before anything is written
+        compared = paper_layout.compare_paper(summary, _intervals(runs, summary, resamples, seed))
     to = Path(to)
     to.mkdir(parents=True, exist_ok=True)
     best_hz = summary.join(best.select(*GROUP, "best_hz", "cv_ade_3s"), on=list(GROUP), how="left")
@@ -744,9 +747,7 @@ def write_report(results: Path | list[Path], to: Path, metric: str | None = None
         tex = to / "table_iteration_matched.tex"
         atomic_write_bytes(tex, paper_layout.iteration_latex(iteration).encode())
         files.latex.append(tex)
-    compared: tuple[pl.DataFrame, pl.DataFrame] | None = None
-    if compare == "paper":
-        compared = paper_layout.compare_paper(summary, _intervals(runs, summary, resamples, seed))
+    if compared is not None:
         extra += paper_layout.compare_markdown(*compared)
         files.compare_csv = to / "compare_paper.csv"
         atomic_write_bytes(files.compare_csv, compared[0].write_csv().encode())
