@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Annotated, Any
@@ -52,6 +53,38 @@ def _ints(text: str, option: str) -> tuple[int, ...]:
     return values
 
 
+def _with_anchors(url: Any, local: Path) -> Path:
+    """Download the per-anchor files a results file at ``url`` points to, beside its local copy ``local``."""
+    from tsfreq.storage import read_bytes, url_join
+    from tsfreq.training.harness.evidence import anchor_path
+    from tsfreq.training.harness.results import read_results
+
+    base = str(url).rstrip("/").rsplit("/", 1)[0]
+    for row in read_results(local):
+        rel = row.get("anchors_path")
+        if not rel:
+            continue
+        target = anchor_path(local, row)  # refuses a path that leaves the anchors folder
+        target.parent.mkdir(parents=True, exist_ok=True)
+        target.write_bytes(read_bytes(url_join(base, *str(rel).split("/"))))
+    return local
+
+
+def _print_search(result: Any, as_json: bool) -> None:
+    from tsfreq.commands.shell import emit_json, out_console
+
+    if as_json:
+        emit_json(json.loads(result.report_json.read_text()))
+        return
+    for g in result.groups:
+        answer = "–" if g.answer is None else f"{g.answer:g} Hz"
+        out_console.print(f"{g.dataset} {g.model}: {answer} (set {', '.join(f'{h:g}' for h in g.answer_set)}); "
+                          f"{g.updates:,} of the full sweep's {g.full_updates:,} updates ({g.update_share:.1%}); "
+                          f"{g.stopped}", highlight=False, soft_wrap=True)
+    out_console.print(f"{result.ran} run(s) done, {result.skipped} already finished; search report: "
+                      f"{result.report_md}", highlight=False, soft_wrap=True)
+
+
 def register(app: typer.Typer) -> None:
     """Add ``sweep``, ``report`` and ``toy`` to ``app``."""
 
@@ -68,6 +101,9 @@ def register(app: typer.Typer) -> None:
             "--cpus-per-run", help="Ray: CPUs each run requests (default: the config's threads, else 1)")] = None,
         gpus_per_run: Annotated[float | None, typer.Option(
             "--gpus-per-run", help="Ray: GPUs each run requests (default: 1 on a CUDA device, else 0)")] = None,
+        search: Annotated[str | None, typer.Option(
+            "--search", help="racing: successive halving over the frequencies (the config's [search] table "
+                             "tunes it); full: the whole sweep even when the config has a [search] table")] = None,
         as_json: JsonOpt = False,
     ) -> None:
         """Train every (dataset, model, hz, seed) of CONFIG and append one row per run to its results file.
@@ -78,14 +114,27 @@ def register(app: typer.Typer) -> None:
         from tsfreq.commands.shell import console, emit_json, out_console, run_guarded
 
         def work():
+            from tsfreq.errors import OptionError
+            from tsfreq.training.harness.config import load_config
             from tsfreq.training.harness.sweep import run_sweep
 
             resources = {k: v for k, v in (("num_cpus", cpus_per_run), ("num_gpus", gpus_per_run)) if v is not None}
-            return run_sweep(config, console=console, show_progress=not quiet and not as_json,
+            if search not in (None, "racing", "full"):
+                raise OptionError(f"--search: {search!r} is not one of racing, full")
+            loaded = load_config(config)
+            if search == "racing" or (search is None and loaded.search is not None):
+                from tsfreq.training.harness.search import run_search
+
+                return run_search(loaded, console=console, show_progress=not quiet and not as_json,
+                                  executor=executor, resources=resources or None)
+            return run_sweep(loaded, console=console, show_progress=not quiet and not as_json,
                              rerun_diverged=True if rerun_diverged else None, executor=executor,
                              resources=resources or None)
 
         summary = run_guarded(work)
+        if not hasattr(summary, "rank"):  # a racing search
+            _print_search(summary, as_json)
+            return
         if summary.rank:  # torchrun: rank 0 reports for all
             return
         if as_json:
@@ -97,26 +146,40 @@ def register(app: typer.Typer) -> None:
 
     @app.command()
     def report(
-        results: Annotated[Path, typer.Argument(help="results.parquet written by tsfreq sweep or tsfreq toy")],
-        to: Annotated[Path, typer.Option("--to", help="Folder for report.md, CSVs and PNG curves")],
+        results: Annotated[list[Path], typer.Argument(
+            help="results.parquet file(s) written by tsfreq sweep or tsfreq toy, or folder(s) of them")],
+        to: Annotated[Path, typer.Option("--to", help="Folder for report.md, CSVs, LaTeX tables and PNG curves")],
         metric: Annotated[str | None, typer.Option("--metric", help="Primary metric, e.g. ade_5s (default ade_3s)")] = None,
+        resamples: Annotated[int, typer.Option(
+            "--resamples", help="Paired bootstrap resamples (scenes and seeds)")] = 2000,
+        bootstrap_seed: Annotated[int, typer.Option(
+            "--bootstrap-seed", help="Seed of the paired bootstrap (the same seed gives the same intervals)")] = 0,
+        compare: Annotated[str | None, typer.Option(
+            "--compare", help="paper: the study paper's published numbers beside the reproduction")] = None,
+        html: Annotated[bool, typer.Option(
+            "--html", help="Also write report.html: one self-contained page (tables, figures, provenance)")] = False,
         as_json: JsonOpt = False,
     ) -> None:
-        """Tables (Markdown, CSV) and frequency-response curves, the best frequency marked."""
+        """Tables (Markdown, CSV, LaTeX), paired verdicts and frequency-response curves, the best frequency marked."""
         from tsfreq.commands.shell import emit_json, out_console, run_guarded
         from tsfreq.training.harness.report import write_report
 
         def work() -> Any:
-            from tsfreq.storage import local_copy
+            import contextlib
 
-            with local_copy(results) as local:  # a URL: a temporary download
-                return write_report(local, to, metric)
+            from tsfreq.storage import is_url, local_copy
+
+            with contextlib.ExitStack() as stack:  # a URL: a temporary download, with its per-anchor files
+                local = [_with_anchors(r, stack.enter_context(local_copy(r))) if is_url(r) else r for r in results]
+                return write_report(local, to, metric, resamples=resamples, seed=bootstrap_seed, compare=compare,
+                                    html=html)
 
         files = run_guarded(work)
         if as_json:
             emit_json(report_record(files))
             return
-        out_console.print(f"wrote {files.markdown}, {files.summary_csv.name}, {files.best_csv.name} and "
+        extra = f" and {files.html.name}" if files.html else ""
+        out_console.print(f"wrote {files.markdown}, {files.summary_csv.name}, {files.best_csv.name}{extra} and "
                           f"{len(files.plots)} curve(s) to {to}", highlight=False, soft_wrap=True)
 
     @app.command()

@@ -290,6 +290,7 @@ class SweepConfig:
     rerun_diverged: bool = False
     source: Path | None = None  # the config file, for error messages
     logging: LogSettings = field(default_factory=LogSettings)  # [logging]: training logs (harness.logging)
+    search: dict[str, Any] | None = None  # the [search] table, read by tsfreq.training.harness.search
 
 
 def _path(value: Any, base: Path, key: str, source: Path) -> Path:
@@ -338,7 +339,7 @@ def parse_config(data: dict[str, Any], base: Path, source: Path | str = "config"
     """A :class:`SweepConfig` from parsed TOML (see the module docstring); paths relative to ``base``."""
     source = Path(source)
     known = {"results", "device", "hz", "seeds", "dataset", "model", "protocol", "iteration_matched", "threads",
-             "rerun_diverged", "logging"}
+             "rerun_diverged", "logging", "search"}
     _check_keys(data, known, "top level", source)
     datasets = []
     for item in _table_list(data, "dataset", source):
@@ -392,6 +393,7 @@ def parse_config(data: dict[str, Any], base: Path, source: Path | str = "config"
         device=str(data.get("device", "cpu")), iteration_matched=_matched(data, source),
         threads=_threads(data, source), rerun_diverged=rerun, source=source,
         logging=parse_settings(data.get("logging"), base, source),
+        search=dict(data["search"]) if isinstance(data.get("search"), dict) else None,
     )
 
 
