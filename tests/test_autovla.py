@@ -717,3 +717,17 @@ def test_a_sweep_runs_autovla_cpu_beside_e2edriver_and_the_report_shows_it(
     assert report.exit_code == 0, report.output
     text = (tmp_path / "rep" / "report.md").read_text()
     assert "autovla@cpu" in text and "e2edriver@cpu" in text
+
+
+def test_the_sft_loss_from_the_answer_logits_alone_equals_the_full_causal_lm_loss(
+        batch: dict[str, Any], params: dict[str, Any]) -> None:
+    """Logits only from the first answer position on: the same loss as transformers' over every position."""
+    from tsfreq.training.harness import registry
+
+    torch.manual_seed(0)
+    model = registry.get("autovla").factory(**params).eval()
+    with torch.no_grad():
+        ours = model.sft_loss(batch)
+        full = model.vlm(**model._inputs(batch), labels=batch["labels"], use_cache=False).loss
+    torch.testing.assert_close(ours, full, rtol=1e-5, atol=1e-5)
+    assert model.vlm.get_input_embeddings().weight.shape[0] % 64 == 0  # padded, not an odd vocabulary

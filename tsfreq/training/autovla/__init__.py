@@ -15,8 +15,9 @@ Upstream AutoVLA code and codebook are under an academic-only licence: nothing o
 used here; everything is built from the published description.
 
 Presets: ``cpu`` (Qwen2.5-VL's architecture at tiny sizes, randomly initialised, a
-tokenizer built locally) and ``study`` (local Qwen2.5-VL-3B weights, bfloat16; the
-intended protocol: lr 2e-5, batch 1 x gradient accumulation 4, 5 epochs, seeds 42-44).
+tokenizer built locally) and ``study`` (local Qwen2.5-VL-3B weights in float32, trained under
+bf16 autocast: fp32 master weights and AdamW state; the protocol: lr 2e-5, batch 1 per device x
+gradient accumulation 4 x 8 devices = global batch 32, 5 epochs, seeds 42-44).
 Both need ``codebook`` and ``codebook_hash`` in the config's ``params``.
 """
 
@@ -27,14 +28,15 @@ from typing import Any
 from tsfreq.training.harness.registry import ModelSpec, register
 
 STUDY_PROTOCOL: dict[str, Any] = {"optimizer": "adamw", "lr": 2e-5, "weight_decay": 0.0, "batch_size": 1,
-                                  "grad_accum": 4, "epochs": 5, "seeds": [42, 43, 44]}
+                                  "accumulate": 4, "devices": 8, "global_batch": 32, "precision": "bf16",
+                                  "epochs": 5, "seeds": [42, 43, 44]}
 """The study's AutoVLA protocol (shared/docs/models.md). The sweep config's ``[protocol]`` is what runs
 (configs/autovla_study.toml sets it); it is not a model parameter, so it is not in the presets, whose
 params go into every results row's config and must say only what the model was built with."""
 
 PRESETS: dict[str, dict[str, Any]] = {
     "cpu": {"size": "tiny", "freeze_vision": True, "lora": None, "constrained": True, "dtype": "float32"},
-    "study": {"size": "3b", "freeze_vision": True, "lora": None, "constrained": True, "dtype": "bfloat16"},
+    "study": {"size": "3b", "freeze_vision": True, "lora": None, "constrained": True, "dtype": "float32"},
 }
 
 

@@ -60,6 +60,8 @@ TINY: dict[str, Any] = {
 window spans a whole frame of the bundled samples: a few large attention calls instead of thousands of tiny ones)."""
 
 DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
+VOCAB_MULTIPLE = 64
+"""Embedding and output matrices are padded to a multiple of this many rows."""
 
 
 class ActionConstraint:
@@ -138,11 +140,22 @@ class AutoVLA(nn.Module):
         return inputs
 
     def sft_loss(self, batch: dict[str, Any]) -> torch.Tensor:
-        out = self.vlm(**self._inputs(batch), labels=batch["labels"], use_cache=False)
-        loss = out.loss
+        """Answer-only cross-entropy, with logits computed only from the first answer position on.
+
+        The prompt (about a thousand tokens of video and text) needs no logits: over a
+        153k-token vocabulary its logits would be the largest tensor of the step. The mean
+        over the answer tokens equals transformers' own causal-LM loss over all positions.
+        """
+        labels = batch["labels"]
+        width = labels.shape[1]
+        answer = torch.nonzero((labels != -100).any(0)).flatten()
+        keep = width - int(answer.min()) + 1 if len(answer) else 2  # logits at first-1 .. width-1
+        out = self.vlm(**self._inputs(batch), use_cache=False, logits_to_keep=keep)
+        logits = out.logits[:, :-1].float()  # positions width-keep .. width-2 predict the next token
+        target = labels[:, width - keep + 1:]
+        loss = nn.functional.cross_entropy(logits.reshape(-1, logits.shape[-1]), target.reshape(-1),
+                                           ignore_index=-100)
         if self.action_loss_weight > 0:
-            logits = out.logits[:, :-1].float()
-            target = batch["labels"][:, 1:]
             is_action = self.codec.token_index(target) >= 0
             ce = nn.functional.cross_entropy(logits[is_action], target[is_action])
             loss = loss + self.action_loss_weight * ce
@@ -274,6 +287,8 @@ def build(codebook: str | None = None, codebook_hash: str | None = None, weights
     records the codebook through the config. ``weights``: a local Qwen2.5-VL model
     directory (nothing is fetched); without it ``size="tiny"`` builds the cpu preset's random
     model. The training protocol is the sweep config's ``[protocol]``, not a parameter here.
+    ``dtype`` is the parameters' dtype: float32 (master weights) for training under the
+    protocol's bf16 autocast; bfloat16 weights train only with ``precision = "bf16-pure"``.
     """
     if dtype not in DTYPES:
         raise OptionError(f"dtype must be one of {', '.join(DTYPES)}, got {dtype!r}")
@@ -299,13 +314,16 @@ def build(codebook: str | None = None, codebook_hash: str | None = None, weights
         vlm = Qwen2_5_VLForConditionalGeneration.from_pretrained(
             Path(weights).expanduser(), local_files_only=True, dtype=DTYPES[dtype],
             attn_implementation=attn_implementation)
-        vlm.resize_token_embeddings(len(codec.tokenizer))
+        # rows for the action tokens, the matrix padded to a multiple of 64 (an odd vocabulary makes the
+        # output projection fall off the tensor-core tile sizes); padding rows are never a target
+        vlm.resize_token_embeddings(len(codec.tokenizer), pad_to_multiple_of=VOCAB_MULTIPLE)
         if codec.actions_added:
             _init_action_rows(vlm, codec)
     else:
         if size == "3b":
             raise OptionError("size='3b' without weights would train a random 3B model; give weights = DIR")
-        vlm = Qwen2_5_VLForConditionalGeneration(_config(TINY, codec, len(codec.tokenizer)))
+        rows = -(-len(codec.tokenizer) // VOCAB_MULTIPLE) * VOCAB_MULTIPLE
+        vlm = Qwen2_5_VLForConditionalGeneration(_config(TINY, codec, rows))
         vlm.config._attn_implementation = attn_implementation
         vlm = vlm.to(dtype=DTYPES[dtype])
     vlm.generation_config = _plain_greedy(codec)

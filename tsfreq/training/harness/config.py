@@ -21,6 +21,8 @@ Config (TOML; relative paths are relative to the config file)::
     manifests = "manifests"            # built with build_manifests if a partition is missing
     # val_hz = 10                      # default: the highest hz
     # contracts = "my-contracts.toml"  # user contracts (``[mine] extends = "e2edriver"``)
+    # options = { split = "official" }  # adapter options for manifests the sweep builds (as --option
+                                       # KEY=VALUE; val_fraction and split_file are the shared ones)
 
     [[model]]
     name = "e2edriver"                 # a name in tsfreq.training.harness.registry
@@ -33,14 +35,22 @@ Config (TOML; relative paths are relative to the config file)::
     optimizer = "adamw"                # adamw, adam or sgd
     lr = 1e-4
     weight_decay = 0.0
-    batch_size = 16                    # per forward pass (micro-batch)
+    batch_size = 16                    # per forward pass (micro-batch; per device once global_batch_size/devices is set)
     accumulate = 1                     # micro-batches per optimizer update
     # effective_batch_size = 64        # or: this many samples per update (batch_size x accumulate)
+    # global_batch_size = 128          # the paper's global batch: batch_size is then per device and the
+    # devices = 8                      # accumulation is derived for the devices a run has (or give devices:
+                                       # global = batch_size x devices x accumulate); see "Batch semantics" below
     epochs = 5                         # or: steps = 2000 optimizer updates (steps wins when both are given)
     grad_clip = 0.0                    # 0: off
-    precision = "fp32"                 # fp32, bf16 or fp16 (autocast; fp16 with a gradient scaler, CUDA only)
+    precision = "fp32"                 # fp32, bf16 or fp16 (autocast over fp32 master weights and optimizer state;
+                                       # fp16 with a gradient scaler, CUDA only); "bf16-pure" trains bf16 weights
+                                       # without master weights (asked for by name only: see below)
+    deterministic = true               # bit-reproducible kernels; false allows cudnn.benchmark and TF32
     lr_schedule = "constant"           # constant, cosine or linear (decay to 0 over the run)
     warmup_steps = 0
+    # warmup_start = 0.333             # lr factor at the first update of the warm-up (default: 1 / (warmup_steps + 1))
+    # min_lr_ratio = 1e-3              # cosine / linear decay ends at lr x this (default 0)
     max_loss = 1e4                     # a training loss above this (or not finite) marks the run diverged
     num_workers = 0
     eval_batch_size = 64
@@ -53,6 +63,27 @@ Config (TOML; relative paths are relative to the config file)::
     reference_hz = 10                  # exact-step matching: every hz gets the optimizer steps of
     epochs = 5                         # `epochs` epochs at reference_hz
     pairs = [[6, 8, 10, 5]]            # the paper's paired form: 6 Hz x 8 epochs vs 10 Hz x 5 epochs
+
+Batch semantics (stated once, here). Two modes:
+
+* *per-device* (``global_batch_size`` or ``devices`` given): ``batch_size`` is the micro-batch
+  of one device (the most that device takes), and the global batch of an update is
+  ``global_batch_size`` (or ``batch_size x devices x accumulate``: the paper's Tiny-SSR
+  16 x 8 = 128, AutoVLA 1 x 4 x 8 = 32, E2EDriver 64 x 1). A run on ``W`` devices takes the
+  largest per-device batch up to ``batch_size`` that divides ``global / W`` and accumulates
+  the rest (:meth:`TrainProtocol.batch_plan`), so the global batch is the paper's on 1 GPU
+  (Tiny-SSR 16 x 8 accumulation), on 8 under torchrun (E2EDriver 8 per device) or on the
+  CPU; a global batch that does not divide by ``W`` is refused.
+* *global* (neither given, the older form): ``batch_size x accumulate`` is the global batch,
+  and ``W`` ranks split each micro-batch of ``batch_size``.
+
+Every results row records ``per_device_batch``, ``world_size``, ``accumulate`` and
+``global_batch``.
+
+Precision: ``bf16`` / ``fp16`` autocast the forward pass while parameters, gradients and
+the optimizer state stay fp32 (AdamW's 2e-5 updates of weights near 1 are below bf16's
+resolution, so bf16 weights would not move). A model whose trainable parameters are
+themselves bf16/fp16 is refused unless ``precision = "bf16-pure"`` asks for it.
 """
 
 from __future__ import annotations
@@ -74,7 +105,9 @@ except ModuleNotFoundError:  # Python 3.10
     import tomli as tomllib  # type: ignore[no-redef]
 
 SCHEDULE_EPOCHS = "epochs"
-PRECISIONS = ("fp32", "bf16", "fp16")
+PRECISIONS = ("fp32", "bf16", "fp16", "bf16-pure")
+PURE_BF16 = "bf16-pure"
+"""Training bf16 parameters without fp32 master weights: only when a config names it."""
 LR_SCHEDULES = ("constant", "cosine", "linear")
 DEFAULT_MAX_LOSS = 1e4
 """A training loss above this bound marks a run diverged (the study's losses are O(1)-O(100))."""
@@ -121,6 +154,11 @@ class TrainProtocol:
     max_loss: float = DEFAULT_MAX_LOSS
     early_stopping: int = 0  # patience in holdout evaluations (0: off; needs data with a holdout set)
     eval_every: int = 0  # holdout evaluation every this many updates (0: off)
+    warmup_start: float | None = None  # lr factor at update 0 of a linear warm-up (None: 1 / (warmup_steps + 1))
+    min_lr_ratio: float = 0.0  # the decay schedules end at lr x min_lr_ratio
+    global_batch_size: int | None = None  # per-device mode: the global batch of every update
+    devices: int | None = None  # per-device mode: the devices the protocol was stated for
+    deterministic: bool = True  # False: cudnn.benchmark and TF32 allowed, the run is recorded non-deterministic
 
     def __post_init__(self) -> None:
         if self.optimizer not in OPTIMIZERS:
@@ -157,12 +195,73 @@ class TrainProtocol:
             raise OptionError("protocol.early_stopping needs protocol.eval_every (updates between holdout evaluations)")
         if not self.max_loss > 0:
             raise OptionError(f"protocol.max_loss: {self.max_loss} must be positive")
+        if self.devices is not None and (isinstance(self.devices, bool) or not isinstance(self.devices, int)
+                                         or self.devices < 1):
+            raise OptionError(f"protocol.devices: {self.devices!r} must be a positive integer")
+        if self.global_batch_size is not None:
+            g = self.global_batch_size
+            if isinstance(g, bool) or not isinstance(g, int) or g < 1:
+                raise OptionError(f"protocol.global_batch_size: {g!r} must be a positive integer")
+            if self.effective_batch_size is not None:
+                raise OptionError("protocol.global_batch_size and effective_batch_size exclude each other "
+                                  "(effective_batch_size is the older global-mode form)")
+            if self.devices is not None and g != self.batch_size * self.devices * self.accumulate:
+                raise OptionError(f"protocol.global_batch_size = {g} contradicts batch_size {self.batch_size} x "
+                                  f"devices {self.devices} x accumulate {self.accumulate} = "
+                                  f"{self.batch_size * self.devices * self.accumulate}")
+            if g % self.batch_size:
+                raise OptionError(f"protocol.global_batch_size = {g} is not a multiple of the per-device "
+                                  f"batch_size {self.batch_size}")
+        if self.warmup_start is not None and not 0.0 <= self.warmup_start <= 1.0:
+            raise OptionError(f"protocol.warmup_start: {self.warmup_start} must be in [0, 1]")
+        if not 0.0 <= self.min_lr_ratio < 1.0:
+            raise OptionError(f"protocol.min_lr_ratio: {self.min_lr_ratio} must be in [0, 1)")
+        if not isinstance(self.deterministic, bool):
+            raise OptionError(f"protocol.deterministic: {self.deterministic!r} must be true or false")
         groups = tuple(g if isinstance(g, ParamGroup) else _param_group(g) for g in self.param_groups)
         object.__setattr__(self, "param_groups", groups)
 
     @property
-    def samples_per_update(self) -> int:
+    def per_device_mode(self) -> bool:
+        """Whether ``batch_size`` is per device (``global_batch_size`` or ``devices`` given)."""
+        return self.global_batch_size is not None or self.devices is not None
+
+    @property
+    def global_batch(self) -> int:
+        """The samples of every optimizer update, whatever the devices (see "Batch semantics")."""
+        if self.global_batch_size is not None:
+            return self.global_batch_size
+        if self.devices is not None:
+            return self.batch_size * self.devices * self.accumulate
         return self.batch_size * self.accumulate
+
+    @property
+    def samples_per_update(self) -> int:
+        return self.global_batch
+
+    def batch_plan(self, world_size: int = 1) -> BatchPlan:
+        """Per-device batch and accumulation that give :attr:`global_batch` on ``world_size`` devices.
+
+        The per-device batch is the largest divisor of ``global / world_size`` that is at most the
+        per-device ``batch_size`` (per-device mode) or ``batch_size / world_size`` (global mode,
+        where the ranks split each micro-batch), and the accumulation makes up the rest. Refused,
+        naming the numbers, when the global batch does not divide by the device count.
+        """
+        if world_size < 1:
+            raise OptionError(f"world size {world_size} must be at least 1")
+        g = self.global_batch
+        if g % world_size:
+            if self.per_device_mode:
+                raise OptionError(f"protocol: the global batch {g} cannot be split over {world_size} devices "
+                                  f"(use a device count that divides {g})")
+            raise OptionError(f"protocol.batch_size = {self.batch_size} is the global batch and must be divisible "
+                              f"by the {world_size} ranks (global batch {g} = batch_size x accumulate cannot be "
+                              "split evenly; or state the per-device batch with protocol.global_batch_size / "
+                              "devices)")
+        share = g // world_size
+        cap = self.batch_size if self.per_device_mode else max(1, self.batch_size // world_size)
+        b = next(d for d in range(min(cap, share), 0, -1) if share % d == 0)
+        return BatchPlan(b, world_size, share // b, g)
 
     def as_record(self) -> dict[str, Any]:
         """What defines the result (``num_workers`` and ``eval_batch_size`` do not change it).
@@ -183,9 +282,31 @@ class TrainProtocol:
 
 
 _LATER_FIELDS = ("accumulate", "param_groups", "precision", "lr_schedule", "warmup_steps", "max_loss",
-                 "early_stopping", "eval_every")
+                 "early_stopping", "eval_every", "global_batch_size", "devices", "deterministic", "warmup_start",
+                 "min_lr_ratio")
 _DEFAULTS: dict[str, Any] = {"accumulate": 1, "param_groups": (), "precision": "fp32", "lr_schedule": "constant",
-                             "warmup_steps": 0, "max_loss": DEFAULT_MAX_LOSS, "early_stopping": 0, "eval_every": 0}
+                             "warmup_steps": 0, "max_loss": DEFAULT_MAX_LOSS, "early_stopping": 0, "eval_every": 0,
+                             "global_batch_size": None, "devices": None, "deterministic": True, "warmup_start": None,
+                             "min_lr_ratio": 0.0}
+
+
+@dataclass(frozen=True)
+class BatchPlan:
+    """How one run reaches the protocol's global batch on the devices it has."""
+
+    per_device: int  # samples per device per forward pass
+    world_size: int
+    accumulate: int  # micro-batches per optimizer update
+    global_batch: int  # per_device x world_size x accumulate
+
+    @property
+    def micro_global(self) -> int:
+        """The samples of one micro-batch over all devices."""
+        return self.per_device * self.world_size
+
+    def record(self) -> dict[str, int]:
+        return {"per_device_batch": self.per_device, "world_size": self.world_size, "accumulate": self.accumulate,
+                "global_batch": self.global_batch}
 
 
 def _param_group(item: Any) -> ParamGroup:
@@ -243,6 +364,7 @@ class DatasetEntry:
     manifests: Path
     val_hz: float | None = None
     contracts: Path | None = None  # a user contracts TOML (built with --contracts)
+    options: dict[str, Any] = field(default_factory=dict)  # adapter options for the manifests a sweep builds
 
 
 @dataclass(frozen=True)
@@ -338,7 +460,11 @@ def parse_config(data: dict[str, Any], base: Path, source: Path | str = "config"
     _check_keys(data, known, "top level", source)
     datasets = []
     for item in _table_list(data, "dataset", source):
-        _check_keys(item, {"name", "root", "manifests", "val_hz", "contracts"}, "dataset", source)
+        _check_keys(item, {"name", "root", "manifests", "val_hz", "contracts", "options"}, "dataset", source)
+        options = item.get("options", {})
+        if not isinstance(options, dict) or not all(isinstance(v, str | int | float | bool) for v in options.values()):
+            raise OptionError(f"{source}: dataset.options must be a table of adapter options (KEY = value), "
+                              f"got {options!r}")
         if "name" not in item:
             raise OptionError(f"{source}: dataset.name: a dataset table has no name")
         root = item.get("root", "bundled")
@@ -348,6 +474,8 @@ def parse_config(data: dict[str, Any], base: Path, source: Path | str = "config"
             manifests=_path(item.get("manifests", "manifests"), base, "dataset.manifests", source),
             val_hz=_number(item, "val_hz", "dataset.val_hz", source),
             contracts=_path(item["contracts"], base, "dataset.contracts", source) if "contracts" in item else None,
+            options={k: (str(_path(v, base, "dataset.options.split_file", source)) if k == "split_file" else v)
+                     for k, v in options.items()},
         ))
     models = []
     for item in _table_list(data, "model", source):

@@ -5,8 +5,9 @@ Owns: :class:`DistContext`, :func:`launched`, :func:`init_from_env`, :func:`acti
 :func:`shard_batches`, :data:`PAD_KEY` and the small collectives the harness needs
 (:func:`all_reduce_sum`, :func:`broadcast`, :func:`barrier`).
 
-What a distributed run means here: the same run as on one process. ``protocol.batch_size``
-stays the *global* micro-batch; each of the ``W`` ranks takes its contiguous share of every
+What a distributed run means here: the same run as on one process. The loop runs global
+micro-batches (``per_device x world_size`` samples, from
+:meth:`~tsfreq.training.harness.config.TrainProtocol.batch_plan`); each of the ``W`` ranks takes its contiguous share of every
 global batch (:func:`batch_share`, sizes differing by at most one), so the samples of every
 optimizer update, the number of updates, the learning-rate schedule and the seeds are
 those of the single-process run. The epoch order is the same pure function of
@@ -41,11 +42,15 @@ from tsfreq.training.data.sharding import epoch_order, shard_range
 PAD_KEY = "ddp_pad"
 """A batch carrying ``PAD_KEY: True`` holds padding only: it runs forward/backward with weight zero."""
 
+GLOBAL_ROWS_KEY = "ddp_global_rows"
+"""The samples of the whole global batch a rank's share belongs to (set by the samplers, so the loop
+needs no all-reduce of the sample count before every forward)."""
+
 LAUNCH_VARS = ("WORLD_SIZE", "RANK", "LOCAL_RANK", "MASTER_ADDR", "MASTER_PORT")
 """What torchrun (and torch.distributed.launch / SLURM wrappers that mimic it) set for every worker."""
 
 TIMEOUT = datetime.timedelta(minutes=60)
-"""Collective timeout: rank 0 evaluates alone while the others wait at a barrier."""
+"""Collective timeout (evaluation is sharded across the ranks, so no rank waits for a whole evaluation)."""
 
 
 @dataclass(frozen=True)
@@ -79,12 +84,24 @@ def launched(env: dict[str, str] | None = None) -> bool:
 
 
 def _rank_device(device: torch.device, local_rank: int) -> torch.device:
+    """This rank's CUDA device: ``cuda:LOCAL_RANK``, or the one visible device whatever LOCAL_RANK says.
+
+    Launchers that show each task a single GPU (SLURM ``--gpus-per-task=1``,
+    ``CUDA_VISIBLE_DEVICES`` per rank) leave LOCAL_RANK at the node-local rank: with one device
+    visible it is that device.
+    """
     if device.type != "cuda":
         return device
-    if local_rank >= torch.cuda.device_count():
-        raise OptionError(f"LOCAL_RANK {local_rank} but only {torch.cuda.device_count()} CUDA device(s) visible")
-    torch.cuda.set_device(local_rank)
-    return torch.device("cuda", local_rank)
+    count = torch.cuda.device_count()
+    if count == 1:
+        index = 0
+    elif local_rank < count:
+        index = local_rank
+    else:
+        raise OptionError(f"LOCAL_RANK {local_rank} but only {count} CUDA device(s) visible (show each rank one "
+                          "device, or all of the node's)")
+    torch.cuda.set_device(index)
+    return torch.device("cuda", index)
 
 
 def active() -> DistContext | None:
@@ -156,6 +173,13 @@ def all_reduce_sum(values: list[float], ctx: DistContext) -> list[float]:
     return [float(v) for v in t.cpu().tolist()]
 
 
+def all_gather_object(value: Any, ctx: DistContext) -> list[Any]:
+    """Every rank's ``value``, in rank order, on every rank (any picklable object)."""
+    out: list[Any] = [None] * ctx.world_size
+    dist.all_gather_object(out, value)
+    return out
+
+
 def broadcast(value: Any, ctx: DistContext, src: int = 0) -> Any:
     """``value`` of rank ``src`` on every rank (any picklable object)."""
     box = [value if ctx.rank == src else None]
@@ -184,12 +208,14 @@ class GlobalBatchShards(Sampler[list[int]]):
         order = epoch_order(num_samples, seed, epoch, shuffle)
         self.batches: list[list[int]] = []
         self.padded: list[bool] = []
+        self.global_rows: list[int] = []
         for start in range(0, num_samples, batch_size):
             chunk = order[start:start + batch_size]
             lo, hi = batch_share(len(chunk), world_size, rank)
             share = chunk[lo:hi] if hi > lo else chunk[:1]
             self.batches.append([int(i) for i in share])
             self.padded.append(hi <= lo)
+            self.global_rows.append(len(chunk))
 
     def __iter__(self) -> Iterator[list[int]]:
         return iter(self.batches)
@@ -198,11 +224,16 @@ class GlobalBatchShards(Sampler[list[int]]):
         return len(self.batches)
 
 
-def mark_padding(batches: Iterable[dict[str, Any]], padded: list[bool]) -> Iterator[dict[str, Any]]:
-    """``batches`` with :data:`PAD_KEY` set on those ``padded`` flags (same order, same count)."""
-    for batch, pad in zip(batches, padded, strict=True):
+def mark_padding(batches: Iterable[dict[str, Any]], padded: list[bool],
+                 global_rows: list[int] | None = None) -> Iterator[dict[str, Any]]:
+    """``batches`` with :data:`PAD_KEY` set on those ``padded`` flags (same order, same count), and
+    :data:`GLOBAL_ROWS_KEY` from ``global_rows`` when given."""
+    rows: list[int | None] = list(global_rows) if global_rows is not None else [None] * len(padded)
+    for batch, pad, n in zip(batches, padded, rows, strict=True):
         if pad:
             batch = {**batch, PAD_KEY: True}
+        if n is not None:
+            batch = {**batch, GLOBAL_ROWS_KEY: n}
         yield batch
 
 
@@ -237,6 +268,6 @@ def shard_batches(batches: Iterable[dict[str, Any]], ctx: DistContext) -> Iterat
         n = _rows_of(batch)
         lo, hi = batch_share(n, ctx.world_size, ctx.rank)
         if hi > lo or n == 0:
-            yield slice_batch(batch, lo, hi)
+            yield {**slice_batch(batch, lo, hi), GLOBAL_ROWS_KEY: n}
         else:
-            yield {**slice_batch(batch, 0, 1), PAD_KEY: True}
+            yield {**slice_batch(batch, 0, 1), PAD_KEY: True, GLOBAL_ROWS_KEY: n}

@@ -108,7 +108,7 @@ def autocast(device: torch.device, precision: str) -> Any:
 
     if precision == "fp32":
         return contextlib.nullcontext()
-    dtype = torch.bfloat16 if precision == "bf16" else torch.float16
+    dtype = torch.float16 if precision == "fp16" else torch.bfloat16  # bf16, bf16-pure
     return torch.autocast(device_type=device.type, dtype=dtype)
 
 

@@ -20,26 +20,36 @@ Early stopping (``protocol.early_stopping`` > 0 with ``eval_every``): every
 train, never val); the run stops after ``early_stopping`` evaluations without a new
 best, and the best weights are restored before the val evaluation.
 
-Distributed (``torchrun``, :mod:`tsfreq.training.harness.distributed`): ``batch_size`` stays the
-global micro-batch; each rank trains on its share of every global batch, micro-batch
-losses are weighted by their share of the *global* update's samples (times the world size,
-which DDP's gradient average divides out again), so the update equals the single-process
-one up to float summation order. The training loss, sample counts and every stop decision
-are reduced across ranks, so all ranks take the same path. Rank 0 alone scores the holdout
-and val sets and broadcasts the numbers.
+Batches: :meth:`~tsfreq.training.harness.config.TrainProtocol.batch_plan` turns the protocol's
+global batch into a per-device batch and an accumulation for the devices this run has
+(the "Batch semantics" of :mod:`tsfreq.training.harness.config`); the run then trains with
+micro-batches of ``per_device x world_size`` samples and that accumulation, and its outcome
+records the four numbers.
+
+Distributed (``torchrun``, :mod:`tsfreq.training.harness.distributed`): each rank trains on its
+share of every global micro-batch, micro-batch losses are weighted by their share of the
+*global* update's samples (times the world size, which DDP's gradient average divides out
+again), so the update equals the single-process one up to float summation order. The
+training loss, sample counts and every stop decision are reduced across ranks, so all
+ranks take the same path. The holdout and val sets are scored sharded (each rank a share
+of the batches, the sums combined), so no rank idles under the collective timeout.
+
+Precision: ``bf16`` / ``fp16`` autocast over fp32 parameters (master weights) and fp32
+optimizer state; trainable bf16/fp16 parameters are refused unless the protocol names
+``bf16-pure`` (:func:`check_precision`). A step the fp16 gradient scaler skips (inf/nan
+gradients) does not advance the lr schedule.
 """
 
 from __future__ import annotations
 
 import contextlib
-import copy
 import math
 import os
 import random
 import time
 import warnings
-from collections.abc import Callable, Iterable, Iterator
-from dataclasses import dataclass, field
+from collections.abc import Callable, Iterable, Iterator, MutableMapping
+from dataclasses import dataclass, field, replace
 from typing import Any, Protocol
 
 import numpy as np
@@ -47,8 +57,9 @@ import torch
 
 from tsfreq.errors import InputError, OptionError
 from tsfreq.training.harness import distributed, registry
-from tsfreq.training.harness.config import ModelEntry, TrainProtocol
+from tsfreq.training.harness.config import PURE_BF16, BatchPlan, ModelEntry, TrainProtocol
 from tsfreq.training.harness.evaluation import autocast, batch_size_of, evaluate, to_device
+from tsfreq.training.harness.metrics import DisplacementAccumulator
 
 OPTIMIZERS: dict[str, Callable[..., torch.optim.Optimizer]] = {
     "adamw": torch.optim.AdamW,
@@ -81,15 +92,43 @@ class RunData(Protocol):
         ...
 
 
+CUBLAS_CONFIG = ":4096:8"
+"""cuBLAS's reproducible workspace setting (NVIDIA's docs); read when a handle's workspace is made."""
+
+
+def prepare_cublas(env: MutableMapping[str, str] | None = None) -> bool:
+    """Set ``CUBLAS_WORKSPACE_CONFIG`` unless the user set one; True when it is a reproducible one.
+
+    Called before CUDA is first used (by :func:`resolve_device` and again at the start of every
+    deterministic run), because cuBLAS reads the variable when it creates its workspace: set
+    after the first CUDA matmul it may not apply, and :func:`deterministic_mode` then says so.
+    """
+    global _CUBLAS_LATE
+    target: MutableMapping[str, str] = os.environ if env is None else env
+    if "CUBLAS_WORKSPACE_CONFIG" not in target:
+        target["CUBLAS_WORKSPACE_CONFIG"] = CUBLAS_CONFIG
+        _CUBLAS_LATE = _CUBLAS_LATE or _cuda_used()
+    return target["CUBLAS_WORKSPACE_CONFIG"] in (":4096:8", ":16:8")
+
+
+_CUBLAS_LATE = False
+"""Whether this process set CUBLAS_WORKSPACE_CONFIG only after CUDA was in use (it may not apply)."""
+
+
 def resolve_device(name: str) -> torch.device:
     if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+        if torch.cuda.is_available():
+            prepare_cublas()
+            return torch.device("cuda")
+        return torch.device("cpu")
     try:
         device = torch.device(name)
     except RuntimeError:
         raise OptionError(f"device: {name!r} is not a torch device") from None
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise OptionError(f"device: {name!r} requested but CUDA is not available")
+    if device.type == "cuda":
+        prepare_cublas()
+        if not torch.cuda.is_available():
+            raise OptionError(f"device: {name!r} requested but CUDA is not available")
     return device
 
 
@@ -100,43 +139,131 @@ def seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
 
 
-@contextlib.contextmanager
-def deterministic_mode(device: torch.device, num_workers: int) -> Iterator[list[str]]:
-    """Deterministic algorithms on for the block; yields the notes on what still is not reproducible.
+WARNING_LIMIT = 64
+"""Distinct warnings one run keeps (each with its count); further distinct ones are only counted."""
 
-    Ops without a deterministic kernel warn (``warn_only``) instead of failing the run;
-    each such warning becomes a note, and the run is then marked non-deterministic.
+
+class WarningRecord:
+    """Warnings of one run, de-duplicated by (category, first line) and bounded.
+
+    Replaces ``warnings.catch_warnings(record=True)``, which keeps every warning object
+    (on CUDA without a cuBLAS workspace config, one per matmul: host memory grows with the
+    run). Memory is O(:data:`WARNING_LIMIT`) whatever the number of warnings.
+    """
+
+    def __init__(self, limit: int = WARNING_LIMIT) -> None:
+        self.limit = limit
+        self.counts: dict[tuple[type[Warning], str], int] = {}
+        self.first: dict[tuple[type[Warning], str], tuple[Warning | str, str, int]] = {}
+        self.overflow = 0
+
+    def __call__(self, message: Warning | str, category: type[Warning], filename: str, lineno: int,
+                 file: Any = None, line: str | None = None) -> None:
+        text = str(message).splitlines()[0][:300] if str(message) else ""
+        key = (category, text)
+        if key in self.counts:
+            self.counts[key] += 1
+        elif len(self.counts) < self.limit:
+            self.counts[key] = 1
+            self.first[key] = (message, filename, lineno)
+        else:
+            self.overflow += 1
+
+    def __len__(self) -> int:
+        return len(self.counts)
+
+    def replay(self, notes: list[str]) -> None:
+        """Determinism warnings become notes; every other distinct warning is re-issued once."""
+        for key, count in self.counts.items():
+            category, text = key
+            times = f" (x{count})" if count > 1 else ""
+            if "determinis" in text.lower():
+                note = "nondeterministic op: " + text[:200] + times
+                if note not in notes:
+                    notes.append(note)
+                continue
+            message, filename, lineno = self.first[key]
+            warnings.warn_explicit(f"{message}{times}", category, filename, lineno)
+        if self.overflow:
+            notes.append(f"{self.overflow} further warning(s) of other kinds not recorded (limit {self.limit})")
+
+
+def _cuda_used() -> bool:
+    return bool(torch.cuda.is_available() and torch.cuda.is_initialized())
+
+
+@contextlib.contextmanager
+def deterministic_mode(device: torch.device, num_workers: int, deterministic: bool = True
+                       ) -> Iterator[list[str]]:
+    """Deterministic (or fast) kernels for the block; yields the notes on what is not reproducible.
+
+    ``deterministic=True``: ``torch.use_deterministic_algorithms(True)`` *strictly* (an op
+    without a deterministic kernel raises, rather than warning once per process and then
+    passing silently in later runs), cudnn deterministic with benchmarking off, TF32 off,
+    ``CUBLAS_WORKSPACE_CONFIG`` set (a note when CUDA was already in use, since cuBLAS may
+    have made its workspace before). The reference models use deterministic replacements
+    for the ops CUDA has no deterministic backward for
+    (:mod:`tsfreq.training.models.layers`). ``deterministic=False``: cudnn.benchmark and TF32
+    on, and a note that the run is not reproducible. Warnings are recorded de-duplicated and
+    bounded (:class:`WarningRecord`).
     """
     notes: list[str] = []
     previous = torch.are_deterministic_algorithms_enabled()
     previous_warn = torch.is_deterministic_algorithms_warn_only_enabled()
     cudnn = torch.backends.cudnn
-    previous_cudnn = (cudnn.benchmark, cudnn.deterministic)
+    matmul = torch.backends.cuda.matmul
+    previous_flags = (cudnn.benchmark, cudnn.deterministic, cudnn.allow_tf32, matmul.allow_tf32)
     if device.type == "cuda":
-        cudnn.benchmark, cudnn.deterministic = False, True
-        if os.environ.get("CUBLAS_WORKSPACE_CONFIG") not in (":4096:8", ":16:8"):
-            notes.append("CUDA without CUBLAS_WORKSPACE_CONFIG=:4096:8: cuBLAS matmuls may not be reproducible")
-    if device.type == "cpu":
+        if deterministic:
+            if not prepare_cublas():
+                notes.append(f"CUDA without CUBLAS_WORKSPACE_CONFIG={CUBLAS_CONFIG}: cuBLAS matmuls may not be "
+                             "reproducible")
+            elif _CUBLAS_LATE:
+                notes.append(f"CUDA without CUBLAS_WORKSPACE_CONFIG before its first use (set it to {CUBLAS_CONFIG} "
+                             "in the environment): cuBLAS matmuls may not be reproducible")
+            cudnn.benchmark, cudnn.deterministic = False, True
+            cudnn.allow_tf32 = matmul.allow_tf32 = False
+        else:
+            cudnn.benchmark, cudnn.deterministic = True, False
+            cudnn.allow_tf32 = matmul.allow_tf32 = True
+    if not deterministic:
+        notes.append("not deterministic by request (protocol.deterministic = false: cudnn.benchmark and TF32 on)")
+    elif device.type == "cpu":
         notes.append(f"CPU: bitwise reproducible for the same torch build and thread count ({torch.get_num_threads()})")
     if num_workers > 0:
         notes.append(f"{num_workers} DataLoader workers: batch order is fixed by (seed, epoch), worker RNGs are "
                      "seeded from the loader generator; rerun with the same num_workers")
-    torch.use_deterministic_algorithms(True, warn_only=True)
+    torch.use_deterministic_algorithms(deterministic)
+    record = WarningRecord()
     try:
-        with warnings.catch_warnings(record=True) as caught:
+        with warnings.catch_warnings():
             warnings.simplefilter("always")
+            warnings.showwarning = record
             yield notes
-        for w in caught:
-            text = str(w.message)
-            if "determinis" in text.lower():
-                note = "nondeterministic op: " + text.splitlines()[0][:200]
-                if note not in notes:
-                    notes.append(note)
-            else:
-                warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
+        record.replay(notes)
     finally:
         torch.use_deterministic_algorithms(previous, warn_only=previous_warn)
-        cudnn.benchmark, cudnn.deterministic = previous_cudnn
+        cudnn.benchmark, cudnn.deterministic, cudnn.allow_tf32, matmul.allow_tf32 = previous_flags
+
+
+NONDETERMINISTIC_NOTES = ("nondeterministic op", "CUDA without", "not deterministic")
+"""A run whose notes start with one of these is recorded ``deterministic = false``."""
+
+
+def check_precision(model: torch.nn.Module, protocol: TrainProtocol) -> None:
+    """Refuse trainable bf16/fp16 parameters (no fp32 master weights) unless ``precision = "bf16-pure"``.
+
+    Why: AdamW at lr 2e-5 changes a weight near 1 by about 2e-5 per step, below bf16's spacing
+    there (2**-7), so such weights never move; autocast over fp32 weights keeps the bf16
+    speed of the forward pass without that loss.
+    """
+    low = sorted({str(p.dtype).removeprefix("torch.") for p in model.parameters()
+                  if p.requires_grad and p.dtype in (torch.bfloat16, torch.float16)})
+    if low and protocol.precision != PURE_BF16:
+        raise OptionError(f"the model's trainable parameters are {', '.join(low)}: training them without fp32 "
+                          f"master weights loses small updates (protocol.precision = {protocol.precision!r}); build "
+                          "the model in float32 (e.g. params dtype = \"float32\") and use precision = \"bf16\" "
+                          "(autocast), or ask for pure bf16 training by name with precision = \"bf16-pure\"")
 
 
 @dataclass
@@ -161,6 +288,7 @@ class RunOutcome:
     eval_counts: dict[str, int] = field(default_factory=dict)
     best_step: int | None = None  # early stopping: the update whose weights were kept
     holdout_loss: float | None = None
+    batch: dict[str, int] = field(default_factory=dict)  # BatchPlan.record(): per_device_batch, world_size, ...
 
 
 @dataclass(frozen=True)
@@ -207,19 +335,26 @@ def build_optimizer(model: torch.nn.Module, protocol: TrainProtocol) -> torch.op
 
 
 def lr_lambda(protocol: TrainProtocol, total: int) -> Callable[[int], float]:
-    """The lr multiplier after ``step`` updates: linear warm-up, then constant, cosine or linear decay to 0."""
+    """The lr multiplier after ``step`` updates: linear warm-up, then constant, cosine or linear decay.
+
+    Warm-up: from ``warmup_start`` (default ``1 / (warmup_steps + 1)``) at update 0 linearly
+    up to 1 at ``warmup_steps``; the decay schedules end at ``min_lr_ratio`` (default 0).
+    """
     warmup = min(protocol.warmup_steps, max(total - 1, 0))
+    floor = protocol.min_lr_ratio
 
     def factor(step: int) -> float:
         if warmup and step < warmup:
-            return (step + 1) / (warmup + 1)
+            if protocol.warmup_start is None:
+                return (step + 1) / (warmup + 1)
+            return protocol.warmup_start + (1.0 - protocol.warmup_start) * step / warmup
         if protocol.lr_schedule == "constant":
             return 1.0
         span = max(total - warmup, 1)
         progress = min(max(step - warmup, 0) / span, 1.0)
         if protocol.lr_schedule == "cosine":
-            return 0.5 * (1.0 + math.cos(math.pi * progress))
-        return 1.0 - progress
+            return floor + (1.0 - floor) * 0.5 * (1.0 + math.cos(math.pi * progress))
+        return floor + (1.0 - floor) * (1.0 - progress)
 
     return factor
 
@@ -228,11 +363,57 @@ def _steps_per_epoch(rows: int, protocol: TrainProtocol) -> int:
     return max(1, math.ceil(math.ceil(rows / protocol.batch_size) / protocol.accumulate))
 
 
+def run_protocol(protocol: TrainProtocol, plan: BatchPlan) -> TrainProtocol:
+    """The protocol as the loop runs it: micro-batches of ``plan.micro_global`` samples, ``plan.accumulate`` each."""
+    return replace(protocol, batch_size=plan.micro_global, accumulate=plan.accumulate, effective_batch_size=None,
+                   global_batch_size=None, devices=None)
+
+
+def updates_per_epoch(rows: int, protocol: TrainProtocol, world_size: int = 1) -> int:
+    """Optimizer updates of one epoch over ``rows`` anchors on ``world_size`` devices (the dry run's column)."""
+    return _steps_per_epoch(rows, run_protocol(protocol, protocol.batch_plan(world_size)))
+
+
 def run_length(rows: int, protocol: TrainProtocol, epochs: float | None, steps: int | None) -> int:
     """Updates of a run: ``steps`` if given, else ``ceil(epochs * updates per epoch)``."""
     if steps is not None:
         return steps
     return math.ceil((epochs or protocol.epochs) * _steps_per_epoch(rows, protocol) - 1e-9)
+
+
+@contextlib.contextmanager
+def frozen_norm_statistics(model: torch.nn.Module, frozen: bool) -> Iterator[None]:
+    """While ``frozen``, batch norm layers leave their running statistics unchanged (momentum 0).
+
+    For the zero-weight padding sample of a distributed batch: its forward must run (every
+    rank takes part in the collective backward) but must not move the running mean and
+    variance that evaluation uses. SyncBatchNorm layers (CUDA) share batch statistics across
+    ranks, so there the padding must not enter them at all: their hooks
+    (:func:`_pad_aware_sync_bn`) run the collective on zero rows (a count of 0 in torch's
+    SyncBatchNorm) and normalise the padding with the running statistics.
+    """
+    if not frozen:
+        yield
+        return
+    syncs: list[torch.nn.Module] = [m for m in model.modules() if isinstance(m, torch.nn.SyncBatchNorm)]
+    for sync in syncs:
+        setattr(sync, "_tsfreq_pad", True)  # noqa: B010 (a plain attribute on a module)
+    norms: list[torch.nn.modules.batchnorm._BatchNorm] = [
+        m for m in model.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm) and m.training
+        and m.track_running_stats and not isinstance(m, torch.nn.SyncBatchNorm)]
+    saved = [(m.momentum, m.num_batches_tracked.clone() if m.num_batches_tracked is not None else None)
+             for m in norms]
+    for m in norms:
+        m.momentum = 0.0
+    try:
+        yield
+    finally:
+        for sync in syncs:
+            setattr(sync, "_tsfreq_pad", False)  # noqa: B010
+        for m, (momentum, tracked) in zip(norms, saved, strict=True):
+            m.momentum = momentum
+            if tracked is not None and m.num_batches_tracked is not None:
+                m.num_batches_tracked.copy_(tracked)
 
 
 def accumulate_gradients(model: torch.nn.Module, loss: Callable[[dict[str, Any], dict[str, Any]], torch.Tensor],
@@ -245,34 +426,115 @@ def accumulate_gradients(model: torch.nn.Module, loss: Callable[[dict[str, Any],
     ``weights`` (default: each micro-batch's share of the update's samples) weight the
     losses; the backward pass uses ``weight * grad_scale`` (DDP: the world size, undoing
     its average). ``no_sync`` (DDP's) wraps every backward but the last, so gradients are
-    reduced across ranks once per update.
+    reduced across ranks once per update. The loss is summed on the device and read once
+    per update (one host sync, not one per micro-batch). A micro-batch marked as padding
+    (:data:`~tsfreq.training.harness.distributed.PAD_KEY`) leaves batch norm statistics alone.
     """
     if weights is None:
         sizes = [batch_size_of(b) for b in micro]
         total = sum(sizes)
         weights = [n / total for n in sizes]
-    value = 0.0
+    value: torch.Tensor | None = None
     for i, (batch, w) in enumerate(zip(micro, weights, strict=True)):
+        pad = bool(batch.get(distributed.PAD_KEY))
         batch = to_device(batch, device)
         sync = no_sync() if no_sync is not None and i < len(micro) - 1 else contextlib.nullcontext()
-        with sync:
+        with sync, frozen_norm_statistics(model, pad):
             with autocast(device, precision):
                 output = model(batch)
                 part = loss(batch, output)
             weighted = part.float() * (w * grad_scale)
             (scaler.scale(weighted) if scaler is not None else weighted).backward()
-        value += float(part.detach()) * w
-    return value
+        term = part.detach().float() * w
+        value = term if value is None else value + term
+    return math.nan if value is None else float(value)
+
+
+def optimizer_step(optimizer: torch.optim.Optimizer, scaler: Any, scheduler: Any) -> bool:
+    """Step the optimizer (through the fp16 scaler when there is one); the schedule advances only if it stepped.
+
+    A step the scaler skips (inf/nan gradients, after which it lowers its scale) leaves the
+    weights *and* the lr schedule where they were. Returns whether the weights were updated.
+    """
+    if scaler is None:
+        optimizer.step()
+        scheduler.step()
+        return True
+    before = float(scaler.get_scale())
+    scaler.step(optimizer)
+    scaler.update()
+    stepped = float(scaler.get_scale()) >= before
+    if stepped:
+        scheduler.step()
+    return stepped
+
+
+def _state_on_cpu(model: torch.nn.Module) -> dict[str, torch.Tensor]:
+    """A copy of the weights in host memory (early stopping's best weights must not double GPU memory)."""
+    return {k: v.detach().to("cpu", copy=True) for k, v in model.state_dict().items()}
+
+
+def _merge_accumulators(accs: list[DisplacementAccumulator]) -> DisplacementAccumulator:
+    """One accumulator holding the sums of ``accs`` (in rank order)."""
+    merged = accs[0]
+    for other in accs[1:]:
+        merged.samples += other.samples
+        merged.has_modes = merged.has_modes or other.has_modes
+        for mine, theirs in ((merged._best, other._best), (merged._modes, other._modes)):
+            for h, sums in theirs.items():
+                target = mine[h]
+                target.ade += sums.ade
+                target.ade_n += sums.ade_n
+                target.fde += sums.fde
+                target.fde_n += sums.fde_n
+    return merged
+
+
+def _rank_share(batches: Iterable[dict[str, Any]], ctx: distributed.DistContext) -> Iterator[dict[str, Any]]:
+    """Every ``world_size``-th batch, starting at this rank (for data that cannot shard its own evaluation)."""
+    for i, batch in enumerate(batches):
+        if i % ctx.world_size == ctx.rank:
+            yield batch
+
+
+def evaluate_sharded(spec: registry.ModelSpec, model: torch.nn.Module, data: Any, which: str,
+                     protocol: TrainProtocol, device: torch.device, ctx: distributed.DistContext | None,
+                     ) -> tuple[float, DisplacementAccumulator, dict[str, int]]:
+    """Loss, ADE/FDE sums and counts over the ``which`` set ("val" or "holdout"), each rank scoring a share.
+
+    Without a process group this is :func:`~tsfreq.training.harness.evaluation.evaluate` over all
+    batches. Under DDP every rank scores its share of the batches (data with
+    ``shards_batches`` loads only that share) and the sums are combined on every rank, so
+    the numbers equal one process's up to float summation order and no rank idles.
+    """
+    method = getattr(data, f"{which}_batches")
+    if ctx is None:
+        return evaluate(spec.loss, model, data, method(protocol.eval_batch_size, protocol.num_workers), device,
+                        protocol.precision)
+    if getattr(data, "shards_batches", False):
+        try:
+            batches = method(protocol.eval_batch_size, protocol.num_workers, rank=ctx.rank,
+                             world_size=ctx.world_size)
+        except TypeError:  # a holdout / val method without rank arguments
+            batches = _rank_share(method(protocol.eval_batch_size, protocol.num_workers), ctx)
+    else:
+        batches = _rank_share(method(protocol.eval_batch_size, protocol.num_workers), ctx)
+    loss, acc, counts = evaluate(spec.loss, model, data, batches, device, protocol.precision)
+    parts = distributed.all_gather_object((0.0 if math.isnan(loss) else loss * acc.samples, acc, counts), ctx)
+    total = sum(a.samples for _, a, _ in parts)
+    merged = _merge_accumulators([a for _, a, _ in parts])
+    summed: dict[str, int] = {}
+    for _, _, c in parts:
+        for key, value in c.items():
+            summed[key] = summed.get(key, 0) + value
+    return (sum(part for part, _, _ in parts) / total if total else math.nan), merged, summed
 
 
 def _holdout_loss(spec: registry.ModelSpec, model: torch.nn.Module, data: RunData, protocol: TrainProtocol,
                   device: torch.device, ctx: distributed.DistContext | None = None) -> float:
-    """The holdout loss (under DDP: computed by rank 0, the same value returned on every rank)."""
-    value = math.nan
-    if ctx is None or ctx.is_main:
-        batches = data.holdout_batches(protocol.eval_batch_size, protocol.num_workers)  # type: ignore[attr-defined]
-        value, _, _ = evaluate(spec.loss, model, data, batches, device, protocol.precision)
-    return value if ctx is None else float(distributed.broadcast(value, ctx))
+    """The holdout loss (under DDP: scored sharded, the same value on every rank)."""
+    value, _, _ = evaluate_sharded(spec, model, data, "holdout", protocol, device, ctx)
+    return value
 
 
 def _train_batches(data: RunData, epoch: int, protocol: TrainProtocol, seed: int,
@@ -286,6 +548,37 @@ def _train_batches(data: RunData, epoch: int, protocol: TrainProtocol, seed: int
     return distributed.shard_batches(data.train_batches(epoch, protocol.batch_size, seed, protocol.num_workers), ctx)
 
 
+def _pad_aware_sync_bn(model: torch.nn.Module) -> None:
+    """Hooks on every SyncBatchNorm: while ``_tsfreq_pad`` is set the input joins the collective as zero rows.
+
+    The pre-hook keeps the real input and hands the layer ``input[:0]`` (torch's SyncBatchNorm
+    gathers a count of 0 for it, so the other ranks' statistics are theirs alone); the
+    forward hook returns the input normalised with the running statistics, tied to the
+    empty output so that the backward collective runs on this rank too.
+    """
+    import torch.nn.functional as F
+
+    def pre(module: torch.nn.Module, args: tuple[Any, ...]) -> Any:
+        if not getattr(module, "_tsfreq_pad", False):
+            return None
+        module._tsfreq_pad_input = args[0]
+        return (args[0][:0],)
+
+    def post(module: Any, args: tuple[Any, ...], output: torch.Tensor) -> Any:
+        x = getattr(module, "_tsfreq_pad_input", None)
+        if x is None:
+            return None
+        module._tsfreq_pad_input = None
+        normed = F.batch_norm(x, module.running_mean, module.running_var, module.weight, module.bias, False, 0.0,
+                              module.eps)
+        return normed + output.sum() * 0
+
+    for m in model.modules():
+        if isinstance(m, torch.nn.SyncBatchNorm):
+            m.register_forward_pre_hook(pre)
+            m.register_forward_hook(post)
+
+
 def _sync_batch_norm(model: torch.nn.Module, device: torch.device, notes: list[str]) -> torch.nn.Module:
     """On CUDA, batch norm layers become SyncBatchNorm (statistics over the global batch, as on one process).
 
@@ -295,7 +588,9 @@ def _sync_batch_norm(model: torch.nn.Module, device: torch.device, notes: list[s
     if not any(isinstance(m, torch.nn.modules.batchnorm._BatchNorm) for m in model.modules()):
         return model
     if device.type == "cuda":
-        return torch.nn.SyncBatchNorm.convert_sync_batchnorm(model)
+        model = torch.nn.SyncBatchNorm.convert_sync_batchnorm(model)
+        _pad_aware_sync_bn(model)
+        return model
     notes.append("batch norm on the CPU under DDP: statistics per rank share (batch_size / world_size), "
                  "not per global batch; metrics differ from one process beyond float rounding")
     return model
@@ -303,10 +598,14 @@ def _sync_batch_norm(model: torch.nn.Module, device: torch.device, notes: list[s
 
 def _wrap_ddp(model: torch.nn.Module, device: torch.device, seed: int,
               ctx: distributed.DistContext) -> torch.nn.Module:
-    """``model`` in DistributedDataParallel; ranks other than 0 get their own stream for training randomness."""
+    """``model`` in DistributedDataParallel; ranks other than 0 get their own stream for training randomness.
+
+    ``gradient_as_bucket_view``: gradients live in DDP's reduction buckets (no second copy).
+    """
     from torch.nn.parallel import DistributedDataParallel
 
-    wrapped = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
+    wrapped = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None,
+                                      gradient_as_bucket_view=True)
     if ctx.rank:  # dropout / augmentation noise must not repeat rank 0's draws
         torch.manual_seed(int(np.random.SeedSequence([int(seed), ctx.rank]).generate_state(1)[0]))
     return wrapped
@@ -320,10 +619,11 @@ def train_and_evaluate(spec: registry.ModelSpec, params: dict[str, Any], data: R
     Length: ``steps`` if given, else ``ceil(epochs * updates_per_epoch)``; a fractional
     epoch count ends inside an epoch. ``on_step(done, total)`` reports progress.
 
+    The protocol's global batch is reached on the devices at hand
+    (:meth:`~tsfreq.training.harness.config.TrainProtocol.batch_plan`; refused when it cannot be).
     Under a distributed launch (:mod:`tsfreq.training.harness.distributed`) the model is wrapped in
-    DistributedDataParallel, each rank trains on its share of every global batch of
-    ``protocol.batch_size`` (which must divide by the world size), and rank 0 evaluates;
-    every rank returns the same outcome.
+    DistributedDataParallel, each rank trains on its share of every global micro-batch and
+    scores its share of the evaluation sets; every rank returns the same outcome.
     """
     if data.train_rows == 0:
         raise InputError("the training partition has no anchors")
@@ -335,13 +635,14 @@ def train_and_evaluate(spec: registry.ModelSpec, params: dict[str, Any], data: R
     ctx = distributed.active()
     if ctx is None and distributed.launched():
         ctx, device = distributed.init_from_env(device)
-    if ctx is not None:
-        distributed.per_rank_batch(protocol.batch_size, ctx.world_size)
+    batch_plan = protocol.batch_plan(1 if ctx is None else ctx.world_size)
+    protocol = run_protocol(protocol, batch_plan)
     per_epoch = _steps_per_epoch(data.train_rows, protocol)
     total = run_length(data.train_rows, protocol, epochs, steps)
-    with deterministic_mode(device, protocol.num_workers) as notes:
+    with deterministic_mode(device, protocol.num_workers, protocol.deterministic) as notes:
         seed_everything(seed)
         model = spec.factory(**params).to(device)
+        check_precision(model, protocol)
         if ctx is not None:
             model = _sync_batch_norm(model, device, notes)
         n_params = sum(p.numel() for p in model.parameters())
@@ -352,7 +653,7 @@ def train_and_evaluate(spec: registry.ModelSpec, params: dict[str, Any], data: R
         train_model = model if ctx is None else _wrap_ddp(model, device, seed, ctx)
         if ctx is not None:
             notes.append(ctx.note())
-        step = samples = epoch = 0
+        step = samples = epoch = skipped = 0
         compute_s = 0.0
         loss_value = math.nan
         diverged, reason = False, ""
@@ -365,14 +666,19 @@ def train_and_evaluate(spec: registry.ModelSpec, params: dict[str, Any], data: R
         sizes: list[tuple[int, int]] = []  # (this rank's samples, the global batch's samples) per micro-batch
         stop = False
         if early:  # the untrained model is a candidate too: early stopping never keeps worse weights
-            best = (_holdout_loss(spec, model, data, protocol, device, ctx), 0, copy.deepcopy(model.state_dict()))
+            best = (_holdout_loss(spec, model, data, protocol, device, ctx), 0, _state_on_cpu(model))
         while step < total and not stop:
             produced = 0
             for batch in _train_batches(data, epoch, protocol, seed, ctx):
                 if step >= total or stop:
                     break
                 n = 0 if batch.get(distributed.PAD_KEY) else batch_size_of(batch)
-                n_global = n if ctx is None else round(distributed.all_reduce_sum([float(n)], ctx)[0])
+                if ctx is None:
+                    n_global = n
+                elif distributed.GLOBAL_ROWS_KEY in batch:  # the sampler knows the global batch: no collective
+                    n_global = int(batch[distributed.GLOBAL_ROWS_KEY])
+                else:
+                    n_global = round(distributed.all_reduce_sum([float(n)], ctx)[0])
                 if n_global == 0:
                     continue
                 produced += 1
@@ -402,12 +708,8 @@ def train_and_evaluate(spec: registry.ModelSpec, params: dict[str, Any], data: R
                     scaler.unscale_(optimizer)
                 if protocol.grad_clip > 0:
                     torch.nn.utils.clip_grad_norm_(trainable, protocol.grad_clip)
-                if scaler is not None:
-                    scaler.step(optimizer)
-                    scaler.update()
-                else:
-                    optimizer.step()
-                scheduler.step()
+                if not optimizer_step(optimizer, scaler, scheduler):
+                    skipped += 1
                 compute_s += time.perf_counter() - tick
                 step += 1
                 if on_step is not None:
@@ -416,7 +718,7 @@ def train_and_evaluate(spec: registry.ModelSpec, params: dict[str, Any], data: R
                     value = _holdout_loss(spec, model, data, protocol, device, ctx)
                     holdout_loss = value
                     if best is None or value < best[0]:
-                        best = (value, step, copy.deepcopy(model.state_dict()))
+                        best = (value, step, _state_on_cpu(model))
                         since_best = 0
                     else:
                         since_best += 1
@@ -425,12 +727,14 @@ def train_and_evaluate(spec: registry.ModelSpec, params: dict[str, Any], data: R
                 raise InputError("an epoch produced no usable batch (every sample dropped?)")
             epoch += 1
         train_s = time.perf_counter() - start
+        if skipped:
+            notes.append(f"fp16: {skipped} update(s) skipped by the gradient scaler (lr schedule not advanced)")
         best_step = None
         if early and not diverged:
             if step % protocol.eval_every:  # the last weights were not scored yet
                 value = _holdout_loss(spec, model, data, protocol, device, ctx)
                 if best is None or value < best[0]:
-                    best = (value, step, copy.deepcopy(model.state_dict()))
+                    best = (value, step, _state_on_cpu(model))
             assert best is not None
             model.load_state_dict(best[2])
             holdout_loss, best_step = best[0], best[1]
@@ -438,16 +742,11 @@ def train_and_evaluate(spec: registry.ModelSpec, params: dict[str, Any], data: R
         metrics: dict[str, float] = {}
         val_loss, val_samples = math.nan, 0
         counts: dict[str, int] = {}
-        if not diverged and (ctx is None or ctx.is_main):
-            val_loss, acc, counts = evaluate(spec.loss, model, data,
-                                             data.val_batches(protocol.eval_batch_size, protocol.num_workers),
-                                             device, protocol.precision)
+        if not diverged:
+            val_loss, acc, counts = evaluate_sharded(spec, model, data, "val", protocol, device, ctx)
             metrics, val_samples = acc.result(), acc.samples
-        if ctx is not None and not diverged:  # rank 0 evaluated: every rank returns its numbers
-            val_loss, metrics, val_samples, counts = distributed.broadcast((val_loss, metrics, val_samples, counts),
-                                                                          ctx)
         eval_s = time.perf_counter() - tick
-    deterministic = not any(n.startswith(("nondeterministic op", "CUDA without")) for n in notes)
+    deterministic = protocol.deterministic and not any(n.startswith(NONDETERMINISTIC_NOTES) for n in notes)
     return RunOutcome(metrics, val_loss, loss_value, step / per_epoch, step, samples, val_samples, n_params,
                       train_s, compute_s, eval_s, deterministic, notes, diverged, reason, counts, best_step,
-                      holdout_loss)
+                      holdout_loss, batch_plan.record())

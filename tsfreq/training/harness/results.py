@@ -82,6 +82,11 @@ RESULTS = pa.schema(
         pa.field("train_dropped", pa.int64()),  # anchors Valid_m dropped from the train partition
         pa.field("train_keyframe_fraction", pa.float64()),  # nuScenes: share of train anchors on keyframes
         pa.field("val_hz", pa.float64()),
+        pa.field("per_device_batch", pa.int64()),  # TrainProtocol.batch_plan: samples per device per forward
+        pa.field("world_size", pa.int64()),  # devices the run trained on
+        pa.field("accumulate", pa.int64()),  # micro-batches per update on those devices
+        pa.field("global_batch", pa.int64()),  # samples per optimizer update (the paper's global batch)
+        pa.field("split", pa.string()),  # how train/val were assigned (the build's split record), where known
     ]
 )
 """One row per finished run (``min_*`` columns are null for models without modes)."""
@@ -149,7 +154,7 @@ def _now() -> str:
 def _data_columns(data: RunData) -> dict[str, Any]:
     return {"train_dropped": getattr(data, "train_dropped", None),
             "train_keyframe_fraction": getattr(data, "train_keyframe_fraction", None),
-            "val_hz": getattr(data, "val_hz", None)}
+            "val_hz": getattr(data, "val_hz", None), "split": getattr(data, "split", None)}
 
 
 def result_row(plan: RunPlan, contract: str, data: RunData, outcome: RunOutcome, run_id: str, config_hash: str,
@@ -172,7 +177,7 @@ def result_row(plan: RunPlan, contract: str, data: RunData, outcome: RunOutcome,
         "diverged": outcome.diverged, "diverged_reason": outcome.diverged_reason or None,
         "eval_counts": json.dumps(dict(sorted(outcome.eval_counts.items()))),
         "pairs": json.dumps(list(plan.pairs)), "best_step": outcome.best_step, "holdout_loss": outcome.holdout_loss,
-        **_data_columns(data),
+        **_data_columns(data), **outcome.batch,
     }
     for key, value in outcome.metrics.items():
         if key in row:
@@ -197,7 +202,7 @@ def baseline_rows(dataset: str, contract: str, data: RunData, metrics: dict[str,
             "hz": hz, "hz_label": canonical_hz(hz), "seed": 0, "val_rows": data.val_rows, "val_hash": data.val_hash,
             "params": 0, "steps": 0, "diverged": False, "eval_counts": "{}", "pairs": "[]",
             "torch_version": torch.__version__, "tsfreq_version": __version__, "finished_at": _now(),
-            "val_hz": val_hz,
+            "val_hz": val_hz, "split": getattr(data, "split", None),
         }
         for key, value in values.items():
             row[key] = None if math.isnan(value) else value

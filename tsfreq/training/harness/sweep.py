@@ -180,12 +180,22 @@ class ManifestRunData:
         shards = GlobalBatchShards(len(train), batch_size, rank, world_size, seed, epoch)
         loader = DataLoader(train, batch_sampler=shards, collate_fn=self.collate or collate, num_workers=num_workers,
                             worker_init_fn=_seed_worker, generator=torch.Generator().manual_seed(seed + rank))
-        return mark_padding(loader, shards.padded)
+        return mark_padding(loader, shards.padded, shards.global_rows)
 
-    def val_batches(self, batch_size: int, num_workers: int) -> Iterable[dict[str, Any]]:
+    def val_batches(self, batch_size: int, num_workers: int, rank: int = 0,
+                    world_size: int = 1) -> Iterable[dict[str, Any]]:
+        """The val set in its fixed order; with ``world_size > 1`` every ``world_size``-th batch from ``rank``."""
         val = self.datasets()[1]
-        sampler = val.sampler(rank=0, world_size=1, shuffle=False)
-        return self._loader(val, sampler, batch_size, 0, num_workers)
+        if world_size == 1:
+            sampler = val.sampler(rank=0, world_size=1, shuffle=False)
+            return self._loader(val, sampler, batch_size, 0, num_workers)
+        from torch.utils.data import DataLoader
+
+        from tsfreq.training.data.datasets import collate
+
+        batches = [list(range(s, min(s + batch_size, len(val)))) for s in range(0, len(val), batch_size)]
+        return DataLoader(val, batch_sampler=batches[rank::world_size], collate_fn=self.collate or collate,
+                          num_workers=num_workers, worker_init_fn=_seed_worker)
 
 
 class PartitionLoader:
@@ -279,8 +289,7 @@ def _execute_local(plans: list[RunPlan], protocol: TrainProtocol, results: Path,
     from tsfreq.training.harness import distributed
 
     main = ctx is None or ctx.is_main
-    if ctx is not None:  # refused before anything is written
-        distributed.per_rank_batch(protocol.batch_size, ctx.world_size)
+    protocol.batch_plan(1 if ctx is None else ctx.world_size)  # refused before anything is written
     rows = read_results(results) if main else []
     diverged_ids = {r["run_id"] for r in rows if r.get("diverged")}
     done = {r["run_id"] for r in rows} - (diverged_ids if rerun_diverged else set())
@@ -519,7 +528,20 @@ def ensure_manifests(entry: DatasetEntry, contracts: list[str], hz: tuple[float,
     models = sorted({*contracts, *(k.model for k in keys)})
     freqs = sorted({*hz, *(k.hz_value for k in keys if k.split == "train")})
     build_manifests(BuildOptions(entry.name, freqs, out, root=entry.root, models=models, val_hz=entry.val_hz,
-                                 contracts_file=entry.contracts))
+                                 contracts_file=entry.contracts, index=index_options(entry)))
+
+
+def index_options(entry: DatasetEntry) -> Any:
+    """The adapter options of ``[[dataset]] options`` (``val_fraction`` / ``split_file`` shared, the rest extra)."""
+    from tsfreq.adapters import IndexOptions
+
+    extra = dict(entry.options)
+    shared: dict[str, Any] = {}
+    if "val_fraction" in extra:
+        shared["val_fraction"] = float(extra.pop("val_fraction"))
+    if "split_file" in extra:
+        shared["split_file"] = Path(str(extra.pop("split_file")))
+    return IndexOptions(**shared, extra=extra)
 
 
 def val_partition(out: Path, dataset: str, contract: str) -> Path:

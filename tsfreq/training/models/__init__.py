@@ -33,6 +33,10 @@ _E2E_CPU: dict[str, Any] = {"dim": 64, "tokens": 4, "vit_heads": 4, "fusion_head
 _BEV_CPU: dict[str, Any] = {"bev_size": 8, "dim": 64, "heads": 4, "layers": 1, "cnn_width": 0.25,
                             "scene_dim": 128, "ego_dim": 64, "ego_hidden": 64, "head_hidden": 128}
 _SSR_CPU: dict[str, Any] = {"width": 16, "fpn_level": 4, "dim": 64, "heads": 4, "bev_size": 10, "world_blocks": 1}
+_SSR_STUDY: dict[str, Any] = {"pretrained": None, "frozen_stages": 1, "norm_eval": True}
+"""The study preset needs ``pretrained = PATH`` (a torchvision ResNet-18 state dict) or an explicit ``false``;
+stem and first stage frozen and backbone batch norm in eval mode, as SSR's public config
+(``frozen_stages=1``, ``norm_eval=True``; docs/study.md)."""
 _STUDY_AUGMENT: dict[str, Any] = {"image_noise": 0.1}  # E2EDriver's training noise on the normalised images
 
 
@@ -59,7 +63,7 @@ SPECS: tuple[ModelSpec, ...] = (
     ),
     ModelSpec(
         name="tiny-ssr", contract="tiny-ssr", factory=with_init_from(tiny_ssr.build, "tiny-ssr"),
-        loss=tiny_ssr_loss, presets={"study": {}, "cpu": dict(_SSR_CPU)},
+        loss=tiny_ssr_loss, presets={"study": dict(_SSR_STUDY), "cpu": dict(_SSR_CPU)},
         description="ResNet-18 + one-level FPN, 50x50 BEV over t-0.5 s and t, command-conditioned waypoint "
                     "queries, latent world model (L1 + BEV reconstruction MSE)",
     ),

@@ -29,7 +29,9 @@ def from_options(cls: type[C], model: str, options: dict[str, Any]) -> C:
             value = tuple(value)  # TOML arrays
         if isinstance(default, float) and isinstance(value, int) and not isinstance(value, bool):
             value = float(value)
-        if default is not dataclasses.MISSING and default is not None and not isinstance(value, type(default)):
+        union = "|" in str(fields[name].type)  # e.g. ``str | bool | None``: any of them
+        if (default is not dataclasses.MISSING and default is not None and not union
+                and not isinstance(value, type(default))):
             raise OptionError(f"model {model!r}: option {name} = {value!r} should be a {type(default).__name__}")
         values[name] = value
     return cls(**values)

@@ -61,6 +61,9 @@ class TinySSRConfig:
     ego_state_dim: int = 5
     position_scale: float = 5.0  # metres per unit of a waypoint displacement
     dropout: float = 0.0
+    pretrained: str | bool | None = False  # a torchvision ResNet-18 state dict; None: required (study preset)
+    frozen_stages: int = -1  # -1: none; 0: the stem; k: the stem and stages 1..k (mmdet's meaning)
+    norm_eval: bool = False  # backbone batch norm: running statistics and affine parameters frozen
 
 
 class OneLevelFPN(nn.Module):
@@ -137,6 +140,36 @@ class TinySSR(nn.Module):
         self.decoder = WaypointDecoderLayer(cfg.dim, cfg.heads, cfg.decoder_mlp_ratio, cfg.dropout)
         self.waypoint_out = nn.Linear(cfg.dim, 2)
         self.world = WorldModel(cfg.dim, cfg.world_blocks)
+        if not -1 <= cfg.frozen_stages <= len(self.backbone.stages):
+            raise OptionError(f"tiny-ssr: frozen_stages {cfg.frozen_stages} must be -1..{len(self.backbone.stages)}")
+        self._freeze()
+
+    def _freeze(self) -> None:
+        """Frozen stages take no gradient; under ``norm_eval`` no backbone batch norm layer does either."""
+        cfg = self.config
+        frozen: list[nn.Module] = []
+        if cfg.frozen_stages >= 0:
+            frozen.append(self.backbone.stem)
+            frozen += list(self.backbone.stages)[:cfg.frozen_stages]
+        if cfg.norm_eval:
+            frozen += [m for m in self.backbone.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
+        for module in frozen:
+            for p in module.parameters():
+                p.requires_grad_(False)
+
+    def train(self, mode: bool = True) -> TinySSR:
+        """As nn.Module.train; frozen stages and (``norm_eval``) the backbone's batch norms stay in eval mode."""
+        super().train(mode)
+        cfg = self.config
+        if mode and cfg.frozen_stages >= 0:
+            self.backbone.stem.eval()
+            for stage in list(self.backbone.stages)[:cfg.frozen_stages]:
+                stage.eval()
+        if mode and cfg.norm_eval:
+            for m in self.backbone.modules():
+                if isinstance(m, nn.modules.batchnorm._BatchNorm):
+                    m.eval()
+        return self
 
     def image_features(self, images: torch.Tensor) -> torch.Tensor:
         """[B, F, V, 3, H, W] -> [B, F, V, dim, h, w] (one FPN level)."""
@@ -201,7 +234,28 @@ class TinySSR(nn.Module):
         return out
 
 
-def build(**options: Any) -> TinySSR:
-    from tsfreq.training.models.config import from_options
+PRETRAINED_REQUIRED = (
+    "tiny-ssr: params.pretrained is required by this preset: the path of a local ImageNet ResNet-18 state dict "
+    "in torchvision's layout (e.g. resnet18-f37072fd.pth; nothing is downloaded), since the protocol's backbone "
+    "lr x 0.1 presumes a pretrained backbone; set pretrained = false to train from random weights (the results "
+    "row's config records it)")
 
-    return TinySSR(from_options(TinySSRConfig, "tiny-ssr", options))
+
+def build(**options: Any) -> TinySSR:
+    """Tiny-SSR from preset options; ``pretrained`` (a path) loads the backbone from a torchvision ResNet-18."""
+    from tsfreq.training.models.config import from_options
+    from tsfreq.training.models.weights import load_torchvision_resnet18
+
+    config = from_options(TinySSRConfig, "tiny-ssr", options)
+    if config.pretrained is None and not _on_meta():  # (parameter counting builds on the meta device)
+        raise OptionError(PRETRAINED_REQUIRED)
+    if config.pretrained is True or (isinstance(config.pretrained, str) and not config.pretrained):
+        raise OptionError("tiny-ssr: pretrained must be a path to a torchvision ResNet-18 state dict, or false")
+    model = TinySSR(config)
+    if isinstance(config.pretrained, str) and not _on_meta():
+        load_torchvision_resnet18(model.backbone, config.pretrained, "tiny-ssr: pretrained")
+    return model
+
+
+def _on_meta() -> bool:
+    return torch.empty(0).device.type == "meta"
