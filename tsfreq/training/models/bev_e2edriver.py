@@ -21,6 +21,7 @@ from torch import nn
 from tsfreq.errors import OptionError
 from tsfreq.training.models.e2edriver import SqueezeCNN, add_image_noise
 from tsfreq.training.models.layers import (
+    AdaptiveAvgPool2d,
     BevEncoderLayer,
     EgoEncoder,
     TrajectoryHead,
@@ -80,7 +81,7 @@ class BevE2EDriver(nn.Module):
         self.pool = nn.Sequential(
             nn.Conv2d(cfg.dim, cfg.dim, 3, stride=2, padding=1), nn.GELU(),
             nn.Conv2d(cfg.dim, cfg.dim, 3, stride=2, padding=1), nn.GELU(),
-            nn.AdaptiveAvgPool2d(4), nn.Flatten(), nn.Linear(cfg.dim * 16, cfg.scene_dim), nn.GELU(),
+            AdaptiveAvgPool2d(4), nn.Flatten(), nn.Linear(cfg.dim * 16, cfg.scene_dim), nn.GELU(),
         )
         self.ego = EgoEncoder(cfg.history_steps, cfg.command_dim, cfg.ego_dim, cfg.ego_hidden)
         self.head = TrajectoryHead(cfg.head, cfg.scene_dim + cfg.ego_dim, cfg.head_hidden, cfg.future_steps,

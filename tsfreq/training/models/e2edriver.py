@@ -18,6 +18,7 @@ from torch import nn
 
 from tsfreq.errors import OptionError
 from tsfreq.training.models.layers import (
+    AdaptiveAvgPool2d,
     EgoEncoder,
     TrajectoryHead,
     command_dim_check,
@@ -114,7 +115,7 @@ class E2EDriver(nn.Module):
             raise OptionError(f"e2edriver: dim {cfg.dim} must be divisible by vit_heads and fusion_heads")
         self.cnn = SqueezeCNN(cfg.cnn_width)
         self.project = nn.Conv2d(self.cnn.out_channels, cfg.dim, 1)
-        self.pool = nn.AdaptiveAvgPool2d(cfg.tokens)
+        self.pool = AdaptiveAvgPool2d(cfg.tokens)  # deterministic on CUDA (layers.AdaptiveAvgPool2d)
         self.token_pos = nn.Parameter(torch.randn(1, cfg.tokens * cfg.tokens, cfg.dim) * 0.02)
         self.vit = transformer(cfg.dim, cfg.vit_heads, cfg.vit_layers, cfg.vit_mlp_ratio, cfg.dropout)
         self.vit_norm = nn.LayerNorm(cfg.dim)

@@ -22,6 +22,86 @@ HEADS = ("deterministic", "gmm", "multimodal", "combined")
 """E2EDriver's trajectory heads: MSE regression, Gaussian mixture (NLL), winner-takes-all with mode probabilities."""
 
 
+# --------------------------------------------------------------------------- deterministic replacements
+# CUDA has no deterministic backward for grid_sample and adaptive average pooling and no deterministic
+# float cumsum: under ``torch.use_deterministic_algorithms(True)`` they raise. The functions below compute
+# the same values with gathers and matrix products, which are deterministic there; they are used on CUDA
+# while deterministic algorithms are on, and the library kernels everywhere else.
+
+
+def _deterministic(x: torch.Tensor) -> bool:
+    return x.is_cuda and torch.are_deterministic_algorithms_enabled()
+
+
+def cumsum_by_matmul(x: torch.Tensor, dim: int) -> torch.Tensor:
+    """``torch.cumsum(x, dim)`` as a product with an upper-triangular matrix of ones (short axes only)."""
+    n = x.shape[dim]
+    upper = torch.ones(n, n, dtype=x.dtype, device=x.device).triu()
+    return (x.movedim(dim, -1) @ upper).movedim(-1, dim)
+
+
+def cumsum(x: torch.Tensor, dim: int) -> torch.Tensor:
+    """Cumulative sum: :func:`cumsum_by_matmul` on CUDA in deterministic mode, else ``torch.cumsum``."""
+    return cumsum_by_matmul(x, dim) if _deterministic(x) else torch.cumsum(x, dim=dim)
+
+
+def _pool_matrix(size: int, out: int, like: torch.Tensor) -> torch.Tensor:
+    """[out, size] averaging weights of adaptive pooling's bins (start floor(i*size/out), end ceil((i+1)*size/out))."""
+    matrix = torch.zeros(out, size, dtype=like.dtype, device=like.device)
+    for i in range(out):
+        start, end = (i * size) // out, -(-((i + 1) * size) // out)
+        matrix[i, start:end] = 1.0 / (end - start)
+    return matrix
+
+
+def adaptive_avg_pool2d_by_matmul(x: torch.Tensor, output_size: int | tuple[int, int]) -> torch.Tensor:
+    """``F.adaptive_avg_pool2d`` as ``P_h @ x @ P_w^T`` (the bins are rectangles, so the mean is separable)."""
+    oh, ow = (output_size, output_size) if isinstance(output_size, int) else output_size
+    ph = _pool_matrix(x.shape[-2], oh, x)
+    pw = _pool_matrix(x.shape[-1], ow, x)
+    return ph @ x @ pw.transpose(0, 1)
+
+
+class AdaptiveAvgPool2d(nn.AdaptiveAvgPool2d):
+    """``nn.AdaptiveAvgPool2d`` that uses :func:`adaptive_avg_pool2d_by_matmul` on CUDA in deterministic mode."""
+
+    def forward(self, input: torch.Tensor) -> torch.Tensor:
+        if _deterministic(input):
+            return adaptive_avg_pool2d_by_matmul(input, self.output_size)  # type: ignore[arg-type]
+        return super().forward(input)
+
+
+def grid_sample_by_gather(values: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
+    """``F.grid_sample(values, grid, "bilinear", "zeros", align_corners=False)`` from four gathers.
+
+    values [N, C, H, W], grid [N, Ho, Wo, 2] in [-1, 1] -> [N, C, Ho, Wo]. The gathers'
+    backward is a deterministic scatter-add under deterministic algorithms.
+    """
+    n, c, h, w = values.shape
+    ho, wo = grid.shape[1], grid.shape[2]
+    x = ((grid[..., 0] + 1) * w - 1) / 2
+    y = ((grid[..., 1] + 1) * h - 1) / 2
+    x0, y0 = torch.floor(x), torch.floor(y)
+    fx, fy = x - x0, y - y0
+    flat = values.reshape(n, c, h * w)
+    out = values.new_zeros(n, c, ho * wo)
+    for dy, wy in ((0, 1 - fy), (1, fy)):
+        for dx, wx in ((0, 1 - fx), (1, fx)):
+            xi, yi = x0 + dx, y0 + dy
+            inside = (xi >= 0) & (xi <= w - 1) & (yi >= 0) & (yi <= h - 1)
+            index = (yi.clamp(0, h - 1) * w + xi.clamp(0, w - 1)).long().reshape(n, 1, ho * wo)
+            taps = flat.gather(2, index.expand(n, c, ho * wo))
+            out = out + taps * (wy * wx * inside).reshape(n, 1, ho * wo).to(values.dtype)
+    return out.reshape(n, c, ho, wo)
+
+
+def grid_sample(values: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
+    """Bilinear, zero-padded sampling: :func:`grid_sample_by_gather` on CUDA in deterministic mode."""
+    if _deterministic(values):
+        return grid_sample_by_gather(values, grid)
+    return F.grid_sample(values, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+
+
 def float_images(images: torch.Tensor, hw: torch.Tensor | None) -> torch.Tensor:
     """Images as float, normalising uint8 batches (``image_dtype="uint8"``) on their device."""
     if images.is_floating_point():
@@ -185,7 +265,17 @@ def project_to_cameras(points: torch.Tensor, intrinsics: torch.Tensor, extrinsic
     (height, width) inside the zero-padded canvas of size ``canvas_hw``.
     Returns grid [B, V, N, 2] in [-1, 1] (align_corners=False) and valid [B, V, N]:
     in front of the camera (depth > ``min_depth``) and inside the camera's valid image.
+
+    Always computed in float32 with autocast off: under bf16 autocast the matrix products
+    would round camera coordinates to 8 bits of mantissa (pixel errors of several px at
+    quarter-scale nuScenes images); the grid is float32 whatever the surrounding precision.
     """
+    with torch.autocast(device_type=points.device.type, enabled=False):
+        return _project(points.float(), intrinsics.float(), extrinsics.float(), image_hw, canvas_hw, min_depth)
+
+
+def _project(points: torch.Tensor, intrinsics: torch.Tensor, extrinsics: torch.Tensor, image_hw: torch.Tensor | None,
+             canvas_hw: tuple[int, int], min_depth: float) -> tuple[torch.Tensor, torch.Tensor]:
     rot = extrinsics[..., :3, :3]  # camera axes in ego coordinates
     trans = extrinsics[..., :3, 3]
     rel = points[None, None] - trans[:, :, None, :]  # [B, V, N, 3]
@@ -233,8 +323,7 @@ class CameraSamplingAttention(nn.Module):
         b, v, c, h, w = features.shape
         n, p, heads = queries.shape[1], self.heights, self.heads
         values = self.value(features.reshape(b * v, c, h, w))
-        sampled = F.grid_sample(values, grid.reshape(b * v, n * p, 1, 2), mode="bilinear", padding_mode="zeros",
-                                align_corners=False)  # [B*V, C, N*P, 1]
+        sampled = grid_sample(values, grid.reshape(b * v, n * p, 1, 2).to(values.dtype))  # [B*V, C, N*P, 1]
         sampled = sampled.view(b, v, heads, c // heads, n, p)
         ok = valid.view(b, v, n, p)
         if camera_mask is not None:

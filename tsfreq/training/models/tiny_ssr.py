@@ -35,6 +35,7 @@ from tsfreq.training.models.layers import (
     BevEncoderLayer,
     add_bev_grid,
     command_dim_check,
+    cumsum,
     float_images,
     mlp,
     project_to_cameras,
@@ -218,7 +219,7 @@ class TinySSR(nn.Module):
         queries = (self.waypoint_queries[None, None] + self.command_embedding[None, :, None]
                    + ego[:, None, None])  # [B, C, T, dim]
         decoded = self.decoder(queries.reshape(b, c * t, -1), bev, self.bev_pos[None]).view(b, c, t, -1)
-        per_command = torch.cumsum(self.waypoint_out(decoded) * cfg.position_scale, dim=2)
+        per_command = cumsum(self.waypoint_out(decoded) * cfg.position_scale, dim=2)
         chosen = command.argmax(dim=-1)
         rows = torch.arange(b, device=images.device)
         out = {"trajectory": per_command[rows, chosen], "per_command": per_command}
