@@ -114,7 +114,7 @@ def test_official_split_refusals(roots: dict[str, Path], tmp_path: Path) -> None
         index_dataset("nuscenes", roots["nuscenes"], IndexOptions(extra={"split": "official"}))
     with pytest.raises(OptionError, match=r"official split leaves 'val' empty"):  # every shard is training*
         index_dataset("waymo", roots["waymo"], IndexOptions(extra={"split": "official"}))
-    with pytest.raises(OptionError, match=r"--option split: 'mine' is not one of hash, official"):
+    with pytest.raises(OptionError, match=r"--option split: 'mine' is not one of hash, official, auto"):
         index_dataset("waymo", roots["waymo"], IndexOptions(extra={"split": "mine"}))
     with pytest.raises(OptionError, match=r"--option split: not an option to the pave adapter"):
         index_dataset("pave", roots["pave"], IndexOptions(extra={"split": "official"}))
@@ -132,5 +132,17 @@ def test_trainval_lists_come_from_the_devkit_file_as_text(tmp_path: Path) -> Non
     assert devkit_split_lists([str(tmp_path)]) == {"train": ["scene-0001", "scene-0002"], "val": ["scene-0003"]}
     found = official_splits("v1.0-trainval", [], [str(tmp_path)])
     assert found == {"scene-0001": "train", "scene-0002": "train", "scene-0003": "val"}
-    assert official_splits("v1.0-trainval", [], [str(tmp_path / "empty")]) is None
+    shipped = official_splits("v1.0-trainval", [], [str(tmp_path / "empty")])  # no devkit: the shipped lists
+    assert shipped is not None and len(shipped) == 850
+    assert sum(v == "train" for v in shipped.values()) == 700 and shipped["scene-0003"] == "val"
+    assert shipped["scene-0001"] == "train"
+    module.write_text('train_detect = ["scene-0001"]\ntrain_track = ["scene-0002", "scene-0001"]\nval = ["scene-0003"]\n')
+    assert devkit_split_lists([str(tmp_path)])["train"] == ["scene-0001", "scene-0002"]  # the devkit's own union
     assert official_splits("v1.0-test", []) is None
+
+
+def test_auto_split_is_official_where_it_covers_the_inputs_and_says_so_otherwise(roots: dict[str, Path]) -> None:
+    result = index_dataset("nuscenes", roots["nuscenes"], IndexOptions(extra={"split": "auto"}))
+    assert any("official split does not cover" in n for n in result.notes)
+    waymo = index_dataset("waymo", roots["waymo"], IndexOptions(extra={"split": "auto"}))
+    assert any("official split does not cover" in n for n in waymo.notes)

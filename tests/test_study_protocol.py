@@ -127,7 +127,7 @@ def test_each_study_config_reaches_the_papers_global_batch_on_1_and_on_8_devices
     pairs = [] if config.iteration_matched is None else [
         (p.hz, p.epochs, p.vs_hz, p.vs_epochs) for p in config.iteration_matched.pairs]
     assert pairs == ([PAPER_PAIRS[key]] if key in PAPER_PAIRS else [])
-    assert config.datasets[0].options.get("split") in ("official", "hash")
+    assert config.datasets[0].options.get("split") == (None if dataset == "pave" else "auto")
 
 
 def test_batch_plans_derive_the_accumulation_and_refuse_what_cannot_reach_the_global_batch() -> None:
@@ -284,3 +284,45 @@ def test_the_tiny_ssr_configs_cite_the_schedule_they_take_from_ssrs_public_confi
         assert (p.lr_schedule, p.warmup_steps, p.min_lr_ratio, p.grad_clip) == ("cosine", 500, 1e-3, 35.0)
         assert p.warmup_start == pytest.approx(1 / 3)
         assert [(g.match, g.lr_mult) for g in p.param_groups] == [("backbone.*", 0.1)]
+
+
+# --------------------------------------------------------------------------- the dry run
+
+
+@pytest.mark.parametrize("name", sorted(STUDY))
+def test_the_dry_run_of_each_study_config_prints_the_plan(name: str, tmp_path_factory: Any) -> None:
+    """Runs, global batch, accumulation, updates per epoch per frequency and the pairs; nothing trained."""
+    from typer.testing import CliRunner
+
+    from tsfreq.cli import app
+
+    dataset = name.split("-")[0]
+    shared = tmp_path_factory.getbasetemp() / f"dry-{dataset}"  # one manifests folder per dataset
+    shared.mkdir(exist_ok=True)
+    text = re.sub(r'manifests = "[^"]+"', 'manifests = "manifests"', (CONFIGS / name).read_text())
+    text = re.sub(r'results = "[^"]+"', f'results = "{name}.parquet"', text)
+    path = shared / name
+    path.write_text(text)
+    out = CliRunner().invoke(app, ["sweep", str(path), "--dry-run", "--world-size", "8"])
+    assert out.exit_code == 0, out.output
+    _model, global_batch = STUDY[name]
+    config = load_config(path)
+    plan = config.protocol.batch_plan(8)
+    assert (f"batch: global {global_batch} = {plan.per_device} per device x 8 device(s) x accumulation "
+            f"{plan.accumulate}") in out.stdout
+    lines = [line for line in out.stdout.splitlines() if line.startswith(dataset + " ")]
+    assert {int(float(line.split()[3])) for line in lines} == set(PAPER_HZ[dataset])
+    for line in lines:
+        anchors, per_epoch = int(line.split()[6]), int(line.split()[7])
+        assert per_epoch == max(1, -(-anchors // global_batch))  # updates per epoch at the global batch
+    key = name.removesuffix(".toml")
+    if key in PAPER_PAIRS:
+        hz, ep, vs_hz, vs_ep = PAPER_PAIRS[key]
+        assert f"iteration-matched pairs: {hz}Hz x {ep}ep vs {vs_hz}Hz x {vs_ep}ep" in out.stdout
+    else:
+        assert "iteration-matched pairs: none" in out.stdout
+    assert not (shared / f"{name}.parquet").exists()  # nothing trained, no results written
+    as_json = CliRunner().invoke(app, ["sweep", str(path), "--dry-run", "--json"])
+    record = json.loads(as_json.stdout)
+    assert record["batch"]["world_size"] == 1 and record["batch"]["global_batch"] == global_batch
+    assert record["runs"] == sum(len(r["seeds"]) for r in record["plan"])

@@ -229,8 +229,13 @@ def assign_split_column(
     table, poses, notes = frames.table, frames.poses, list(frames.notes)
     scenes = sorted(pc.unique(table["scene_id"]).to_pylist()) if table.num_rows else []
     mode = getattr(settings, "split", "hash")
-    if mode == "auto":  # the dataset's own split where the inputs carry one, unless a split file is given
-        mode = "official" if frames.official_splits is not None and options.split_file is None else "hash"
+    if mode == "auto":  # the dataset's own split where it covers these inputs, unless a split file is given
+        official_here = {frames.official_splits[s] for s in scenes if s in frames.official_splits} \
+            if frames.official_splits is not None else set()
+        mode = "official" if {"train", "val"} <= official_here and options.split_file is None else "hash"
+        if mode == "hash" and frames.official_splits is not None and options.split_file is None:
+            notes.append("splits: auto: the dataset's official split does not cover these inputs' train and val; "
+                         "the hash split instead")
     official = mode == "official"
     if official:
         if frames.official_splits is None:

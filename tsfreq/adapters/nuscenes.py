@@ -151,7 +151,8 @@ class NuScenesOptions(AdapterOptions):
     diff_half_window_s: float = option(
         0.25, "half window of the pose-track finite differences (s)", low=0, high=10.0
     )
-    split: str = option("hash", "hash (default) or official: the devkit's scene lists", choices=SPLIT_MODES)
+    split: str = option("hash", "hash (default), official (the release's scene lists, shipped) or auto (official "
+                        "where the lists cover the scenes)", choices=SPLIT_MODES)
 
     @property
     def command_source(self) -> str:

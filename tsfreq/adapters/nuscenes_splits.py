@@ -2,18 +2,23 @@
 
 * ``v1.0-mini``: the devkit's ``mini_train`` (8 scenes) and ``mini_val`` (2 scenes), encoded
   here (they are facts of the release).
-* ``v1.0-trainval``: the devkit's ``train`` (700 scenes) and ``val`` (150 scenes) lists are
-  read from the devkit's ``nuscenes/utils/splits.py`` *as text* (parsed with :mod:`ast`,
-  never imported) when that file is on ``sys.path``; otherwise there is no official split
-  and asking for one is an OptionError.
+* ``v1.0-trainval``: the devkit's ``train`` (700 scenes: its ``train_detect`` and
+  ``train_track``) and ``val`` (150 scenes), shipped with tsfreq as
+  ``nuscenes_trainval_splits.json`` (facts of the release, taken from nuscenes-devkit 1.2.0),
+  so no devkit is needed; when the devkit's ``nuscenes/utils/splits.py`` is on ``sys.path``
+  its lists are read *as text* (parsed with :mod:`ast`, never imported) and used instead.
 * other versions (``v1.0-test``): no train/val split.
 """
 
 from __future__ import annotations
 
 import ast
+import json
 import sys
 from pathlib import Path
+
+SHIPPED = Path(__file__).with_name("nuscenes_trainval_splits.json")
+"""The release's trainval scene lists (``{"train": [...], "val": [...]}``)."""
 
 MINI_TRAIN = (
     "scene-0061", "scene-0553", "scene-0655", "scene-0757", "scene-0796", "scene-1077", "scene-1094",
@@ -41,8 +46,17 @@ def devkit_split_lists(search: list[str] | None = None) -> dict[str, list[str]] 
                     continue
                 if isinstance(value, list) and all(isinstance(v, str) for v in value):
                     lists[node.targets[0].id] = value
+        if "train" not in lists and "train_detect" in lists and "train_track" in lists:
+            # the devkit computes train as sorted(set(train_detect + train_track)), which is not a literal
+            lists["train"] = sorted(set(lists["train_detect"] + lists["train_track"]))
         return lists
     return None
+
+
+def shipped_trainval() -> dict[str, list[str]]:
+    """The trainval lists shipped with tsfreq."""
+    data = json.loads(SHIPPED.read_text())
+    return {"train": list(data["train"]), "val": list(data["val"])}
 
 
 def official_splits(version: str, scene_names: list[str], search: list[str] | None = None) -> dict[str, str] | None:
@@ -53,6 +67,6 @@ def official_splits(version: str, scene_names: list[str], search: list[str] | No
     if version == "v1.0-trainval":
         lists = devkit_split_lists(search)
         if not lists or "train" not in lists or "val" not in lists:
-            return None
+            lists = shipped_trainval()
         return {**dict.fromkeys(lists["train"], "train"), **dict.fromkeys(lists["val"], "val")}
     return None

@@ -22,8 +22,9 @@ from tsfreq.errors import OptionError
 
 T = TypeVar("T", bound="AdapterOptions")
 
-SPLIT_MODES = ("hash", "official")
-"""``--option split=``: the hash split (default; or a split file), or the dataset's official split."""
+SPLIT_MODES = ("hash", "official", "auto")
+"""``--option split=``: the hash split (default; or a split file), the dataset's official split, or ``auto``:
+the official split where it covers the inputs' train and val, else the hash split (said in the notes)."""
 
 CLI_FLAGS = {"gap_s": "--gap-s", "crc": "--crc"}
 """Options that have their own command-line flag (named so in messages)."""

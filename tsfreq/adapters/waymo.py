@@ -729,7 +729,8 @@ class WaymoOptions(AdapterOptions):
     dataset: ClassVar[str] = DATASET
     crc: str = option("header", "header: length CRCs only, JPEGs never read; full: every payload CRC",
                       choices=CRC_MODES)
-    split: str = option("hash", "hash (default) or official: training*/validation* shards", choices=SPLIT_MODES)
+    split: str = option("hash", "hash (default), official (training*/validation* shards) or auto (official where "
+                        "the shards give both)", choices=SPLIT_MODES)
     readahead: int = option(DEFAULT_READAHEAD, "positional-read window (bytes)", low=16, high=1 << 26,
                             low_inclusive=True)
 
@@ -954,7 +955,7 @@ class WaymoAdapter(Adapter):
         table = table.append_column("command_source", pa.repeat(pa.scalar(COMMAND_SOURCE, pa.string()), rows))
         notes = _notes(frames, shards, counts, settings.crc) + ([chosen] if chosen else [])
         return Frames(table, None, str(root), notes, state=shards,
-                      official_splits=_official_splits(frames) if settings.split == "official" else None)
+                      official_splits=_official_splits(frames) if settings.split in ("official", "auto") else None)
 
     def fingerprint(
         self, inputs: tuple[Path, list[ShardTask]], options: IndexOptions, settings: Any, frames: Frames | None

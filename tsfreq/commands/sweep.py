@@ -68,6 +68,11 @@ def register(app: typer.Typer) -> None:
             "--cpus-per-run", help="Ray: CPUs each run requests (default: the config's threads, else 1)")] = None,
         gpus_per_run: Annotated[float | None, typer.Option(
             "--gpus-per-run", help="Ray: GPUs each run requests (default: 1 on a CUDA device, else 0)")] = None,
+        dry_run: Annotated[bool, typer.Option(
+            "--dry-run", help="Print the plan (runs, global batch, accumulation, updates per epoch per frequency, "
+                              "iteration-matched pairs) and train nothing")] = False,
+        world_size: Annotated[int | None, typer.Option(
+            "--world-size", help="--dry-run: plan for this many devices (default: this launch's)")] = None,
         as_json: JsonOpt = False,
     ) -> None:
         """Train every (dataset, model, hz, seed) of CONFIG and append one row per run to its results file.
@@ -76,6 +81,22 @@ def register(app: typer.Typer) -> None:
         data-parallel over the N processes and rank 0 writes the results (docs/scale.md).
         """
         from tsfreq.commands.shell import console, emit_json, out_console, run_guarded
+
+        if dry_run:
+            def plan_only() -> Any:
+                from tsfreq.training.harness import load_config
+                from tsfreq.training.harness.plan import dry_run as make_plan
+
+                return make_plan(load_config(config), world_size)
+
+            plan = run_guarded(plan_only)
+            if as_json:
+                emit_json(plan)
+            else:
+                from tsfreq.training.harness.plan import format_plan
+
+                out_console.print(format_plan(plan), highlight=False, soft_wrap=True, markup=False)
+            return
 
         def work():
             from tsfreq.training.harness.sweep import run_sweep

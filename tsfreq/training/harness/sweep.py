@@ -109,6 +109,29 @@ def keyframe_fraction(partition: Path) -> float | None:
     return float(per_anchor["key"].mean())  # type: ignore[arg-type]
 
 
+def split_record(partition: Path, meta: dict[str, Any]) -> str | None:
+    """How train and val were assigned, for the results row: ``official``, ``hash:<val_fraction>`` or ``file:<name>``.
+
+    From the partition sidecar's index options; ``auto`` resolves through the timeline's notes
+    (the adapter says when the official split did not cover the inputs).
+    """
+    index = (meta.get("options") or {}).get("index") or {}
+    if not index:
+        return None
+    if index.get("split_file"):
+        return f"file:{Path(str(index['split_file'])).name}"
+    mode = str(index.get("split", "hash"))
+    if mode == "auto":
+        notes: list[str] = []
+        for path in Path(partition).resolve().parents[3].glob("timeline/*/index.json"):
+            try:
+                notes += [str(n) for n in json.loads(path.read_text()).get("notes", [])]
+            except (OSError, ValueError):
+                continue
+        mode = "official" if any("official split" in n and "does not cover" not in n for n in notes) else "hash"
+    return f"hash:{float(index.get('val_fraction', 0.2)):g}" if mode == "hash" else mode
+
+
 class ManifestRunData:
     """Train and val manifest partitions read through :class:`~tsfreq.training.data.datasets.ManifestDataset`.
 
@@ -133,6 +156,7 @@ class ManifestRunData:
         contract = val_meta["contract"]
         self.future_step_s = float(contract["future_step_s"])
         self.future_steps = int(contract["future_steps"])
+        self.split = split_record(Path(train_partition), train_meta)
         self._datasets: tuple[Any, Any] | None = None
         self._keyframes: float | bool | None = False
 
