@@ -192,3 +192,17 @@ def test_the_sampler_tells_each_share_its_global_batch_so_no_collective_counts_i
     marked = list(distributed.mark_padding([{"future": torch.zeros(1, 2)}] * 8, shards.padded, shards.global_rows))
     assert [b[distributed.GLOBAL_ROWS_KEY] for b in marked] == shards.global_rows
     assert TrainProtocol(batch_size=4).batch_plan(2).micro_global == 4
+
+
+def test_the_8bit_optimizer_fallback_is_behind_its_extra() -> None:
+    from tsfreq.training.harness.loop import optimizer_class
+
+    assert optimizer_class("adamw") is torch.optim.AdamW
+    try:
+        import bitsandbytes  # noqa: F401
+    except ImportError:
+        with pytest.raises(OptionError, match=r"adamw8bit' needs bitsandbytes: pip install 'tsfreq\[lowmem\]'"):
+            optimizer_class("adamw8bit")
+    else:  # pragma: no cover - only where the extra is installed
+        assert optimizer_class("adamw8bit").__name__ == "AdamW8bit"
+    assert TrainProtocol(optimizer="adamw8bit").optimizer == "adamw8bit"

@@ -326,3 +326,32 @@ def test_the_dry_run_of_each_study_config_prints_the_plan(name: str, tmp_path_fa
     record = json.loads(as_json.stdout)
     assert record["batch"]["world_size"] == 1 and record["batch"]["global_batch"] == global_batch
     assert record["runs"] == sum(len(r["seeds"]) for r in record["plan"])
+
+
+# --------------------------------------------------------------------------- E2EDriver's random erasing
+
+
+def test_random_erasing_follows_torchvisions_semantics_on_the_normalised_tensor() -> None:
+    from tsfreq.training.harness import registry
+    from tsfreq.training.models.e2edriver import random_erasing
+
+    g = torch.Generator().manual_seed(0)
+    images = torch.randn(400, 8, 3, 36, 64, generator=g) + 5.0  # normalised values, never 0 by chance
+    out = random_erasing(images, 1.0, generator=torch.Generator().manual_seed(1))
+    erased = out == 0
+    assert torch.equal(erased[:, :, 0], erased[:, :, 1]) and torch.equal(erased[:, :, 0], erased[:, :, 2])
+    share = erased[:, :, 0].float().mean((-1, -2)).flatten()
+    assert bool((share > 0).all())  # at 36 x 64 some draw always fits in 10 tries
+    assert 0.02 * 0.7 < float(share.min()) and float(share.max()) < 0.33 * 1.3  # area in scale (rounding)
+    rows = erased[:, :, 0].any(-1).sum(-1).flatten().float()
+    cols = erased[:, :, 0].any(-2).sum(-1).flatten().float()
+    assert torch.equal(rows * cols, erased[:, :, 0].sum((-1, -2)).flatten().float())  # one rectangle each
+    assert 0.3 / 1.3 < float((rows / cols).min()) and float((rows / cols).max()) < 3.3 * 1.3
+    half = random_erasing(images, 0.5, generator=torch.Generator().manual_seed(2))
+    fraction = float((half == 0).any(-1).any(-1).any(-1).float().mean())
+    assert 0.45 < fraction < 0.55
+    assert torch.equal(random_erasing(images, 0.0), images)
+    spec = registry.get("e2edriver")
+    assert spec.presets["study"]["random_erasing"] == 0.5 and spec.presets["study"]["image_noise"] == 0.1
+    assert "random_erasing" not in registry.get("bev-e2edriver").presets["study"]
+    assert "random_erasing" not in spec.presets["cpu"]

@@ -32,7 +32,7 @@ Config (TOML; relative paths are relative to the config file)::
     # contract = "mine"                # a contract of the model's family (default: the spec's)
 
     [protocol]
-    optimizer = "adamw"                # adamw, adam or sgd
+    optimizer = "adamw"                # adamw, adam, sgd or adamw8bit (bitsandbytes, the lowmem extra)
     lr = 1e-4
     weight_decay = 0.0
     batch_size = 16                    # per forward pass (micro-batch; per device once global_batch_size/devices is set)
@@ -112,8 +112,10 @@ LR_SCHEDULES = ("constant", "cosine", "linear")
 DEFAULT_MAX_LOSS = 1e4
 """A training loss above this bound marks a run diverged (the study's losses are O(1)-O(100))."""
 
-OPTIMIZERS = ("adamw", "adam", "sgd")
-"""torch.optim.AdamW, Adam and SGD (:func:`tsfreq.training.harness.loop.build_optimizer`)."""
+OPTIMIZERS = ("adamw", "adam", "sgd", "adamw8bit")
+"""torch.optim.AdamW, Adam and SGD (:func:`tsfreq.training.harness.loop.build_optimizer`); ``adamw8bit`` is
+bitsandbytes' AdamW with 8-bit moments (the ``lowmem`` extra, CUDA): the documented fallback when fp32 AdamW
+state does not fit (docs/study.md)."""
 HORIZONS_S = (3.0, 5.0)
 METRIC_COLUMNS = tuple(
     f"{prefix}{kind}_{h:g}s" for prefix in ("", "min_") for h in HORIZONS_S for kind in ("ade", "fde")

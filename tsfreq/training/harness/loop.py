@@ -331,7 +331,20 @@ def build_optimizer(model: torch.nn.Module, protocol: TrainProtocol) -> torch.op
                            "name": "default"})
     if not groups:
         raise InputError("the model has no trainable parameter (requires_grad everywhere False)")
-    return OPTIMIZERS[protocol.optimizer](groups, lr=protocol.lr, weight_decay=protocol.weight_decay)
+    return optimizer_class(protocol.optimizer)(groups, lr=protocol.lr, weight_decay=protocol.weight_decay)
+
+
+def optimizer_class(name: str) -> Callable[..., torch.optim.Optimizer]:
+    """The optimizer named by the protocol; ``adamw8bit`` imports bitsandbytes (the ``lowmem`` extra) only here."""
+    if name != "adamw8bit":
+        return OPTIMIZERS[name]
+    try:
+        import bitsandbytes
+    except ImportError:
+        raise OptionError("protocol.optimizer = 'adamw8bit' needs bitsandbytes: pip install 'tsfreq[lowmem]' "
+                          "(8-bit AdamW moments on CUDA; docs/study.md)") from None
+    cls: Callable[..., torch.optim.Optimizer] = bitsandbytes.optim.AdamW8bit
+    return cls
 
 
 def lr_lambda(protocol: TrainProtocol, total: int) -> Callable[[int], float]:

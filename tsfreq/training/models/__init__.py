@@ -37,7 +37,10 @@ _SSR_STUDY: dict[str, Any] = {"pretrained": None, "frozen_stages": 1, "norm_eval
 """The study preset needs ``pretrained = PATH`` (a torchvision ResNet-18 state dict) or an explicit ``false``;
 stem and first stage frozen and backbone batch norm in eval mode, as SSR's public config
 (``frozen_stages=1``, ``norm_eval=True``; docs/study.md)."""
-_STUDY_AUGMENT: dict[str, Any] = {"image_noise": 0.1}  # E2EDriver's training noise on the normalised images
+_STUDY_AUGMENT: dict[str, Any] = {"image_noise": 0.1}  # the training noise on the normalised images
+_E2E_STUDY_AUGMENT: dict[str, Any] = {"image_noise": 0.1, "random_erasing": 0.5}
+"""E2EDriver's training augmentation (models.md): Gaussian noise (sigma 0.1) and random erasing
+(torchvision's RandomErasing, p = 0.5, on the normalised tensor); BEV-E2EDriver keeps the noise only."""
 
 
 def _with_heads(study: dict[str, Any], cpu: dict[str, Any]) -> dict[str, dict[str, Any]]:
@@ -51,7 +54,7 @@ def _with_heads(study: dict[str, Any], cpu: dict[str, Any]) -> dict[str, dict[st
 SPECS: tuple[ModelSpec, ...] = (
     ModelSpec(
         name="e2edriver", contract="e2edriver", factory=with_init_from(e2edriver.build, "e2edriver"),
-        loss=head_loss, presets=_with_heads(_STUDY_AUGMENT, _E2E_CPU),
+        loss=head_loss, presets=_with_heads(_E2E_STUDY_AUGMENT, _E2E_CPU),
         description="per-camera SqueezeNet-like CNN, 16x16-token ViT, cross-camera transformer, ego MLP; "
                     "deterministic / GMM (K=4) / multi-modal (M=4) head",
     ),

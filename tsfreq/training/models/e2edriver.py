@@ -10,6 +10,7 @@ ego branch (history + command) before the trajectory head picked by ``head``.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -51,6 +52,7 @@ class E2EDriverConfig:
     future_steps: int = 20
     command_dim: int = 4
     image_noise: float = 0.0  # std of Gaussian noise added to the (normalised) images while training
+    random_erasing: float = 0.0  # probability of erasing one rectangle per image while training (torchvision's)
     dropout: float = 0.0
 
 
@@ -105,6 +107,50 @@ def add_image_noise(images: torch.Tensor, std: float, training: bool) -> torch.T
     return images
 
 
+ERASE_SCALE = (0.02, 0.33)
+ERASE_RATIO = (0.3, 3.3)
+ERASE_ATTEMPTS = 10
+"""torchvision's RandomErasing defaults: area share, aspect ratio (drawn log-uniformly), tries per image."""
+
+
+def random_erasing(images: torch.Tensor, p: float, value: float = 0.0,
+                   generator: torch.Generator | None = None) -> torch.Tensor:
+    """torchvision's ``RandomErasing(p, scale=(0.02, 0.33), ratio=(0.3, 3.3), value=0)`` on normalised images.
+
+    images [..., C, H, W]: each image independently, with probability ``p``, gets one
+    rectangle of all channels set to ``value``; its area is a uniform share of the image in
+    ``scale``, its aspect ratio log-uniform in ``ratio``, and up to 10 draws are tried for
+    one that fits (none fits: the image is left as it is), as torchvision does. Vectorised
+    over the images; the draws come from ``generator`` (CPU) or torch's default generator.
+    """
+    if p <= 0:
+        return images
+    *lead, c, h, w = images.shape
+    n = math.prod(lead)
+    k = ERASE_ATTEMPTS
+    draw = torch.rand(n, 2 * k + 3, generator=generator)
+    area = h * w * (ERASE_SCALE[0] + (ERASE_SCALE[1] - ERASE_SCALE[0]) * draw[:, :k])
+    log_lo, log_hi = torch.log(torch.tensor(ERASE_RATIO[0])), torch.log(torch.tensor(ERASE_RATIO[1]))
+    aspect = torch.exp(log_lo + (log_hi - log_lo) * draw[:, k:2 * k])
+    eh = torch.round(torch.sqrt(area * aspect)).long()
+    ew = torch.round(torch.sqrt(area / aspect)).long()
+    fits = (eh < h) & (ew < w)
+    first = torch.where(fits.any(1), fits.float().argmax(1), torch.full((n,), -1))
+    rows = torch.arange(n)
+    eh, ew = eh[rows, first.clamp_min(0)], ew[rows, first.clamp_min(0)]
+    apply = (draw[:, -3] < p) & (first >= 0)
+    top = (draw[:, -2] * (h - eh + 1).float()).long().clamp_max(h - 1)
+    left = (draw[:, -1] * (w - ew + 1).float()).long().clamp_max(w - 1)
+    device = images.device
+    ys = torch.arange(h, device=device)[None, :, None]
+    xs = torch.arange(w, device=device)[None, None, :]
+    top, left, eh, ew, apply = (t.to(device) for t in (top, left, eh, ew, apply))
+    mask = ((ys >= top[:, None, None]) & (ys < (top + eh)[:, None, None]) & (xs >= left[:, None, None])
+            & (xs < (left + ew)[:, None, None]) & apply[:, None, None])
+    mask = mask.view(*lead, 1, h, w)
+    return images.masked_fill(mask, value)
+
+
 class E2EDriver(nn.Module):
     """Multi-camera E2EDriver over the ``e2edriver`` contract's batches (see the module docstring)."""
 
@@ -142,6 +188,8 @@ class E2EDriver(nn.Module):
                               f"{self.config.max_cameras}")
         command_dim_check(batch["command"], self.config.command_dim)
         images = add_image_noise(images, self.config.image_noise, self.training)
+        if self.training:
+            images = random_erasing(images, self.config.random_erasing)
         cams = self.camera_embeddings(images) + self.camera_embedding[:v]
         mask = batch.get("camera_mask")
         present = mask.bool() if mask is not None else torch.ones(b, v, dtype=torch.bool, device=images.device)
