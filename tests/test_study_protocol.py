@@ -342,11 +342,11 @@ def test_random_erasing_follows_torchvisions_semantics_on_the_normalised_tensor(
     assert torch.equal(erased[:, :, 0], erased[:, :, 1]) and torch.equal(erased[:, :, 0], erased[:, :, 2])
     share = erased[:, :, 0].float().mean((-1, -2)).flatten()
     assert bool((share > 0).all())  # at 36 x 64 some draw always fits in 10 tries
-    assert 0.02 * 0.7 < float(share.min()) and float(share.max()) < 0.33 * 1.3  # area in scale (rounding)
+    assert float(share.min()) > 0.02 * 0.7 and float(share.max()) < 0.33 * 1.3  # area in scale (rounding)
     rows = erased[:, :, 0].any(-1).sum(-1).flatten().float()
     cols = erased[:, :, 0].any(-2).sum(-1).flatten().float()
     assert torch.equal(rows * cols, erased[:, :, 0].sum((-1, -2)).flatten().float())  # one rectangle each
-    assert 0.3 / 1.3 < float((rows / cols).min()) and float((rows / cols).max()) < 3.3 * 1.3
+    assert float((rows / cols).min()) > 0.3 / 1.3 and float((rows / cols).max()) < 3.3 * 1.3
     half = random_erasing(images, 0.5, generator=torch.Generator().manual_seed(2))
     fraction = float((half == 0).any(-1).any(-1).any(-1).float().mean())
     assert 0.45 < fraction < 0.55

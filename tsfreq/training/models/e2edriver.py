@@ -125,7 +125,7 @@ def random_erasing(images: torch.Tensor, p: float, value: float = 0.0,
     """
     if p <= 0:
         return images
-    *lead, c, h, w = images.shape
+    *lead, _, h, w = images.shape
     n = math.prod(lead)
     k = ERASE_ATTEMPTS
     draw = torch.rand(n, 2 * k + 3, generator=generator)
