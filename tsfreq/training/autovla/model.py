@@ -61,6 +61,8 @@ window spans a whole frame of the bundled samples: a few large attention calls i
 
 DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
 VOCAB_MULTIPLE = 64
+QWEN25_TOKENIZER = 151_665
+"""Tokens of Qwen2.5-VL's tokenizer (its embedding matrix is padded to 151,936 rows)."""
 """Embedding and output matrices are padded to a multiple of this many rows."""
 
 
@@ -279,7 +281,7 @@ def build(codebook: str | None = None, codebook_hash: str | None = None, weights
           size: str = "tiny", freeze_vision: bool = True, lora: dict[str, Any] | None = None,
           constrained: bool = True, video_backend: str = "auto", template: str | None = None,
           action_loss_weight: float = 0.0, dtype: str = "float32", attn_implementation: str = "sdpa",
-          ) -> AutoVLA | nn.Module:
+          random_init: bool = False) -> AutoVLA | nn.Module:
     """The AutoVLA model for the sweep (parameters documented in docs/autovla.md).
 
     ``codebook`` (a file from ``tsfreq codebook build``) and ``codebook_hash`` (its content
@@ -289,6 +291,9 @@ def build(codebook: str | None = None, codebook_hash: str | None = None, weights
     model. The training protocol is the sweep config's ``[protocol]``, not a parameter here.
     ``dtype`` is the parameters' dtype: float32 (master weights) for training under the
     protocol's bf16 autocast; bfloat16 weights train only with ``precision = "bf16-pure"``.
+    ``random_init=True`` with ``size="3b"`` and no weights builds Qwen2.5-VL-3B's architecture
+    from its published config, randomly initialised (scripts/gpu_check.sh: speed and memory
+    without weights; never a study run).
     """
     if dtype not in DTYPES:
         raise OptionError(f"dtype must be one of {', '.join(DTYPES)}, got {dtype!r}")
@@ -320,10 +325,12 @@ def build(codebook: str | None = None, codebook_hash: str | None = None, weights
         if codec.actions_added:
             _init_action_rows(vlm, codec)
     else:
-        if size == "3b":
+        if size == "3b" and not random_init:
             raise OptionError("size='3b' without weights would train a random 3B model; give weights = DIR")
         rows = -(-len(codec.tokenizer) // VOCAB_MULTIPLE) * VOCAB_MULTIPLE
-        vlm = Qwen2_5_VLForConditionalGeneration(_config(TINY, codec, rows))
+        if size == "3b":  # the real tokenizer's 151,665 tokens and the action tokens: the study's matrix sizes
+            rows = max(rows, -(-(QWEN25_TOKENIZER + len(codec.action_ids)) // VOCAB_MULTIPLE) * VOCAB_MULTIPLE)
+        vlm = Qwen2_5_VLForConditionalGeneration(_config(QWEN25_VL_3B if size == "3b" else TINY, codec, rows))
         vlm.config._attn_implementation = attn_implementation
         vlm = vlm.to(dtype=DTYPES[dtype])
     vlm.generation_config = _plain_greedy(codec)
