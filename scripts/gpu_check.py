@@ -14,7 +14,6 @@ CPU at the cpu presets with 2 updates (what tests/test_gpu_check.py runs).
 from __future__ import annotations
 
 import argparse
-import copy
 import dataclasses
 import json
 import os
@@ -70,8 +69,8 @@ def _run_model(name: str, dry: bool, manifests: Path, codebook: tuple[str, str] 
     import torch
 
     from tsfreq.training.harness import load_config, registry
-    from tsfreq.training.harness.loop import train_and_evaluate
     from tsfreq.training.harness.config import ModelEntry
+    from tsfreq.training.harness.loop import train_and_evaluate
     from tsfreq.training.harness.sweep import ManifestRunData, _collate_for
 
     spec = registry.get(name)
@@ -169,27 +168,65 @@ def _loader(manifests: Path, device: Any) -> dict[str, Any]:
     return result
 
 
-def _torchrun(dry: bool) -> dict[str, Any] | None:
+def _ddp_run(manifests: Path, device: Any) -> dict[str, float]:
+    """A short E2EDriver run (the study's global batch 64) whose metrics one process and two must share."""
+    from tsfreq.training.harness import registry
+    from tsfreq.training.harness.config import TrainProtocol
+    from tsfreq.training.harness.loop import train_and_evaluate
+    from tsfreq.training.harness.sweep import ManifestRunData
+
+    spec = registry.get("e2edriver")
+    data = ManifestRunData(manifests / "dataset=pave/model=e2edriver/split=train/hz=10",
+                           manifests / "dataset=pave/model=e2edriver/split=val/hz=10", None)
+    protocol = TrainProtocol(lr=1e-4, batch_size=32, global_batch_size=64, precision="bf16")
+    outcome = train_and_evaluate(spec, dict(spec.presets["study"]), data, protocol, 5, device, steps=5)
+    return {**outcome.metrics, "final_train_loss": outcome.final_train_loss}
+
+
+def _torchrun(dry: bool, manifests: Path, device: Any) -> dict[str, Any] | None:
+    """With 2+ GPUs: the same run under torchrun over 2 processes equals one process (float tolerance)."""
     import torch
 
     if dry or torch.cuda.device_count() < 2:
         return None
-    script = Path(__file__).resolve()
+    one = _ddp_run(manifests, device)
     with tempfile.TemporaryDirectory() as tmp:
-        cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", str(script), "--ddp-part",
-               str(Path(tmp) / "two.json")]
-        subprocess.run(cmd, check=True, timeout=120)
-        two = json.loads((Path(tmp) / "two.json").read_text())
-    return {"two_processes_equal_one": two}
+        out = Path(tmp) / "two.json"
+        cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", str(Path(__file__).resolve()),
+               "--ddp-part", str(out), "--manifests", str(manifests)]
+        subprocess.run(cmd, check=True, timeout=240, stdout=subprocess.DEVNULL)
+        two = json.loads(out.read_text())
+    worst = max(abs(one[k] - two[k]) / max(abs(one[k]), 1e-9) for k in one)
+    return {"one": one, "two": two, "max_relative_difference": worst, "equal": worst < 1e-3}
+
+
+def _ddp_part(out: Path, manifests: Path) -> int:
+    """One rank of :func:`_torchrun`'s run; rank 0 writes the metrics."""
+    import torch.distributed as dist
+
+    from tsfreq.training.harness import distributed
+    from tsfreq.training.harness.loop import resolve_device
+
+    ctx, device = distributed.init_from_env(resolve_device("cuda"))
+    metrics = _ddp_run(manifests, device)
+    if ctx is None or ctx.is_main:
+        out.write_text(json.dumps(metrics))
+    distributed.finish(ctx)
+    if dist.is_initialized():
+        dist.destroy_process_group()
+    return 0
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--dry-run", action="store_true", help="every step on the CPU at the cpu presets")
-    parser.add_argument("--ddp-part", help=argparse.SUPPRESS)
+    parser.add_argument("--ddp-part", help=argparse.SUPPRESS)  # one rank of the torchrun comparison
+    parser.add_argument("--manifests", help=argparse.SUPPRESS)
     args = parser.parse_args()
     import torch
 
+    if args.ddp_part:
+        return _ddp_part(Path(args.ddp_part), Path(args.manifests))
     dry = bool(args.dry_run)
     if not dry and not torch.cuda.is_available():
         print(json.dumps({"cuda": False, "checked": False,
@@ -214,10 +251,11 @@ def main() -> int:
             report["models"].append(_run_model(name, dry, manifests, codebook, device, steps))
         report["determinism"] = _determinism(manifests, device, dry)
         report["loader"] = _loader(manifests, device)
-        report["ddp"] = _torchrun(dry)
+        report["ddp"] = _torchrun(dry, manifests, device)
     report["wall_s"] = time.perf_counter() - start
-    report["ok"] = bool(report["determinism"]["bitwise_equal"] and all(report["loader"][k] for k in report["loader"]
-                                                                      if k.endswith("_equal")))
+    report["ok"] = bool(report["determinism"]["bitwise_equal"]
+                        and all(report["loader"][k] for k in report["loader"] if k.endswith("_equal"))
+                        and (report["ddp"] is None or report["ddp"]["equal"]))
     print(json.dumps(report, default=str))
     return 0
 

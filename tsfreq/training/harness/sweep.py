@@ -67,6 +67,11 @@ def _seed_worker(worker_id: int) -> None:
     random.seed(seed)
 
 
+def _pin() -> bool:
+    """Pinned host memory for the loaders when CUDA is there (the copies to the GPU are then asynchronous)."""
+    return torch.cuda.is_available()
+
+
 def _sidecar(partition: Path) -> dict[str, Any]:
     from tsfreq.manifests.layout import SIDECAR_FILE
 
@@ -181,7 +186,7 @@ class ManifestRunData:
         from tsfreq.training.data.datasets import collate
 
         return DataLoader(dataset, batch_size=batch_size, sampler=sampler, collate_fn=self.collate or collate,
-                          num_workers=num_workers, worker_init_fn=_seed_worker,
+                          num_workers=num_workers, worker_init_fn=_seed_worker, pin_memory=_pin(),
                           generator=torch.Generator().manual_seed(seed))
 
     shards_batches = True
@@ -203,7 +208,8 @@ class ManifestRunData:
 
         shards = GlobalBatchShards(len(train), batch_size, rank, world_size, seed, epoch)
         loader = DataLoader(train, batch_sampler=shards, collate_fn=self.collate or collate, num_workers=num_workers,
-                            worker_init_fn=_seed_worker, generator=torch.Generator().manual_seed(seed + rank))
+                            worker_init_fn=_seed_worker, generator=torch.Generator().manual_seed(seed + rank),
+                            pin_memory=_pin())
         return mark_padding(loader, shards.padded, shards.global_rows)
 
     def val_batches(self, batch_size: int, num_workers: int, rank: int = 0,
@@ -219,7 +225,7 @@ class ManifestRunData:
 
         batches = [list(range(s, min(s + batch_size, len(val)))) for s in range(0, len(val), batch_size)]
         return DataLoader(val, batch_sampler=batches[rank::world_size], collate_fn=self.collate or collate,
-                          num_workers=num_workers, worker_init_fn=_seed_worker)
+                          num_workers=num_workers, worker_init_fn=_seed_worker, pin_memory=_pin())
 
 
 class PartitionLoader:
