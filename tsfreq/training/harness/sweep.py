@@ -176,8 +176,11 @@ class ManifestRunData:
         if self._datasets is None:
             from tsfreq.training.data.datasets import ManifestDataset
 
-            self._datasets = (ManifestDataset(self.paths[0], self.root, builder=self.builder),
-                              ManifestDataset(self.paths[1], self.root, builder=self.builder))
+            # with CUDA the images travel as uint8 (a quarter of float32's bytes) and the models
+            # normalise them on the device (layers.float_images: the same values as the CPU's)
+            dtype = "uint8" if _pin() else "float32"
+            self._datasets = (ManifestDataset(self.paths[0], self.root, builder=self.builder, image_dtype=dtype),
+                              ManifestDataset(self.paths[1], self.root, builder=self.builder, image_dtype=dtype))
         return self._datasets
 
     def _loader(self, dataset: Any, sampler: Any, batch_size: int, seed: int, num_workers: int) -> Any:
