@@ -206,3 +206,25 @@ def test_the_8bit_optimizer_fallback_is_behind_its_extra() -> None:
     else:  # pragma: no cover - only where the extra is installed
         assert optimizer_class("adamw8bit").__name__ == "AdamW8bit"
     assert TrainProtocol(optimizer="adamw8bit").optimizer == "adamw8bit"
+
+
+def test_persistent_loader_workers_give_the_serial_batches_every_epoch(tmp_path: Any) -> None:
+    from tsfreq.manifests.builder import BuildOptions, build_manifests
+    from tsfreq.training.harness.sweep import ManifestRunData
+
+    build_manifests(BuildOptions(dataset="pave", hz=[2.0, 10.0], out=tmp_path, models=["e2edriver"], val_hz=10.0))
+    train = tmp_path / "dataset=pave/model=e2edriver/split=train/hz=2"
+    val = tmp_path / "dataset=pave/model=e2edriver/split=val/hz=10"
+    serial, workers = ManifestRunData(train, val, None), ManifestRunData(train, val, None)
+
+    def ids(batches: Any, stop: int | None = None) -> list[tuple[str, ...]]:
+        out = []
+        for i, batch in enumerate(batches):
+            if stop is not None and i >= stop:
+                break
+            out.append(tuple(batch["sample_id"]))
+        return out
+
+    for epoch, stop in ((0, None), (1, 2), (2, None), (1, None)):  # an epoch left early, then others
+        assert ids(workers.train_batches(epoch, 8, 3, 2), stop) == ids(serial.train_batches(epoch, 8, 3, 0), stop)
+    assert len(workers._persistent) == 1  # one loader, its workers kept across the epochs

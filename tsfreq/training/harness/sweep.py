@@ -163,6 +163,7 @@ class ManifestRunData:
         self.future_steps = int(contract["future_steps"])
         self.split = split_record(Path(train_partition), train_meta)
         self._datasets: tuple[Any, Any] | None = None
+        self._persistent: dict[tuple[int, int, int], tuple[Any, Any]] = {}  # train loaders with lasting workers
         self._keyframes: float | bool | None = False
 
     @property
@@ -183,14 +184,16 @@ class ManifestRunData:
                               ManifestDataset(self.paths[1], self.root, builder=self.builder, image_dtype=dtype))
         return self._datasets
 
-    def _loader(self, dataset: Any, sampler: Any, batch_size: int, seed: int, num_workers: int) -> Any:
+    def _loader(self, dataset: Any, sampler: Any, batch_size: int, seed: int, num_workers: int,
+                persistent: bool = False) -> Any:
         from torch.utils.data import DataLoader
 
         from tsfreq.training.data.datasets import collate
 
         return DataLoader(dataset, batch_size=batch_size, sampler=sampler, collate_fn=self.collate or collate,
                           num_workers=num_workers, worker_init_fn=_seed_worker, pin_memory=_pin(),
-                          generator=torch.Generator().manual_seed(seed))
+                          generator=torch.Generator().manual_seed(seed),
+                          persistent_workers=persistent and num_workers > 0)
 
     shards_batches = True
     """``train_batches`` takes ``rank`` / ``world_size`` and loads only that rank's share of each batch."""
@@ -201,6 +204,15 @@ class ManifestRunData:
         (:class:`~tsfreq.training.harness.distributed.GlobalBatchShards`, one item per global batch)."""
         train = self.datasets()[0]
         if world_size == 1:
+            if num_workers > 0:  # one loader for the whole run: its workers persist across epochs
+                key = (batch_size, seed, num_workers)
+                if key not in self._persistent:
+                    sampler = train.sampler(rank=0, world_size=1, seed=seed)
+                    self._persistent[key] = (self._loader(train, sampler, batch_size, seed, num_workers,
+                                                          persistent=True), sampler)
+                loader, sampler = self._persistent[key]
+                sampler.set_epoch(epoch)  # read when the loader starts the epoch: the (seed, epoch) order
+                return loader
             sampler = train.sampler(rank=0, world_size=1, seed=seed)
             sampler.set_epoch(epoch)
             return self._loader(train, sampler, batch_size, seed, num_workers)
