@@ -31,7 +31,7 @@ STUDY_PROTOCOL: dict[str, Any] = {"optimizer": "adamw", "lr": 2e-5, "weight_deca
                                   "accumulate": 4, "devices": 8, "global_batch": 32, "precision": "bf16",
                                   "epochs": 5, "seeds": [42, 43, 44]}
 """The study's AutoVLA protocol (shared/docs/models.md). The sweep config's ``[protocol]`` is what runs
-(configs/autovla_study.toml sets it); it is not a model parameter, so it is not in the presets, whose
+(configs/{waymo,nuscenes,pave}-autovla.toml set it); it is not a model parameter, so it is not in the presets, whose
 params go into every results row's config and must say only what the model was built with."""
 
 PRESETS: dict[str, dict[str, Any]] = {
