@@ -104,6 +104,11 @@ def register(app: typer.Typer) -> None:
         search: Annotated[str | None, typer.Option(
             "--search", help="racing: successive halving over the frequencies (the config's [search] table "
                              "tunes it); full: the whole sweep even when the config has a [search] table")] = None,
+        dry_run: Annotated[bool, typer.Option(
+            "--dry-run", help="Print the plan (runs, global batch, accumulation, updates per epoch per frequency, "
+                              "iteration-matched pairs) and train nothing")] = False,
+        world_size: Annotated[int | None, typer.Option(
+            "--world-size", help="--dry-run: plan for this many devices (default: this launch's)")] = None,
         as_json: JsonOpt = False,
     ) -> None:
         """Train every (dataset, model, hz, seed) of CONFIG and append one row per run to its results file.
@@ -112,6 +117,22 @@ def register(app: typer.Typer) -> None:
         data-parallel over the N processes and rank 0 writes the results (docs/scale.md).
         """
         from tsfreq.commands.shell import console, emit_json, out_console, run_guarded
+
+        if dry_run:
+            def plan_only() -> Any:
+                from tsfreq.training.harness import load_config
+                from tsfreq.training.harness.plan import dry_run as make_plan
+
+                return make_plan(load_config(config), world_size)
+
+            plan = run_guarded(plan_only)
+            if as_json:
+                emit_json(plan)
+            else:
+                from tsfreq.training.harness.plan import format_plan
+
+                out_console.print(format_plan(plan), highlight=False, soft_wrap=True, markup=False)
+            return
 
         def work():
             from tsfreq.errors import OptionError

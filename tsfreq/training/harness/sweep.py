@@ -77,6 +77,11 @@ def _seed_worker(worker_id: int) -> None:
     random.seed(seed)
 
 
+def _pin() -> bool:
+    """Pinned host memory for the loaders when CUDA is there (the copies to the GPU are then asynchronous)."""
+    return torch.cuda.is_available()
+
+
 def _sidecar(partition: Path) -> dict[str, Any]:
     from tsfreq.manifests.layout import SIDECAR_FILE
 
@@ -119,6 +124,29 @@ def keyframe_fraction(partition: Path) -> float | None:
     return float(per_anchor["key"].mean())  # type: ignore[arg-type]
 
 
+def split_record(partition: Path, meta: dict[str, Any]) -> str | None:
+    """How train and val were assigned, for the results row: ``official``, ``hash:<val_fraction>`` or ``file:<name>``.
+
+    From the partition sidecar's index options; ``auto`` resolves through the timeline's notes
+    (the adapter says when the official split did not cover the inputs).
+    """
+    index = (meta.get("options") or {}).get("index") or {}
+    if not index:
+        return None
+    if index.get("split_file"):
+        return f"file:{Path(str(index['split_file'])).name}"
+    mode = str(index.get("split", "hash"))
+    if mode == "auto":
+        notes: list[str] = []
+        for path in Path(partition).resolve().parents[3].glob("timeline/*/index.json"):
+            try:
+                notes += [str(n) for n in json.loads(path.read_text()).get("notes", [])]
+            except (OSError, ValueError):
+                continue
+        mode = "official" if any("official split" in n and "does not cover" not in n for n in notes) else "hash"
+    return f"hash:{float(index.get('val_fraction', 0.2)):g}" if mode == "hash" else mode
+
+
 class ManifestRunData:
     """Train and val manifest partitions read through :class:`~tsfreq.training.data.datasets.ManifestDataset`.
 
@@ -143,7 +171,9 @@ class ManifestRunData:
         contract = val_meta["contract"]
         self.future_step_s = float(contract["future_step_s"])
         self.future_steps = int(contract["future_steps"])
+        self.split = split_record(Path(train_partition), train_meta)
         self._datasets: tuple[Any, Any] | None = None
+        self._persistent: dict[tuple[int, int, int], tuple[Any, Any]] = {}  # train loaders with lasting workers
         self._keyframes: float | bool | None = False
 
     @property
@@ -157,18 +187,23 @@ class ManifestRunData:
         if self._datasets is None:
             from tsfreq.training.data.datasets import ManifestDataset
 
-            self._datasets = (ManifestDataset(self.paths[0], self.root, builder=self.builder),
-                              ManifestDataset(self.paths[1], self.root, builder=self.builder))
+            # with CUDA the images travel as uint8 (a quarter of float32's bytes) and the models
+            # normalise them on the device (layers.float_images: the same values as the CPU's)
+            dtype = "uint8" if _pin() else "float32"
+            self._datasets = (ManifestDataset(self.paths[0], self.root, builder=self.builder, image_dtype=dtype),
+                              ManifestDataset(self.paths[1], self.root, builder=self.builder, image_dtype=dtype))
         return self._datasets
 
-    def _loader(self, dataset: Any, sampler: Any, batch_size: int, seed: int, num_workers: int) -> Any:
+    def _loader(self, dataset: Any, sampler: Any, batch_size: int, seed: int, num_workers: int,
+                persistent: bool = False) -> Any:
         from torch.utils.data import DataLoader
 
         from tsfreq.training.data.datasets import collate
 
         return DataLoader(dataset, batch_size=batch_size, sampler=sampler, collate_fn=self.collate or collate,
-                          num_workers=num_workers, worker_init_fn=_seed_worker,
-                          generator=torch.Generator().manual_seed(seed))
+                          num_workers=num_workers, worker_init_fn=_seed_worker, pin_memory=_pin(),
+                          generator=torch.Generator().manual_seed(seed),
+                          persistent_workers=persistent and num_workers > 0)
 
     shards_batches = True
     """``train_batches`` takes ``rank`` / ``world_size`` and loads only that rank's share of each batch."""
@@ -179,6 +214,15 @@ class ManifestRunData:
         (:class:`~tsfreq.training.harness.distributed.GlobalBatchShards`, one item per global batch)."""
         train = self.datasets()[0]
         if world_size == 1:
+            if num_workers > 0:  # one loader for the whole run: its workers persist across epochs
+                key = (batch_size, seed, num_workers)
+                if key not in self._persistent:
+                    sampler = train.sampler(rank=0, world_size=1, seed=seed)
+                    self._persistent[key] = (self._loader(train, sampler, batch_size, seed, num_workers,
+                                                          persistent=True), sampler)
+                loader, sampler = self._persistent[key]
+                sampler.set_epoch(epoch)  # read when the loader starts the epoch: the (seed, epoch) order
+                return loader
             sampler = train.sampler(rank=0, world_size=1, seed=seed)
             sampler.set_epoch(epoch)
             return self._loader(train, sampler, batch_size, seed, num_workers)
@@ -189,13 +233,24 @@ class ManifestRunData:
 
         shards = GlobalBatchShards(len(train), batch_size, rank, world_size, seed, epoch)
         loader = DataLoader(train, batch_sampler=shards, collate_fn=self.collate or collate, num_workers=num_workers,
-                            worker_init_fn=_seed_worker, generator=torch.Generator().manual_seed(seed + rank))
-        return mark_padding(loader, shards.padded)
+                            worker_init_fn=_seed_worker, generator=torch.Generator().manual_seed(seed + rank),
+                            pin_memory=_pin())
+        return mark_padding(loader, shards.padded, shards.global_rows)
 
-    def val_batches(self, batch_size: int, num_workers: int) -> Iterable[dict[str, Any]]:
+    def val_batches(self, batch_size: int, num_workers: int, rank: int = 0,
+                    world_size: int = 1) -> Iterable[dict[str, Any]]:
+        """The val set in its fixed order; with ``world_size > 1`` every ``world_size``-th batch from ``rank``."""
         val = self.datasets()[1]
-        sampler = val.sampler(rank=0, world_size=1, shuffle=False)
-        return self._loader(val, sampler, batch_size, 0, num_workers)
+        if world_size == 1:
+            sampler = val.sampler(rank=0, world_size=1, shuffle=False)
+            return self._loader(val, sampler, batch_size, 0, num_workers)
+        from torch.utils.data import DataLoader
+
+        from tsfreq.training.data.datasets import collate
+
+        batches = [list(range(s, min(s + batch_size, len(val)))) for s in range(0, len(val), batch_size)]
+        return DataLoader(val, batch_sampler=batches[rank::world_size], collate_fn=self.collate or collate,
+                          num_workers=num_workers, worker_init_fn=_seed_worker, pin_memory=_pin())
 
 
 class PartitionLoader:
@@ -299,8 +354,7 @@ def _execute_local(plans: list[RunPlan], protocol: TrainProtocol, results: Path,
     from tsfreq.training.harness import distributed
 
     main = ctx is None or ctx.is_main
-    if ctx is not None:  # refused before anything is written
-        distributed.per_rank_batch(protocol.batch_size, ctx.world_size)
+    protocol.batch_plan(1 if ctx is None else ctx.world_size)  # refused before anything is written
     rows = read_results(results) if main else []
     diverged_ids = {r["run_id"] for r in rows if r.get("diverged")}
     done = {r["run_id"] for r in rows} - (diverged_ids if rerun_diverged else set())
@@ -572,7 +626,20 @@ def ensure_manifests(entry: DatasetEntry, contracts: list[str], hz: tuple[float,
     models = sorted({*contracts, *(k.model for k in keys)})
     freqs = sorted({*hz, *(k.hz_value for k in keys if k.split == "train")})
     build_manifests(BuildOptions(entry.name, freqs, out, root=entry.root, models=models, val_hz=entry.val_hz,
-                                 contracts_file=entry.contracts))
+                                 contracts_file=entry.contracts, index=index_options(entry)))
+
+
+def index_options(entry: DatasetEntry) -> Any:
+    """The adapter options of ``[[dataset]] options`` (``val_fraction`` / ``split_file`` shared, the rest extra)."""
+    from tsfreq.adapters import IndexOptions
+
+    extra = dict(entry.options)
+    shared: dict[str, Any] = {}
+    if "val_fraction" in extra:
+        shared["val_fraction"] = float(extra.pop("val_fraction"))
+    if "split_file" in extra:
+        shared["split_file"] = Path(str(extra.pop("split_file")))
+    return IndexOptions(**shared, extra=extra)
 
 
 def val_partition(out: Path, dataset: str, contract: str) -> Path:
