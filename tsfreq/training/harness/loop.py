@@ -498,15 +498,35 @@ def _state_on_cpu(model: torch.nn.Module) -> dict[str, torch.Tensor]:
     return {k: v.detach().to("cpu", copy=True) for k, v in model.state_dict().items()}
 
 
+def _interleave_samples(accs: list[DisplacementAccumulator]) -> tuple[list[str], dict[str, list[np.ndarray]]]:
+    """The kept per-sample records of round-robin shards (rank r scored batches r, r + W, ...) back in
+    the one-process val order: batch j is rank j % W's (j // W)-th batch."""
+    names = sorted({name for acc in accs for name in acc._kept})
+    per_rank = []
+    for acc in accs:
+        sizes = [len(part) for part in acc._kept[names[0]]] if names and names[0] in acc._kept else []
+        bounds = np.cumsum([0, *sizes])
+        per_rank.append((sizes, [acc._ids[bounds[k]:bounds[k + 1]] for k in range(len(sizes))]))
+    ids: list[str] = []
+    kept: dict[str, list[np.ndarray]] = {name: [] for name in names}
+    world = len(accs)
+    for j in range(sum(len(sizes) for sizes, _ in per_rank)):
+        rank, k = j % world, j // world
+        ids += per_rank[rank][1][k]
+        for name in names:
+            kept[name].append(accs[rank]._kept[name][k])
+    return ids, kept
+
+
 def _merge_accumulators(accs: list[DisplacementAccumulator]) -> DisplacementAccumulator:
-    """One accumulator holding the sums of ``accs`` (in rank order)."""
+    """One accumulator holding the sums of ``accs`` (in rank order) and, with ``keep_samples``,
+    their per-sample records in the one-process val order."""
     merged = accs[0]
+    if merged.keep_samples:
+        merged._ids, merged._kept = _interleave_samples(accs)
     for other in accs[1:]:
         merged.samples += other.samples
         merged.has_modes = merged.has_modes or other.has_modes
-        merged._ids += other._ids  # per-anchor errors (keep_samples), in rank order
-        for name, parts in other._kept.items():
-            merged._kept.setdefault(name, []).extend(parts)
         for mine, theirs in ((merged._best, other._best), (merged._modes, other._modes)):
             for h, sums in theirs.items():
                 target = mine[h]
