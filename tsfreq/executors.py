@@ -33,7 +33,7 @@ import os
 import socket
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator
-from contextlib import contextmanager
+from contextlib import contextmanager, suppress
 from contextvars import ContextVar
 from dataclasses import dataclass
 from pathlib import Path
@@ -352,3 +352,233 @@ def open_executor(spec: ExecutorSpec | None = None) -> Iterator[Executor]:
         _CURRENT.reset(token)
         if isinstance(executor, RayExecutor):
             executor.close()
+
+
+# --------------------------------------------------------------------------- local worker processes
+
+WORKERS_ENV = "TSFREQ_BUILD_WORKERS"
+"""Environment variable: worker processes of a local build (0 or 1: the build runs in this process)."""
+MAX_LOCAL_WORKERS = 8
+"""Most worker processes :func:`local_workers` chooses by itself (each holds a chunk of every partition it writes)."""
+
+
+def available_cpus() -> int:
+    """The CPUs this process may run on (its affinity mask where the OS has one)."""
+    if hasattr(os, "sched_getaffinity"):
+        return max(1, len(os.sched_getaffinity(0)))
+    return max(1, os.cpu_count() or 1)
+
+
+def local_workers(units: int) -> int:
+    """Worker processes for ``units`` independent pieces: ``$TSFREQ_BUILD_WORKERS``, else the CPUs (at most 8).
+
+    Never more than ``units``; 1 means "run in this process". A value that is not a whole
+    number >= 0 is an :class:`OptionError`.
+    """
+    value = os.environ.get(WORKERS_ENV, "").strip()
+    if value:
+        try:
+            workers = int(value)
+        except ValueError:
+            workers = -1
+        if workers < 0:
+            raise OptionError(f"${WORKERS_ENV}={value!r}: expected a whole number >= 0 (0 or 1: no worker processes)")
+    else:
+        workers = min(available_cpus(), MAX_LOCAL_WORKERS)
+    return max(1, min(workers, units))
+
+
+def _hide_pandas_from_pyarrow() -> None:
+    """Run pyarrow's one-time pandas check with pandas hidden (as the console script does for itself).
+
+    A worker of a console-script command would otherwise import pandas (0.25-0.4 s) the
+    first time it builds an array from NumPy; the parent asks for this only when it has
+    not imported pandas itself, so a library user's process tree is left as it was.
+    """
+    import importlib.abc
+    import sys
+
+    if "pandas" in sys.modules:
+        return
+
+    class HidePandas(importlib.abc.MetaPathFinder):
+        def find_spec(self, name: str, path: Any = None, target: Any = None) -> None:
+            if name == "pandas" or name.startswith("pandas."):
+                raise ModuleNotFoundError("hidden while pyarrow checks for it", name=name)
+
+    finder = HidePandas()
+    sys.meta_path.insert(0, finder)
+    try:
+        pa.array([0])
+    finally:
+        sys.meta_path.remove(finder)
+
+
+def _worker_main(result_fd: int, hide_pandas: bool) -> None:
+    """A worker process's loop: pickled ``(fn, args)`` on stdin, ``(ok, value)`` pickled to ``result_fd``.
+
+    Runs until stdin closes. An exception is sent back as itself when it pickles (tsfreq's
+    errors do), else as an :class:`ExecutorError` carrying the worker's traceback.
+    """
+    import pickle
+    import sys
+    import traceback
+
+    if hide_pandas:
+        _hide_pandas_from_pyarrow()
+    inbox = sys.stdin.buffer
+    with os.fdopen(result_fd, "wb") as outbox:
+        while True:
+            try:
+                fn, args = pickle.load(inbox)
+            except EOFError:
+                return
+            try:
+                reply: tuple[bool, Any] = (True, fn(*args))
+            except BaseException as exc:  # handed to the parent, which raises it
+                text = traceback.format_exc()
+                try:
+                    pickle.dumps(exc)
+                    reply = (False, (exc, text))
+                except Exception:
+                    reply = (False, (ExecutorError(f"build worker failed: {type(exc).__name__}: {exc}"), text))
+            pickle.dump(reply, outbox, protocol=pickle.HIGHEST_PROTOCOL)
+            outbox.flush()
+
+
+class WorkerProcesses:
+    """Persistent worker processes (fresh interpreters) that run module-level functions for this one.
+
+    Started at once, so their imports overlap whatever the caller does next; each takes one
+    task at a time (:meth:`map_unordered`). Fresh interpreters, not forks: a fork would copy
+    a parent that may already hold a whole index, and Polars' and pyarrow's thread pools do
+    not survive a fork. A worker's stdout goes to this process's stderr, so a command's
+    ``--json`` output stays clean. :meth:`close` ends them (a context manager does it).
+    """
+
+    def __init__(self, workers: int) -> None:
+        import subprocess
+        import sys
+
+        hide = "pandas" not in sys.modules
+        self._processes: list[tuple[Any, Any]] = []
+        try:
+            stdout: Any = sys.stderr.fileno()
+        except (AttributeError, OSError, ValueError):  # a captured stderr (tests): inherit
+            stdout = None
+        try:
+            for _ in range(workers):
+                read_fd, write_fd = os.pipe()
+                code = f"from tsfreq.executors import _worker_main; _worker_main({write_fd}, {hide})"
+                try:
+                    process = subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.PIPE, stdout=stdout,
+                                               pass_fds=(write_fd,))
+                finally:
+                    os.close(write_fd)
+                self._processes.append((process, os.fdopen(read_fd, "rb")))
+        except BaseException:
+            self.close(kill=True)
+            raise
+
+    @property
+    def workers(self) -> int:
+        return len(self._processes)
+
+    def map_unordered(self, fn: Callable[..., Any], items: list[tuple[Any, ...]]) -> Iterator[tuple[int, Any]]:
+        """``(position, fn(*item))`` for every item, as the workers finish them.
+
+        The first failure stops handing out items; the items already running finish, then
+        the failure is raised here as the worker raised it (a worker that died is an
+        :class:`ExecutorError` naming its exit status).
+        """
+        import pickle
+        import queue
+        import threading
+
+        todo = deque(enumerate(items))
+        lock = threading.Lock()
+        done: queue.Queue[tuple[int, bool, Any]] = queue.Queue()
+        stop = threading.Event()
+
+        def serve(process: Any, results: Any) -> None:
+            while not stop.is_set():
+                with lock:
+                    if not todo:
+                        return
+                    number, args = todo.popleft()
+                try:
+                    pickle.dump((fn, args), process.stdin, protocol=pickle.HIGHEST_PROTOCOL)
+                    process.stdin.flush()
+                    ok, value = pickle.load(results)
+                except (EOFError, OSError, pickle.UnpicklingError):
+                    code = process.wait()
+                    ok, value = False, (ExecutorError(f"a build worker process exited with status {code} "
+                                                      f"(task {number}); nothing was published"), "")
+                if not ok:
+                    stop.set()
+                done.put((number, ok, value))
+
+        threads = [threading.Thread(target=serve, args=pair, daemon=True) for pair in self._processes]
+        for thread in threads:
+            thread.start()
+        failure: tuple[BaseException, str] | None = None
+        try:
+            for _ in range(len(items)):
+                while True:
+                    try:
+                        number, ok, value = done.get(timeout=0.5)
+                        break
+                    except queue.Empty:
+                        if not any(t.is_alive() for t in threads) and done.empty():
+                            number, ok, value = -1, False, None
+                            break
+                if number < 0:
+                    break  # every worker stopped (a failure was reported first)
+                if ok:
+                    yield number, value
+                elif failure is None:
+                    failure = value
+                    stop.set()
+        finally:
+            stop.set()
+            for thread in threads:
+                thread.join()
+        while not done.empty():
+            number, ok, value = done.get()
+            if not ok and failure is None:
+                failure = value
+        if failure is not None:
+            exc, text = failure
+            if text and not isinstance(exc, TsfreqError):
+                exc.add_note(f"in a build worker process:\n{text}")
+            raise exc
+
+    def close(self, kill: bool = False) -> None:
+        """End the workers: close their input and wait, or kill them (``kill``, or one that does not end in 30 s)."""
+        import subprocess
+
+        for process, _ in self._processes:
+            try:
+                if kill:
+                    process.kill()
+                elif process.stdin is not None:
+                    process.stdin.close()
+            except OSError:
+                pass
+        for process, results in self._processes:
+            try:
+                process.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                process.kill()
+                process.wait()
+            results.close()
+            if process.stdin is not None and not process.stdin.closed:
+                with suppress(OSError):
+                    process.stdin.close()
+        self._processes = []
+
+    def __enter__(self) -> WorkerProcesses:
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close(kill=exc[0] is not None)

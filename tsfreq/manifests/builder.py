@@ -18,9 +18,13 @@ that keeps under :data:`MIN_KEPT_SHARE` of its anchors, is reported in
 
 from __future__ import annotations
 
+import contextlib
+import gc
 import json
 import math
 import shutil
+import sys
+import threading
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -35,7 +39,7 @@ import pyarrow.parquet as pq
 from tsfreq import __version__
 from tsfreq.adapters import IndexOptions, dataset_info, index_dataset, input_fingerprint
 from tsfreq.errors import InputError, OptionError
-from tsfreq.executors import ExecutorSpec, current_executor, open_executor
+from tsfreq.executors import ExecutorSpec, WorkerProcesses, current_executor, local_workers, open_executor
 from tsfreq.hashing import HASH_VERSION, content_hash_parquet
 from tsfreq.io import PartitionWriter, atomic_write_json, close_writers, file_sha256, output_errors
 from tsfreq.manifests.assemble import assemble
@@ -82,6 +86,9 @@ DEFAULT_CHUNK_FRAMES = 16_384
 """Frames per whole-scene chunk (about one timeline row group): a build's memory is bounded by a chunk."""
 MAX_CHUNK_FRAMES = 10_000_000
 """Largest ``--chunk-frames``."""
+MIN_PARALLEL_FRAMES = 8_192
+"""Timeline frames from which a local build writes its contracts' partitions in worker processes
+(:func:`tsfreq.executors.local_workers`); smaller builds take less time than starting interpreters."""
 MIN_KEPT_SHARE = 0.05
 """A build that keeps fewer than this share of the anchors Valid_m judged (kept + Valid_m drops) warns."""
 SAMPLING_REASONS = frozenset({"no_native_frame", "duplicate_snap"})
@@ -396,17 +403,46 @@ def build_manifests(options: BuildOptions, progress: Any = None) -> BuildReport:
             phase_offsets(hz, options.phase_s, options.phases)
         with output_errors(out, "building into"):
             stage = new_stage(out)
+            workers = None
             try:
+                workers = _start_workers(source, contracts)  # they import while the timeline is written
                 source = source.materialize(stage / timeline_rel(options.dataset), options)
                 rig = source.camera_roles or info.camera_roles  # a user timeline names its rig
-                report = _build_into(stage, out, options, contracts, plan, source, rig, progress)
+                _release_memory()
+                report = _build_into(stage, out, options, contracts, plan, source, rig, progress, workers)
                 report.native_hz, report.notes = native, notes + report.notes
                 fault_point("stage")
                 moves = (timeline_rel(options.dataset), *[p.path for p in report.partitions], RELEASE_FILE)
                 publish(out, stage, PublishPlan(moves, tuple(report.removed)))
             finally:
+                if workers is not None:
+                    workers.close(kill=sys.exc_info()[0] is not None)
                 shutil.rmtree(stage, ignore_errors=True)
     return report
+
+
+def _start_workers(source: TimelineSource, contracts: list[Contract]) -> WorkerProcesses | None:
+    """Worker processes for this build's contract groups but one (this process builds one), or None.
+
+    None for a distributed executor (Ray runs the chunks), a timeline under
+    :data:`MIN_PARALLEL_FRAMES` frames (starting interpreters would cost more than it
+    saves), a single contract, or ``$TSFREQ_BUILD_WORKERS`` 0/1.
+    """
+    if current_executor().distributed or source.frames < MIN_PARALLEL_FRAMES:
+        return None
+    count = local_workers(len(contracts))  # this process is one of them
+    return WorkerProcesses(count - 1) if count > 1 else None
+
+
+def _release_memory() -> None:
+    """Hand memory freed by indexing back to the OS before the partitions are built (peak RSS of the tree)."""
+    gc.collect()
+    pa.default_memory_pool().release_unused()
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        with contextlib.suppress(OSError, AttributeError):
+            ctypes.CDLL("libc.so.6").malloc_trim(0)  # glibc keeps freed heap pages otherwise
 
 
 @dataclass
@@ -524,7 +560,7 @@ class TimelineSource:
 
 def _build_into(
     stage: Path, out: Path, options: BuildOptions, contracts: list[Contract], plan: dict[str, list[float]],
-    source: TimelineSource, rig: tuple[str, ...], progress: Any,
+    source: TimelineSource, rig: tuple[str, ...], progress: Any, workers: WorkerProcesses | None = None,
 ) -> _StagedBuild:
     """Write every partition, the timeline and the final release.json into ``stage``."""
     index_record = source.index_record
@@ -534,6 +570,31 @@ def _build_into(
         "fingerprint": index_record["fingerprint"],
         "timeline_content_hash": index_record["timeline_content_hash"],
     }
+    summaries = _build_partitions(stage, options, contracts, plan, source, rig, inputs, progress, workers)
+    warnings = yield_warnings(summaries)
+    if warnings and options.strict:
+        raise LowYieldError("--strict: " + "; ".join(warnings))
+    removed, notes = _reconcile(out, options, summaries, inputs)
+    sources = {rel: out / rel for rel in list_partitions(out) if rel not in removed}
+    sources.update({p.path: stage / p.path for p in summaries})
+    timelines = {d: timeline_dir(out, d) for d in {dataset_of(r) for r in sources}}
+    timelines[options.dataset] = stage / timeline_rel(options.dataset)
+    atomic_write_json(stage / RELEASE_FILE, release_record(sources, timelines))
+    return _StagedBuild(out=out, dataset=options.dataset, native_hz=float("nan"), frames=source.frames,
+                        scenes=index_record["scenes"], skipped=source.skipped, partitions=summaries,
+                        warnings=warnings, notes=notes, removed=removed)
+
+
+def _build_unit(
+    stage: Path, options: BuildOptions, contracts: list[Contract], plan: dict[str, list[float]],
+    source: TimelineSource, rig: tuple[str, ...], inputs: dict[str, Any], progress: Any = None,
+) -> list[PartitionSummary]:
+    """Write, hash and describe every partition of ``contracts`` into ``stage``: one pass over the chunks.
+
+    A pure function of its arguments and of the files it reads (the stage's timeline
+    folder), so it runs in this process or in a worker process alike: each partition's
+    file receives the same tables in the same order either way, and its bytes are the same.
+    """
     writers: dict[str, tuple[PartitionWriter, PartitionWriter]] = {}
     partitions: list[tuple[str, Contract, float, str]] = []
     try:
@@ -556,18 +617,89 @@ def _build_into(
         summaries.append(summary)
         if progress is not None:
             progress(summary)
-    warnings = yield_warnings(summaries)
-    if warnings and options.strict:
-        raise LowYieldError("--strict: " + "; ".join(warnings))
-    removed, notes = _reconcile(out, options, summaries, inputs)
-    sources = {rel: out / rel for rel in list_partitions(out) if rel not in removed}
-    sources.update({p.path: stage / p.path for p in summaries})
-    timelines = {d: timeline_dir(out, d) for d in {dataset_of(r) for r in sources}}
-    timelines[options.dataset] = stage / timeline_rel(options.dataset)
-    atomic_write_json(stage / RELEASE_FILE, release_record(sources, timelines))
-    return _StagedBuild(out=out, dataset=options.dataset, native_hz=float("nan"), frames=source.frames,
-                        scenes=index_record["scenes"], skipped=source.skipped, partitions=summaries,
-                        warnings=warnings, notes=notes, removed=removed)
+    return summaries
+
+
+def contract_groups(contracts: list[Contract], groups: int) -> list[list[Contract]]:
+    """``contracts`` dealt into at most ``groups`` groups of about equal work, each in the build's order.
+
+    Largest first onto the least loaded group, by :func:`contract_weight`; a group keeps
+    the contracts in the order the build lists them, so its partitions come out as the
+    serial build orders them.
+    """
+    loads = [0.0] * max(1, min(groups, len(contracts)))
+    members: list[list[int]] = [[] for _ in loads]
+    ranked = sorted(range(len(contracts)), key=lambda i: (-contract_weight(contracts[i]), i))
+    for i in ranked:
+        g = min(range(len(loads)), key=lambda k: (loads[k], k))
+        loads[g] += contract_weight(contracts[i])
+        members[g].append(i)
+    return [[contracts[i] for i in sorted(group)] for group in members if group]
+
+
+def contract_weight(contract: Contract) -> float:
+    """A contract's share of a build's work, roughly: the trajectory points and camera entries of a row.
+
+    Only how contracts are shared among workers depends on it, never the output. Encoding
+    and hashing a partition cost about its Parquet bytes; at nuScenes trainval scale the
+    e2edriver and bev-e2edriver partitions are 2.3-2.6x the bytes of tiny-ssr's and autovla's,
+    which these weights (a trajectory point 8, a camera entry 3, a fixed 20 for Valid_m's
+    checks) reproduce.
+    """
+    roles = 6 if contract.cameras == "all" else len(contract.cameras)
+    frames = len(contract.context_offsets_s) + (1 if contract.recon_offset_s is not None else 0)
+    points = contract.history_steps + contract.future_steps
+    return 20.0 + 8.0 * points + 3.0 * frames * roles + (roles if contract.requires_calibration else 0)
+
+
+def _build_partitions(
+    stage: Path, options: BuildOptions, contracts: list[Contract], plan: dict[str, list[float]],
+    source: TimelineSource, rig: tuple[str, ...], inputs: dict[str, Any], progress: Any,
+    workers: WorkerProcesses | None,
+) -> list[PartitionSummary]:
+    """Every partition's summary in the build's order: in this process, or contract groups on ``workers`` too.
+
+    The contracts are dealt into one group per worker process plus one for this process,
+    which builds its group while the workers build theirs. Each writes whole partitions
+    (all chunks of its contracts), so no table crosses a process boundary and every file is
+    what the serial build writes. Progress is reported as each group finishes.
+    """
+    groups = contract_groups(contracts, workers.workers + 1) if workers is not None else [contracts]
+    if workers is None or len(groups) < 2:
+        return _build_unit(stage, options, contracts, plan, source, rig, inputs, progress)
+    found: dict[str, PartitionSummary] = {}
+    lock = threading.Lock()
+
+    def collect(summaries: list[PartitionSummary]) -> None:
+        with lock:
+            for summary in summaries:
+                found[summary.path] = summary
+                if progress is not None:
+                    progress(summary)
+
+    failure: list[BaseException] = []
+
+    def serve() -> None:  # the other groups, on the worker processes, while this process builds the first
+        try:
+            tasks = [(stage, options, group, plan, source, rig, inputs) for group in groups[1:]]
+            for _, summaries in workers.map_unordered(_build_unit, tasks):
+                collect(summaries)
+        except BaseException as exc:  # raised below, after this process's own group
+            failure.append(exc)
+
+    thread = threading.Thread(target=serve, name="tsfreq-build-workers", daemon=True)
+    thread.start()
+    try:
+        collect(_build_unit(stage, options, groups[0], plan, source, rig, inputs))
+    except BaseException:
+        workers.close(kill=True)
+        raise
+    finally:
+        thread.join()
+    if failure:
+        raise failure[0]
+    return [found[partition_path(options.dataset, contract.name, split, hz)]
+            for split, hz_list in plan.items() for contract in contracts for hz in hz_list]
 
 
 def build_record(options: BuildOptions) -> dict[str, Any]:
