@@ -8,7 +8,6 @@ themselves from ``tsfreq.commands.<name>`` modules (see :data:`COMMAND_MODULES`)
 
 from __future__ import annotations
 
-import contextlib
 import importlib
 import sys
 from contextlib import nullcontext
@@ -19,18 +18,19 @@ import typer
 from rich.table import Table
 
 from tsfreq import __version__
+from tsfreq.commands.process import _exit_status, guarded_entry, pyarrow_without_pandas, run_process
 from tsfreq.commands.shell import (
     build_progress,
     check_out_folder,
     console,
     emit_json,
-    error_line,
-    missing_extra,
     out_console,
     parse_hz_text,
     progress_enabled,
     run_guarded,
 )
+
+__all__ = ["_exit_status", "app", "main", "pyarrow_without_pandas", "run"]
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="Temporal sampling frequency for E2E driving data.")
 
@@ -157,16 +157,13 @@ def index(
 ) -> None:
     """Read a native dataset into OUT/timeline/dataset=<d>/ (timeline, poses, index.json)."""
 
-    def work() -> dict[str, Any]:
+    def work() -> Any:
         from tsfreq import storage
         from tsfreq.adapters import index_dataset
         from tsfreq.adapters.base import index_progress
         from tsfreq.executors import open_executor
-        from tsfreq.io import replace_dir, staging_dir
-        from tsfreq.manifests.builder import index_record_options
-        from tsfreq.manifests.publish import locked
+        from tsfreq.manifests.indexing import index_into
         from tsfreq.sample_data import bundled_root
-        from tsfreq.timeline import timeline_dir, write_index
 
         check_out_folder(out)
         options = _index_options(split_file, val_fraction, workers, on_corrupt, gap_s, crc, option)
@@ -178,13 +175,15 @@ def index(
                 open_executor(spec), _executor_chatter_to_stderr(spec):
             result = index_dataset(dataset, dataset_root, options)
         # a URL OUT: written in a local work folder, then uploaded; the same lock as build-manifest's
-        with storage.writable_out(out, "index", [dataset]) as target, locked(target.folder), \
-                staging_dir(target.folder) as stage:
-            record = write_index(result, stage / "timeline", index_record_options(options))
-            replace_dir(stage / "timeline", timeline_dir(target.folder, dataset))
-        return record
+        with storage.writable_out(out, "index", [dataset]) as target:
+            report = index_into(target.folder, result, options)
+            report.notes[:0] = target.notes
+        return report
 
-    record = run_guarded(work)
+    report = run_guarded(work)
+    for note in report.notes:
+        console.print(f"[bold]note:[/] {note}", highlight=False, soft_wrap=True)
+    record = report.record
     if as_json:
         emit_json(record)
         return
@@ -428,103 +427,11 @@ def _register_optional_commands() -> None:
 _register_optional_commands()
 
 
-def run() -> None:
-    """The console script (``tsfreq``, ``python -m tsfreq``): :func:`main` in a process of its own.
-
-    Two things only a process that is wholly the command may do, each worth 0.1-0.4 s a command
-    (measured on the 2-core VM):
-
-    - pyarrow imports pandas, where it is installed, the first time it builds an array from
-      NumPy (to check whether it was handed a pandas object): 0.25-0.4 s. No command hands
-      pyarrow pandas objects, so pyarrow is let decide once, with pandas hidden, that there is
-      none (``pyarrow_without_pandas``). pandas itself stays importable.
-    - after a command that returned normally (with any exit status), the process exits without
-      the interpreter's teardown of every module and object (0.1-0.3 s after indexing
-      trainval): ``atexit`` handlers run and the output streams (Python's and C's) are flushed
-      first, and the fast exit is taken only when no other thread is alive; a traceback exits
-      the ordinary way. Output that cannot be written (a full disk, a closed pipe) is an error
-      and exit status 120, as at Python's own exit.
-    """
-    pyarrow_without_pandas()
-    try:
-        main()
-    except SystemExit as exc:
-        code = exc.code
-    else:
-        code = 0
-    _fast_exit(_exit_status(code))
-
-
-def _exit_status(code: object) -> int:
-    """The process status for ``sys.exit(code)``, as Python computes it (None 0, an int its low byte,
-    anything else printed to stderr and 1)."""
-    if code is None:
-        return 0
-    if isinstance(code, int):
-        return code & 0xFF
-    with contextlib.suppress(OSError, ValueError):
-        print(code, file=sys.stderr)
-    return 1
-
-
-def pyarrow_without_pandas() -> None:
-    """Have pyarrow's pandas check run now with pandas hidden, so it never imports pandas later.
-
-    Only for a process that is wholly a tsfreq command (see :func:`run`). Afterwards pyarrow
-    takes a pandas object handed to ``pa.array`` for a plain sequence (NaN stays NaN rather
-    than null, a categorical becomes strings; tests/test_entry_point.py pins this);
-    ``to_pandas``, ``Table.from_pandas``, Polars' and DuckDB's pandas conversions still work.
-    """
-    if "pandas" in sys.modules:
-        return
-    import pyarrow as pa
-
-    class HidePandas:
-        @staticmethod
-        def find_spec(name: str, path: Any = None, target: Any = None) -> None:
-            if name == "pandas" or name.startswith("pandas."):
-                raise ModuleNotFoundError("hidden while pyarrow checks for it", name=name)
-
-    finder = HidePandas()
-    sys.meta_path.insert(0, finder)
-    try:
-        pa.array([0])  # the first array built runs pyarrow's one-time pandas check
-    finally:
-        sys.meta_path.remove(finder)
-
-
-def _fast_exit(code: int) -> None:
-    import atexit
-    import os
-    import threading
-
-    if threading.active_count() > 1:  # a thread still running: let the interpreter join it
-        sys.exit(code)
-    atexit._run_exitfuncs()
-    lost = False
-    for stream in (sys.stdout, sys.stderr):
-        try:
-            stream.flush()
-        except (OSError, ValueError):  # a full disk, a closed pipe: the output is lost
-            lost = lost or stream is sys.stdout
-    with contextlib.suppress(OSError, AttributeError, TypeError):  # no C library by that name (Windows)
-        import ctypes
-
-        ctypes.CDLL(None).fflush(None)  # C stdio buffers of extension modules
-    if lost:
-        with contextlib.suppress(OSError, ValueError):
-            os.write(2, b"tsfreq: could not write all of the output (standard output)\n")
-        code = code or 120
-    os._exit(code)
-
-
 def main() -> None:
-    """The ``tsfreq`` entry point: a missing optional extra is one line and exit 2, never a traceback."""
-    try:
-        app()
-    except ModuleNotFoundError as exc:
-        advice = missing_extra(exc)
-        if advice is None:
-            raise
-        error_line(advice)
-        sys.exit(2)
+    """The ``tsfreq`` entry point: the one error policy of :func:`tsfreq.commands.process.guarded_entry`."""
+    guarded_entry(app)
+
+
+def run() -> None:
+    """The console script (``tsfreq``, ``python -m tsfreq``): :func:`main` in a process of its own."""
+    run_process(main)

@@ -2,7 +2,8 @@
 
 The CLI maps :class:`TsfreqError` subclasses to exit codes (2: bad input or usage,
 1: a failed check such as a verify mismatch) and prints only the message, so the
-message must be enough for a user to act on.
+message must be enough for a user to act on. Any other exception is an internal error
+(one line, the traceback in a log file, exit 70: :mod:`tsfreq.commands.process`).
 """
 
 from __future__ import annotations
@@ -42,6 +43,10 @@ class StorageError(TsfreqError):
 
 class RunError(TsfreqError):
     """Sweep runs executed as remote tasks (``--executor ray``) failed; the finished runs' rows are written."""
+
+
+class InjectedFault(RuntimeError):
+    """Raised by a fault-injection point (tests only); the error policy lets it through unchanged."""
 
 
 class ExecutorError(TsfreqError):

@@ -61,9 +61,36 @@ def dir_mode() -> int:
     return 0o777 & ~current_umask()
 
 
+NAME_MAX_DEFAULT = 255
+"""The longest file name most file systems take (bytes), where ``pathconf`` cannot say."""
+_RANDOM_PART = 8
+"""Characters :mod:`tempfile` adds to a temporary name."""
+
+
+def name_max(folder: Path | str) -> int:
+    """The longest file name (in bytes) the file system of ``folder`` allows."""
+    try:
+        return int(os.pathconf(folder, "PC_NAME_MAX"))
+    except (OSError, ValueError, AttributeError):
+        return NAME_MAX_DEFAULT
+
+
+def temp_prefix(folder: Path | str, name: str, suffix: str = "", lead: str = ".") -> str:
+    """``f"{lead}{name}."`` shortened so that prefix, random part and ``suffix`` fit the file system's limit.
+
+    A legal final name of 240 characters must not make its temporary name illegal: the
+    name is cut (on a character boundary, by UTF-8 bytes) to leave room for the rest.
+    """
+    room = name_max(folder) - len(lead.encode()) - 1 - _RANDOM_PART - len(suffix.encode())
+    encoded = name.encode()
+    if len(encoded) > room:
+        name = encoded[:max(room, 1)].decode(errors="ignore") or "t"
+    return f"{lead}{name}."
+
+
 def temp_file(folder: Path, name: str) -> tuple[int, str]:
     """A temporary file beside ``folder / name`` with the umask's mode (mkstemp makes it 0600)."""
-    fd, tmp = tempfile.mkstemp(prefix=f".{name}.", suffix=".tmp", dir=folder)
+    fd, tmp = tempfile.mkstemp(prefix=temp_prefix(folder, name, ".tmp"), suffix=".tmp", dir=folder)
     os.fchmod(fd, file_mode())
     return fd, tmp
 
@@ -366,11 +393,21 @@ def replace_dir(src: Path, dst: Path) -> None:
     dst.parent.mkdir(parents=True, exist_ok=True)
     old = None
     if dst.exists():
-        old = dst.with_name(f".{dst.name}.old-{os.getpid()}")
+        old = dst.with_name(f"{temp_prefix(dst.parent, dst.name, f'old-{os.getpid()}')}old-{os.getpid()}")
         os.replace(dst, old)
     os.replace(src, dst)
     if old is not None:
         shutil.rmtree(old, ignore_errors=True)
+
+
+OUTPUT_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.ENAMETOOLONG, errno.EISDIR,
+                           errno.ENOTDIR, errno.EACCES, errno.EPERM, errno.EEXIST, errno.EFBIG})
+"""OS errors that mean "this output cannot be written there": each is a named OutputError."""
+
+
+def describe_os_error(exc: OSError) -> str:
+    """A short reason for an OS error, in words (also for pyarrow errors that carry it in the text)."""
+    return _describe(exc)
 
 
 def _describe(exc: OSError) -> str:
@@ -382,6 +419,9 @@ def _describe(exc: OSError) -> str:
         errno.EPERM: "operation not permitted",
         errno.ENOTDIR: "a path component is a file, not a folder",
         errno.EEXIST: "a file is in the way",
+        errno.ENAMETOOLONG: "a file name is longer than the file system allows",
+        errno.EISDIR: "is a folder, not a file",
+        errno.EFBIG: "the file is larger than the file system allows",
     }
     if exc.errno in reasons:
         return reasons[exc.errno]

@@ -16,10 +16,11 @@ million stat calls, not a million path walks.
 from __future__ import annotations
 
 import os
+import re
 import stat
 from pathlib import Path
 
-from tsfreq.errors import InputError
+from tsfreq.errors import InputError, OptionError
 
 
 class Confinement:
@@ -131,3 +132,49 @@ def open_regular(path: str) -> int:
         os.close(fd)
         raise
     return fd
+
+
+# --------------------------------------------------------------------------- names and output confinement
+
+SAFE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._+-]{0,127}$")
+"""The one pattern every name that becomes a path part must match (dataset, contract,
+split, hz, prefixed temporary names): a letter or digit first (so never ``.``, ``..``
+or a hidden name), then letters, digits, ``.``, ``_``, ``+``, ``-``; at most 128
+characters; never a ``/``, a backslash, a NUL or white space."""
+
+SAFE_COMPONENT = re.compile(r"^(?:[a-z_]+=)?[A-Za-z0-9][A-Za-z0-9._+-]{0,127}$|^\.tsfreq-[A-Za-z0-9._-]{1,128}$"
+                            r"|^[A-Za-z0-9_][A-Za-z0-9._-]{0,127}\.(?:json|parquet|md)$")
+"""A component of a path relative to an output folder that a record may name: ``key=<safe
+name>`` (a partition or timeline folder), a safe name, tsfreq's own ``.tsfreq-*`` entries,
+or a file name of the layout."""
+
+
+def check_name(value: object, what: str, error: type[Exception] | None = None) -> str:
+    """``value`` if it is a safe path part (:data:`SAFE_NAME`); else ``error`` (default OptionError) naming it."""
+    if isinstance(value, str) and SAFE_NAME.match(value):
+        return value
+    raise (error or OptionError)(
+        f"{what} {value!r} is not a safe name (letters, digits, '.', '_', '+', '-', a letter or digit first, "
+        "at most 128 characters): it would become a folder name"
+    )
+
+
+def check_out_rel(rel: object, what: str, error: type[Exception] | None = None) -> str:
+    """A path relative to an output folder, as a record names it: refused unless every component is
+    :data:`SAFE_COMPONENT` (so never absolute, never ``..``, never empty, never a backslash or NUL)."""
+    if isinstance(rel, str) and rel and len(rel) <= 1024 and all(SAFE_COMPONENT.match(p) for p in rel.split("/")):
+        return rel
+    raise (error or InputError)(f"{what}: path {rel!r} is not a relative path inside the output folder")
+
+
+def inside_out(out: Path | str, rel: object, what: str, error: type[Exception] | None = None) -> Path:
+    """``out / rel`` after :func:`check_out_rel`, refused if a symbolic link on the way leads outside ``out``."""
+    checked = check_out_rel(rel, what, error)
+    base = os.path.realpath(out)
+    target = os.path.join(base, checked)
+    parent = os.path.realpath(os.path.dirname(target))
+    if parent != base and not parent.startswith(base.rstrip("/") + "/"):
+        raise (error or InputError)(f"{what}: {rel!r} resolves to {parent}, outside {out}")
+    if os.path.islink(target):
+        raise (error or InputError)(f"{what}: {rel!r} is a symbolic link; tsfreq never writes through links in OUT")
+    return Path(out) / checked

@@ -54,8 +54,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from tsfreq.errors import InputError, OutputError, StorageError
-from tsfreq.io import file_sha256, pid_alive
+from tsfreq.errors import InjectedFault, InputError, OutputError, StorageError
+from tsfreq.io import file_sha256, pid_alive, temp_prefix
+from tsfreq.paths import check_out_rel
+from tsfreq.records import ReleaseRecord, SidecarRecord, load_json, parse_record
 
 _URL = re.compile(r"^([A-Za-z][A-Za-z0-9+.\-]*)://(.*)$")
 _COLLAPSED = re.compile(r"^([A-Za-z][A-Za-z0-9+.\-]*):(?:/(?!/)(.*))?$")
@@ -78,8 +80,6 @@ DROPPED_FILE = "_dropped.parquet"
 _PARTITION = re.compile(r"^dataset=[^/]+/model=[^/]+/split=[^/]+/hz=[^/]+$")
 
 
-class InjectedFault(RuntimeError):
-    """Raised at a :data:`FAULT_ENV` step (tests of the crash behaviour)."""
 
 
 # --------------------------------------------------------------------------- URLs
@@ -140,8 +140,8 @@ def filesystem(url: str | Path) -> tuple[Any, str]:
     except ImportError as exc:
         package = {"s3": "s3fs", "s3a": "s3fs", "gs": "gcsfs", "gcs": "gcsfs"}.get(scheme, "the fsspec backend")
         raise StorageError(f"{text}: {scheme}:// needs {package} (pip install {package}): {exc}") from None
-    except (ValueError, TypeError, OSError) as exc:
-        raise StorageError(f"{text}: cannot open the storage ({exc})") from None
+    except Exception as exc:  # a backend's own failure (dir:// without its target, a bad option): named
+        raise StorageError(f"{text}: cannot open the storage ({type(exc).__name__}: {exc})") from None
     return fs, str(path).rstrip("/") or "/"
 
 
@@ -291,7 +291,8 @@ class RemoteFrameSource:
 def _download(fs: Any, path: str, dest: Path) -> None:
     """``path`` into ``dest`` through a temp name of this process, so concurrent readers never see a part."""
     dest.parent.mkdir(parents=True, exist_ok=True)
-    part = dest.with_name(f".{dest.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.part")
+    tail = f"{os.getpid()}.{uuid.uuid4().hex[:8]}.part"
+    part = dest.with_name(temp_prefix(dest.parent, dest.name, tail) + tail)
     try:
         fs.get_file(path, str(part))
         os.replace(part, dest)
@@ -303,7 +304,8 @@ def _download(fs: Any, path: str, dest: Path) -> None:
 def _write_local(path: Path, data: bytes) -> None:
     """``data`` at ``path`` through a temp name of this process (readers in other processes see old or new)."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    temp = path.with_name(f".{path.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.part")
+    tail = f"{os.getpid()}.{uuid.uuid4().hex[:8]}.part"
+    temp = path.with_name(temp_prefix(path.parent, path.name, tail) + tail)
     temp.write_bytes(data)
     os.replace(temp, path)
 
@@ -322,6 +324,8 @@ def _release_files(release: dict[str, Any]) -> dict[str, str]:
     for name, meta in (release.get("datasets") or {}).items():
         for file, digest in ((meta or {}).get("files") or {}).items():
             files[f"timeline/dataset={name}/{file}"] = str(digest)
+    for rel in files:  # each becomes a path in the local mirror: never outside it
+        check_out_rel(rel, f"{RELEASE_FILE} of a remote OUT")
     return files
 
 
@@ -329,8 +333,10 @@ def _sync(fs: Any, root: str, url: str, want: dict[str, str], folder: Path) -> N
     """Make ``folder/<rel>`` hold the bytes of every ``want`` entry, downloading only what the cache lacks."""
     state_path = folder / ".tsfreq-cache.json"
     try:
-        state: dict[str, str] = json.loads(state_path.read_text())
-    except (OSError, ValueError):
+        state: dict[str, str] = load_json(state_path)
+        if not isinstance(state, dict) or not all(isinstance(v, str) for v in state.values()):
+            state = {}
+    except InputError:  # the cache's own bookkeeping: a broken one is rebuilt, never trusted
         state = {}
     for rel, digest in sorted(want.items()):
         local = folder / rel
@@ -368,10 +374,7 @@ def readable_out(out: Path | str) -> Path:
         if not fs.isfile(f"{root}/{RELEASE_FILE}"):
             raise InputError(f"{url_join(where, RELEASE_FILE)}: no release.json (is {where} a tsfreq manifest folder?)")
         release_bytes = fs.cat_file(f"{root}/{RELEASE_FILE}")
-    try:
-        release = json.loads(release_bytes)
-    except ValueError as exc:
-        raise InputError(f"{url_join(where, RELEASE_FILE)}: not valid JSON ({exc})") from None
+    release = parse_record(release_bytes, ReleaseRecord, url_join(where, RELEASE_FILE))
     folder = _cache_folder(where)
     want = _release_files(release)
     _sync(fs, root, where, want, folder)
@@ -408,12 +411,12 @@ def readable_partition(partition: Path | str) -> Path:
     folder = _cache_folder(out_url)
     with storage_errors(url_join(out_url, rel), "reading the partition"):
         sidecar_bytes = fs.cat_file(f"{root}/{rel}/{SIDECAR_FILE}")
-    try:
-        sidecar = json.loads(sidecar_bytes)
-        digest = str(sidecar["files"][MANIFEST_FILE])
-        dataset = str(sidecar["partition"]["dataset"])
-    except (ValueError, KeyError, TypeError) as exc:
-        raise InputError(f"{url_join(out_url, rel, SIDECAR_FILE)}: unreadable partition sidecar ({exc})") from None
+    sidecar = parse_record(sidecar_bytes, SidecarRecord, url_join(out_url, rel, SIDECAR_FILE))
+    if MANIFEST_FILE not in sidecar.get("files", {}):
+        raise InputError(f"{url_join(out_url, rel, SIDECAR_FILE)}: field files: expected the sha256 of "
+                         f"{MANIFEST_FILE}, got none")
+    digest = str(sidecar["files"][MANIFEST_FILE])
+    dataset = str(sidecar["partition"]["dataset"])
     _sync(fs, root, out_url, {f"{rel}/{MANIFEST_FILE}": digest}, folder)
     _write_local(folder / rel / SIDECAR_FILE, sidecar_bytes)
     build = f"timeline/dataset={dataset}/build.json"
@@ -499,8 +502,25 @@ def _copy_order(rel: str) -> tuple[int, str]:
     return rank, rel
 
 
+def _check_upload_journal(journal: object) -> None:
+    """An upload journal read back must name only a hex token and relative paths of the layout."""
+    where = JOURNAL_NAME + " (upload journal)"
+    if not isinstance(journal, dict):
+        raise InputError(f"{where}: expected a JSON object, got {type(journal).__name__}")
+    token = journal.get("token")
+    if not isinstance(token, str) or not re.fullmatch(r"[0-9a-f]{1,64}", token):
+        raise InputError(f"{where}: field token: expected a hex string, got {token!r}; nothing was touched")
+    for key in ("copy", "remove"):
+        items = journal.get(key)
+        if not isinstance(items, list):
+            raise InputError(f"{where}: field {key}: expected a list, got {type(items).__name__}")
+        for rel in items:
+            check_out_rel(rel, f"{where}: field {key}")
+
+
 def _apply(fs: Any, root: str, journal: dict[str, Any]) -> None:
     """Copy the staged files of ``journal`` into place, remove what it removes, release.json last, then clean up."""
+    _check_upload_journal(journal)
     stage = f"{root}/{UPLOAD_PREFIX}{journal['token']}"
     copies = [str(r) for r in journal["copy"]]
     for rel in sorted((r for r in copies if r != RELEASE_FILE), key=_copy_order):
@@ -521,10 +541,7 @@ def finish_upload(fs: Any, root: str, url: str) -> list[str]:
     notes: list[str] = []
     journal_path = f"{root}/{JOURNAL_NAME}"
     if fs.isfile(journal_path):
-        try:
-            journal = json.loads(fs.cat_file(journal_path))
-        except ValueError as exc:
-            raise StorageError(f"{url_join(url, JOURNAL_NAME)}: unreadable upload journal ({exc})") from None
+        journal = load_json(fs.cat_file(journal_path), url_join(url, JOURNAL_NAME))
         _apply(fs, root, journal)
         notes.append(f"completed an interrupted upload to {url} ({len(journal['copy'])} file(s) copied into "
                      f"place, {len(journal['remove'])} removed; started {journal.get('started', '?')})")
@@ -560,9 +577,10 @@ def _acquire(fs: Any, root: str, url: str, command: str) -> tuple[list[str], str
     notes: list[str] = []
     if fs.isfile(path):
         try:
-            held = json.loads(fs.cat_file(path))
-        except ValueError:
+            held = load_json(fs.cat_file(path), url_join(url, LOCK_NAME))
+        except InputError:
             held = {}
+        held = held if isinstance(held, dict) else {}
         if held.get("host") == socket.gethostname() and isinstance(held.get("pid"), int) and not pid_alive(held["pid"]):
             notes.append(f"took over the lock of {url} left by pid {held['pid']} on this host, which is gone")
         else:

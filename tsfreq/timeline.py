@@ -21,6 +21,7 @@ from tsfreq import __version__
 from tsfreq.errors import InputError
 from tsfreq.hashing import HASH_VERSION, content_hash
 from tsfreq.io import atomic_write_json, file_sha256, write_parquet
+from tsfreq.paths import check_name
 from tsfreq.schema import TIMELINE, TIMELINE_SCHEMA_VERSION, TRAJECTORY_FIELDS
 
 
@@ -122,7 +123,82 @@ def native_rate_hz(timeline: pa.Table) -> float:
 
 
 def timeline_dir(out: Path, dataset: str) -> Path:
-    return out / "timeline" / f"dataset={dataset}"
+    """``out/timeline/dataset=<d>``; a dataset name that is not a safe name is an InputError (never a path)."""
+    return out / "timeline" / f"dataset={check_name(dataset, 'dataset', InputError)}"
+
+
+STORED_FILES = ("timeline.parquet", "poses.parquet")
+"""The Parquet files of a stored timeline folder, each hashed in its ``index.json``."""
+RATE_TOLERANCE = 1e-5
+"""Relative difference allowed between a recorded and a recomputed native rate (it is stored rounded)."""
+
+
+def check_stored_timeline(folder: Path, record: dict[str, Any]) -> float:
+    """Check a stored timeline folder's files against its (already typed) ``index.json``; the native rate.
+
+    ``index.json`` is not trusted: every Parquet file present must be listed with its
+    sha256, the timeline's frames, scenes and content hash (and the poses' rows and content
+    hash) are recomputed from the rows, the rows' ``dataset`` must be the recorded one
+    (a user timeline, recorded as ``timeline``, carries one name of its own), and the native
+    rate is recomputed from the timestamps and returned, never taken from the record.
+    Raises InputError naming the file and the fact that differs.
+    """
+    from tsfreq.hashing import content_hash_parquet
+
+    index_path = folder / "index.json"
+    files = record.get("files") or {}
+    for name in STORED_FILES:
+        present = (folder / name).is_file()
+        if present and name not in files:
+            raise InputError(f"{index_path}: field files: {name} is in the folder but not listed with its sha256; "
+                             "index the inputs again")
+        if name in files and not present:
+            raise InputError(f"{folder / name}: listed in index.json but missing")
+        if name in files and file_sha256(folder / name) != files[name]:
+            raise InputError(f"{folder / name}: changed since it was indexed (sha256 differs from index.json); "
+                             "index the inputs again")
+    if "timeline.parquet" not in files:
+        raise InputError(f"{index_path}: field files: expected timeline.parquet with its sha256, got "
+                         f"{sorted(files)}")
+    if record.get("poses") is not None and "poses.parquet" not in files:
+        raise InputError(f"{index_path}: records {record['poses']} poses but lists no poses.parquet")
+    timeline_path = folder / "timeline.parquet"
+    try:
+        import pyarrow.parquet as pq
+
+        keys = pq.read_table(timeline_path, columns=["dataset", "scene_id", "t_us"])
+        digest = content_hash_parquet(timeline_path)
+    except (OSError, pa.ArrowException, KeyError) as exc:
+        raise InputError(f"{timeline_path}: cannot be read as a timeline ({exc})") from None
+    facts = {"frames": keys.num_rows, "scenes": len(pc.unique(keys["scene_id"])), "timeline_content_hash": digest}
+    for field_name, value in facts.items():
+        if record.get(field_name) != value:
+            raise InputError(f"{index_path}: field {field_name}: the timeline's rows give {value!r}, index.json says "
+                             f"{record.get(field_name)!r}; index the inputs again")
+    names = pc.unique(keys["dataset"]).to_pylist()
+    if len(names) != 1 or not isinstance(names[0], str):
+        raise InputError(f"{timeline_path}: expected rows of one dataset, got {names[:5]}")
+    check_name(names[0], f"{timeline_path}: dataset", InputError)
+    if record.get("dataset") != "timeline" and names != [record.get("dataset")]:
+        raise InputError(f"{timeline_path}: its rows are of dataset {names}, index.json says {record.get('dataset')!r} "
+                         "(a relabelled timeline); index the inputs again")
+    if "poses.parquet" in files:
+        poses_path = folder / "poses.parquet"
+        try:
+            import pyarrow.parquet as pq
+
+            rows = pq.ParquetFile(poses_path).metadata.num_rows
+            poses_digest = content_hash_parquet(poses_path)
+        except (OSError, pa.ArrowException) as exc:
+            raise InputError(f"{poses_path}: cannot be read ({exc})") from None
+        if rows != record.get("poses") or poses_digest != record.get("poses_content_hash"):
+            raise InputError(f"{poses_path}: rows or content hash differ from index.json; index the inputs again")
+    rate = native_rate_hz(keys)
+    recorded = record.get("native_rate_hz")
+    if not isinstance(recorded, int | float) or not abs(recorded - rate) <= RATE_TOLERANCE * max(rate, 1.0):
+        raise InputError(f"{index_path}: field native_rate_hz: the timestamps give {rate:.6f} Hz, index.json says "
+                         f"{recorded!r}; index the inputs again")
+    return rate
 
 
 def write_index(result: IndexResult, folder: Path, options: dict[str, Any]) -> dict[str, Any]:

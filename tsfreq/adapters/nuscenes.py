@@ -507,7 +507,7 @@ def _scan(
             con.register("camera_cs", pa.table({"token": camera_cs}))
         reader = con.sql(select).to_arrow_reader(1 << 24)  # one chunk: zero-copy NumPy views
         result = pa.Table.from_batches(list(reader), schema=reader.schema)
-    except duckdb.Error as exc:
+    except (duckdb.Error, pa.ArrowException, OSError) as exc:  # a truncated file fails while batches stream
         raise InputError(f"{path}: cannot read as a nuScenes table ({_first_line(exc)})") from None
     finally:
         if own:
@@ -615,7 +615,7 @@ def _read_can(files: list[Path], con: duckdb.DuckDBPyConnection | None = None) -
             f"FROM read_json([{listing}], format = 'array', filename = true, "
             "columns = {utime: 'BIGINT', vel: 'DOUBLE[]', accel: 'DOUBLE[]'})"
         ).to_arrow_table()
-    except duckdb.Error as exc:
+    except (duckdb.Error, pa.ArrowException, OSError) as exc:
         raise InputError(
             f"{files[0].parent}: cannot read the CAN-bus pose files ({_first_line(exc)})"
         ) from None

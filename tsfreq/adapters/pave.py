@@ -272,13 +272,15 @@ class PaveAdapter(Adapter):
         refused: set[str] = set()
         image_dir = base / "images"
         image_rel = Path(os.path.relpath(image_dir, root)).as_posix()
-        if os.path.lexists(image_dir):
-            with os.scandir(confinement.folder(image_rel)) as entries:
-                for e in entries:
-                    if e.is_file(follow_symlinks=False):
-                        images.add(f"images/{e.name}")
-                    elif e.is_symlink() or not e.is_dir(follow_symlinks=False):
-                        refused.add(f"images/{e.name}")
+        if not os.path.lexists(image_dir):  # every frame would be skipped as image_file_missing: not a PAVE root
+            raise InputError(f"{image_dir}: no images/ folder beside {data_path.name}; a PAVE root holds both "
+                             "(is this the right root?)")
+        with os.scandir(confinement.folder(image_rel)) as entries:
+            for e in entries:
+                if e.is_file(follow_symlinks=False):
+                    images.add(f"images/{e.name}")
+                elif e.is_symlink() or not e.is_dir(follow_symlinks=False):
+                    refused.add(f"images/{e.name}")
         if options.follow_symlinks:
             for uri in sorted(refused):
                 with contextlib.suppress(InputError):

@@ -35,7 +35,7 @@ from tsfreq.adapters import ADAPTERS, IndexOptions, IndexResult
 from tsfreq.adapters.base import Adapter, Frames, Skips
 from tsfreq.adapters.options import AdapterOptions, option
 from tsfreq.errors import InputError
-from tsfreq.paths import Confinement
+from tsfreq.paths import Confinement, check_name
 from tsfreq.schema import CAMERA_ROLES, POSES, TIMELINE, TRAJECTORY_FIELDS
 from tsfreq.splits import SPLITS
 
@@ -204,17 +204,22 @@ def _read_timeline(path: Path) -> pa.Table:
         wrong = pc.invert(pc.is_in(table["split"], value_set=pa.array(SPLITS)))
         if pc.any(pc.fill_null(wrong, True)).as_py():
             raise InputError(f"{path}: split must be one of {', '.join(SPLITS)}; not at {_first(table, wrong)}")
+    check_name(table["dataset"][0].as_py(), f"{path}: column 'dataset'", InputError)  # it names folders
     for name in ("past", "future"):
         if name in table.column_names:
             points = pc.list_flatten(table[name])
             for field_name in TRAJECTORY_FIELDS:
                 if pc.any(pc.invert(pc.is_finite(pc.struct_field(points, field_name)))).as_py():
                     raise InputError(f"{path}: column {name!r} has a non-finite {field_name!r} value")
+            _check_time_signs(table, name, path)
+    if "cameras" in table.column_names:
+        _check_cameras(table, path)
     if "calibrations" in table.column_names:
         calibrations = pc.list_flatten(table["calibrations"])
         for matrix in ("intrinsic", "distortion", "extrinsic"):
             if pc.any(pc.invert(pc.is_finite(pc.list_flatten(pc.struct_field(calibrations, matrix))))).as_py():
                 raise InputError(f"{path}: column 'calibrations' has a non-finite {matrix!r} value")
+        _check_calibrations(table, path)
     defaults: dict[str, Any] = {"command": pa.repeat(pa.scalar("unknown"), table.num_rows)}
     for name in TIMELINE.names:
         if name not in table.column_names and name not in ("frame", "split"):
@@ -231,6 +236,73 @@ def _read_timeline(path: Path) -> pa.Table:
         if pc.any(pc.fill_null(differs, True)).as_py():
             raise InputError(f"{path}: column 'frame' is not 0, 1, ... per scene at {_first(table, differs)}")
     return table
+
+
+UNSAFE_URI = r"^$|^/|^[A-Za-z]:|\\|\x00|(^|/)\.\.(/|$)"
+"""A camera uri that is empty, absolute, drive-lettered, holds a backslash or NUL, or climbs with ``..``."""
+
+
+def _bad_row(table: pa.Table, column: str, bad: pa.Array | pa.ChunkedArray, path: Path, what: str) -> None:
+    """Raise naming the first timeline row whose ``column`` list holds an element where ``bad`` is true."""
+    if isinstance(bad, pa.ChunkedArray):
+        bad = bad.combine_chunks()
+    hits = pc.indices_nonzero(pc.fill_null(bad, True)).to_numpy()
+    if not len(hits):
+        return
+    parents = pc.list_parent_indices(table[column]).to_numpy()
+    element = int(hits[0])
+    row = int(parents[element])
+    raise InputError(f"{path}: column {column!r}: {what} at row {row} (scene {table['scene_id'][row].as_py()!r}, "
+                     f"t_us {table['t_us'][row].as_py()})")
+
+
+def _check_cameras(table: pa.Table, path: Path) -> None:
+    """The checks the native adapters apply to what they produce: docs/timeline.md's camera rules."""
+    cameras = pc.list_flatten(table["cameras"])
+    if not len(cameras):
+        return
+    uri = pc.struct_field(cameras, "uri")
+    _bad_row(table, "cameras", pc.is_null(uri), path, "a camera without a uri")
+    _bad_row(table, "cameras", pc.match_substring_regex(uri, UNSAFE_URI), path,
+             "a uri that is not a relative path inside the dataset root (absolute, empty, or with '..')")
+    for size in ("width", "height"):
+        values = pc.struct_field(cameras, size)
+        _bad_row(table, "cameras", pc.and_kleene(pc.is_valid(values), pc.less_equal(values, 0)), path,
+                 f"a non-positive {size}")
+    offset, length = pc.struct_field(cameras, "byte_offset"), pc.struct_field(cameras, "byte_length")
+    _bad_row(table, "cameras", pc.not_equal(pc.is_null(offset), pc.is_null(length)), path,
+             "a byte range with only one of byte_offset / byte_length")
+    _bad_row(table, "cameras", pc.and_kleene(pc.is_valid(offset), pc.less(offset, 0)), path, "a negative byte_offset")
+    _bad_row(table, "cameras", pc.and_kleene(pc.is_valid(length), pc.less_equal(length, 0)), path,
+             "a non-positive byte_length")
+    roles = pc.struct_field(cameras, "role")
+    _bad_row(table, "cameras", pc.and_kleene(pc.is_valid(roles), pc.invert(pc.is_in(roles, pa.array(CAMERA_ROLES)))),
+             path, f"a role not in {list(CAMERA_ROLES)}")
+
+
+def _check_calibrations(table: pa.Table, path: Path) -> None:
+    """Calibration shapes: K has 9 values (3x3), the extrinsic 16 (4x4); sizes positive."""
+    calibrations = pc.list_flatten(table["calibrations"])
+    if not len(calibrations):
+        return
+    for matrix, count in (("intrinsic", 9), ("extrinsic", 16)):
+        values = pc.struct_field(calibrations, matrix)
+        _bad_row(table, "calibrations", pc.not_equal(pc.fill_null(pc.list_value_length(values), 0), count), path,
+                 f"a {matrix} of other than {count} values")
+    for size in ("width", "height"):
+        values = pc.struct_field(calibrations, size)
+        _bad_row(table, "calibrations", pc.and_kleene(pc.is_valid(values), pc.less_equal(values, 0)), path,
+                 f"a non-positive {size}")
+
+
+def _check_time_signs(table: pa.Table, name: str, path: Path) -> None:
+    """Past points have ``dt_s <= 0``, future points ``dt_s > 0`` (docs/timeline.md)."""
+    dt = pc.struct_field(pc.list_flatten(table[name]), "dt_s")
+    if not len(dt):
+        return
+    wrong = pc.greater(dt, 0.0) if name == "past" else pc.less_equal(dt, 0.0)
+    _bad_row(table, name, pc.or_kleene(pc.is_null(dt), wrong), path,
+             f"a point without dt_s or with dt_s {'> 0' if name == 'past' else '<= 0'}")
 
 
 def _read_poses(path: Path, timeline: pa.Table) -> pa.Table:

@@ -741,7 +741,12 @@ def _pool_context() -> multiprocessing.context.BaseContext:
     fork server imports this module once (it imports neither Polars nor the timeline code,
     see :func:`index_dataset`), so later pools start in milliseconds instead of paying an
     interpreter start and the imports per worker, as ``spawn`` does.
+
+    Both start their processes with ``python -c``, which puts the current folder first on
+    ``sys.path``: a ``tsfreq/`` folder there would shadow the installed package in the
+    workers (BrokenProcessPool). ``PYTHONSAFEPATH`` (Python 3.11+) keeps it off.
     """
+    os.environ.setdefault("PYTHONSAFEPATH", "1")
     if "forkserver" in multiprocessing.get_all_start_methods():
         context = multiprocessing.get_context("forkserver")
         context.set_forkserver_preload([__name__])

@@ -22,7 +22,7 @@ import typer
 from rich.console import Console
 from rich.markup import escape
 
-from tsfreq.errors import TsfreqError
+from tsfreq.errors import InjectedFault, TsfreqError
 
 console = Console(stderr=True)
 """Messages, warnings, progress: standard error."""
@@ -66,18 +66,35 @@ def missing_extra(exc: ModuleNotFoundError) -> str | None:
 
 
 def run_guarded(fn: Callable[[], T]) -> T:
-    """Run a command's work: tsfreq errors and missing extras become one line and an exit code."""
+    """Run a command's work under the one error policy (:mod:`tsfreq.commands.process`).
+
+    tsfreq errors, missing extras and output-side OS errors become one line and exit 2 (1
+    for a failed check); any other exception is an internal error: one line, the traceback
+    in a log file, exit 70.
+    """
+    from tsfreq.commands.process import internal_error, os_error_as_output_error
+
     try:
         return fn()
     except TsfreqError as exc:
         error_line(str(exc))
         raise typer.Exit(exc.exit_code) from None
+    except InjectedFault:  # a test's simulated crash: it must look like one
+        raise
     except ModuleNotFoundError as exc:
         advice = missing_extra(exc)
         if advice is None:
-            raise
+            raise typer.Exit(internal_error(exc)) from None
         error_line(advice)
         raise typer.Exit(2) from None
+    except OSError as exc:
+        named = os_error_as_output_error(exc)
+        if named is None:
+            raise typer.Exit(internal_error(exc)) from None
+        error_line(str(named))
+        raise typer.Exit(named.exit_code) from None
+    except Exception as exc:
+        raise typer.Exit(internal_error(exc)) from None
 
 
 @dataclass

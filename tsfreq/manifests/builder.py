@@ -18,7 +18,6 @@ that keeps under :data:`MIN_KEPT_SHARE` of its anchors, is reported in
 
 from __future__ import annotations
 
-import json
 import math
 import shutil
 from collections.abc import Iterable, Iterator
@@ -64,8 +63,9 @@ from tsfreq.manifests.sampling import (
     sample_anchors,
 )
 from tsfreq.manifests.validity import evaluate_frames
+from tsfreq.records import IndexRecord, SidecarRecord, load_json, read_record
 from tsfreq.schema import MANIFEST_SCHEMA_VERSION, POSES, TIMELINE, TIMELINE_SCHEMA_VERSION
-from tsfreq.timeline import native_rate_hz, timeline_dir, write_index
+from tsfreq.timeline import check_stored_timeline, native_rate_hz, timeline_dir, write_index
 
 TRAIN, VAL = "train", "val"
 __all__ = ["BuildOptions", "BuildReport", "PartitionSummary", "build_manifests", "list_partitions", "parse_hz",
@@ -295,11 +295,9 @@ def stale_reason(folder: Path, options: BuildOptions, root: Path) -> str | None:
     recorded, naming the inputs that differ.
     """
     try:
-        record = json.loads((folder / "index.json").read_text())
-    except (OSError, ValueError) as exc:
-        return f"{timeline_rel(options.dataset)}/index.json is unreadable ({exc})"
-    if not isinstance(record, dict):
-        return "index.json is not a JSON object"
+        record = read_record(folder / "index.json", IndexRecord, f"{timeline_rel(options.dataset)}/index.json")
+    except InputError as exc:
+        return f"{exc}"
     if record.get("dataset") != options.dataset:
         return f"the timeline in OUT is of {record.get('dataset')!r}"
     if record.get("timeline_schema_version") != TIMELINE_SCHEMA_VERSION:
@@ -468,10 +466,7 @@ class TimelineSource:
         index_path, timeline_path = folder / "index.json", folder / "timeline.parquet"
         if not index_path.is_file() or not timeline_path.is_file():
             raise InputError(f"--timeline {folder}: no timeline.parquet and index.json here (run `tsfreq index`)")
-        try:
-            record = json.loads(index_path.read_text())
-        except ValueError as exc:
-            raise InputError(f"{index_path}: not valid JSON ({exc})") from None
+        record = read_record(index_path, IndexRecord)
         if record.get("dataset") != options.dataset:
             raise OptionError(f"--timeline {folder}: a timeline of {record.get('dataset')!r}, not {options.dataset!r}")
         if record.get("timeline_schema_version") != TIMELINE_SCHEMA_VERSION:
@@ -485,12 +480,9 @@ class TimelineSource:
         if differ:
             shown = ", ".join(f"{k}: indexed with {recorded.get(k)!r}, asked {wanted.get(k)!r}" for k in differ)
             raise OptionError(f"--timeline {folder}: indexed with other options ({shown}); index again or match them")
-        for name, digest in (record.get("files") or {}).items():
-            if not (folder / name).is_file() or file_sha256(folder / name) != digest:
-                raise InputError(f"{folder / name}: changed since it was indexed (sha256 differs from index.json); "
-                                 "index the inputs again")
+        rate = check_stored_timeline(folder, record)  # hashes, counts, dataset and rate from the rows, not trusted
         roles = record.get("camera_roles")  # poses are read per chunk (poses_for), never whole
-        return cls(options.dataset, record, None, float(record["native_rate_hz"]), dict(record.get("skipped", {})),
+        return cls(options.dataset, record, None, rate, dict(record.get("skipped", {})),
                    tuple(roles) if roles else None, _folder=folder)
 
     def poses_for(self, chunk: pa.Table) -> pa.Table | None:
@@ -611,12 +603,9 @@ def yield_warnings(summaries: list[PartitionSummary]) -> list[str]:
 
 def _read_sidecar(path: Path) -> dict[str, Any]:
     try:
-        value = json.loads(path.read_text())
-    except (OSError, ValueError) as exc:
-        raise InputError(f"{path}: unreadable partition sidecar ({exc}); run `tsfreq verify`") from None
-    if not isinstance(value, dict):
-        raise InputError(f"{path}: partition sidecar is not a JSON object; run `tsfreq verify`")
-    return value
+        return read_record(path, SidecarRecord)
+    except InputError as exc:
+        raise InputError(f"{exc}; run `tsfreq verify`") from None
 
 
 def _reconcile(
@@ -861,7 +850,7 @@ def release_record(sources: dict[str, Path], timelines: dict[str, Path]) -> dict
                         files[file] = file_sha256(folder / file)
             datasets[name] = {
                 "inputs": sidecar["inputs"],
-                "build": json.loads(build_path.read_text()) if build_path is not None and build_path.is_file()
+                "build": load_json(build_path) if build_path is not None and build_path.is_file()
                 else None,
                 "files": files,
             }

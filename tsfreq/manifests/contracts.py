@@ -27,6 +27,7 @@ else:  # pragma: no cover - Python 3.10
     import tomli as tomllib
 
 from tsfreq.errors import ContractError
+from tsfreq.paths import check_name
 from tsfreq.schema import CAMERA_ROLES, EGO_STATE_COLUMNS, TRAJECTORY_FIELDS
 
 MAX_STEPS = 1_000
@@ -177,6 +178,7 @@ def load_contracts(override: Path | None = None) -> dict[str, Contract]:
         except tomllib.TOMLDecodeError as exc:
             raise ContractError(f"{override}: not valid TOML ({exc})") from exc
         for name, spec in user.items():
+            check_name(name, f"{override}: contract", ContractError)  # it names the model= folder
             if not isinstance(spec, dict):
                 raise ContractError(f"{override}: [{name}] must be a table")
             base_name = spec.get("extends", name if name in specs else None)

@@ -17,6 +17,7 @@ from pathlib import Path
 import pyarrow as pa
 
 from tsfreq.manifests.sampling import canonical_hz
+from tsfreq.paths import SAFE_NAME, check_name
 from tsfreq.schema import DROPPED, MANIFEST
 from tsfreq.timeline import timeline_dir
 
@@ -32,12 +33,13 @@ PARTITION_FILES = (MANIFEST_FILE, DROPPED_FILE, SIDECAR_FILE)
 """Every file a partition folder holds."""
 RELEASE_FILE = "release.json"
 
+_NAME = SAFE_NAME.pattern.strip("^$")
 PARTITION_PATTERN = re.compile(
-    r"^dataset=(?P<dataset>[^/]+)/model=(?P<model>[^/]+)/split=(?P<split>[^/]+)/hz=(?P<hz>[^/]+)$"
+    rf"^dataset=(?P<dataset>{_NAME})/model=(?P<model>{_NAME})/split=(?P<split>{_NAME})/hz=(?P<hz>{_NAME})$"
 )
-"""A partition path relative to ``OUT``."""
+"""A partition path relative to ``OUT``; every key a :data:`~tsfreq.paths.SAFE_NAME`."""
 PARTITION_FILE_PATTERN = (
-    r"dataset=[^/]+/model=[^/]+/split=[^/]+/hz=[^/]+/(" + "|".join(re.escape(f) for f in PARTITION_FILES) + ")"
+    rf"dataset={_NAME}/model={_NAME}/split={_NAME}/hz={_NAME}/(" + "|".join(re.escape(f) for f in PARTITION_FILES) + ")"
 )
 """A file of a partition, relative to ``OUT`` (a regular-expression fragment, for bundle members)."""
 
@@ -85,6 +87,10 @@ class PartitionKey:
     model: str
     split: str
     hz: str
+
+    def __post_init__(self) -> None:
+        for key in KEYS:  # the one place a name becomes a partition folder: never a path of its own
+            check_name(getattr(self, key), f"partition key {key}")
 
     @property
     def path(self) -> str:

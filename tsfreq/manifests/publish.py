@@ -30,6 +30,7 @@ import contextlib
 import datetime as dt
 import json
 import os
+import re
 import shutil
 import signal
 import socket
@@ -40,14 +41,19 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from tsfreq.errors import OutputError
+from tsfreq.errors import InputError, OutputError
 from tsfreq.io import atomic_write_json, dir_mode, file_mode, output_errors, pid_alive
+from tsfreq.paths import check_out_rel, inside_out
+from tsfreq.records import LockRecord, load_json, read_record
 
 LOCK_NAME = ".tsfreq.lock"
 JOURNAL_NAME = ".tsfreq-publish.json"
 STAGING_PREFIX = ".tsfreq-staging-"
 ASIDE_PREFIX = ".tsfreq-aside-"
 FAULT_ENV = "TSFREQ_FAULT_INJECT"
+_TEMP_FOLDER = re.compile(r"^\.tsfreq-(?:staging|aside)-[A-Za-z0-9_]{1,64}$")
+"""The names :func:`tempfile.mkdtemp` gives the stage and aside folders: a journal naming anything else is refused."""
+MAX_JOURNAL_ITEMS = 100_000
 
 
 def fault_point(step: str) -> None:
@@ -61,10 +67,9 @@ def fault_point(step: str) -> None:
 
 def _read_holder(path: Path) -> dict[str, Any] | None:
     try:
-        holder = json.loads(path.read_text())
-    except (OSError, ValueError):
+        return read_record(path, LockRecord, max_bytes=1 << 16)
+    except InputError:
         return None
-    return holder if isinstance(holder, dict) else None
 
 
 @dataclass
@@ -199,6 +204,8 @@ class PublishPlan:
 def publish(out: Path, stage: Path, plan: PublishPlan) -> None:
     """Swap ``plan``'s items into ``out`` (see the module docstring); rolls back on any error."""
     out, stage = Path(out), Path(stage)
+    for rel in (*plan.moves, *plan.removes):
+        check_out_rel(rel, "publish", OutputError)
     aside = Path(tempfile.mkdtemp(prefix=ASIDE_PREFIX, dir=out))
     journal = {
         "pid": os.getpid(),
@@ -229,8 +236,40 @@ def publish(out: Path, stage: Path, plan: PublishPlan) -> None:
         _prune_empty(out, rel)
 
 
+def check_journal(out: Path, journal: object) -> dict[str, Any]:
+    """``journal`` if every path in it stays inside ``out``; else an InputError, before anything is touched.
+
+    A journal is read back from a folder that may have been downloaded or shared, so its
+    ``stage``/``aside`` must be tsfreq's own temporary folders directly in ``out`` (never an
+    absolute path, a link or ``..``) and every item of ``moves``/``removes`` a relative path
+    of the layout that resolves inside ``out``, the stage and the aside folder.
+    """
+    where = f"{Path(out) / JOURNAL_NAME}"
+    if not isinstance(journal, dict):
+        raise InputError(f"{where}: expected a JSON object, got {type(journal).__name__}")
+    for key in ("stage", "aside"):
+        name = journal.get(key)
+        if not isinstance(name, str) or not _TEMP_FOLDER.match(name):
+            raise InputError(f"{where}: field {key}: expected a .tsfreq-staging-/.tsfreq-aside- folder name in OUT, "
+                             f"got {name!r}; nothing was touched")
+        folder = Path(out) / name
+        if folder.is_symlink() or (folder.exists() and not folder.is_dir()):
+            raise InputError(f"{where}: field {key}: {name} is not a folder of OUT (a link or a file); nothing was "
+                             "touched")
+    for key in ("moves", "removes"):
+        items = journal.get(key)
+        if not isinstance(items, list) or len(items) > MAX_JOURNAL_ITEMS:
+            raise InputError(f"{where}: field {key}: expected a list of at most {MAX_JOURNAL_ITEMS} paths, got "
+                             f"{type(items).__name__}; nothing was touched")
+        for rel in items:
+            for base in (out, out / journal["stage"], out / journal["aside"]):
+                inside_out(base, rel, f"{where}: field {key}", InputError)
+    return journal
+
+
 def _roll_back(out: Path, journal: dict[str, Any]) -> int:
     """Restore the previous set from the journal's aside folder; returns the items restored."""
+    check_journal(out, journal)
     stage, aside = out / journal["stage"], out / journal["aside"]
     restored = 0
     for rel in journal["moves"]:
@@ -275,15 +314,17 @@ def recover(out: Path) -> list[str]:
         journal_path = out / JOURNAL_NAME
         if journal_path.is_file():
             try:
-                journal = json.loads(journal_path.read_text())
+                journal = check_journal(out, load_json(journal_path))
                 restored = _roll_back(out, journal)
-            except (ValueError, KeyError, TypeError) as exc:
+            except (ValueError, KeyError, TypeError, RecursionError) as exc:
                 raise OutputError(f"{journal_path}: unreadable publish journal ({exc}); move it away and "
                                   "check the folder by hand") from None
             notes.append(f"recovered {out} from a publish interrupted by pid {journal.get('pid')}: "
                          f"the previous build is back ({restored} item(s) restored, the new ones discarded)")
         for leftover in sorted(out.iterdir()):
             name = leftover.name
+            if leftover.is_symlink():  # never followed: a link named like a leftover is not tsfreq's
+                continue
             if leftover.is_dir() and name.startswith((STAGING_PREFIX, ASIDE_PREFIX)):
                 shutil.rmtree(leftover, ignore_errors=True)
                 notes.append(f"removed {leftover.name}, left behind by an interrupted build")

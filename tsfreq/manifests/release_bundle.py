@@ -42,6 +42,7 @@ from tsfreq.manifests.verify import (
     verify_hashes,
     verify_rebuild,
 )
+from tsfreq.records import IndexRecord, read_record
 
 CARD_NAME = "CARD.md"
 ARCHIVE_MTIME = 0  # every member's mtime: the bytes must not depend on when files were written
@@ -97,7 +98,7 @@ def render_card(out: Path, release: dict[str, Any]) -> str:
     for dataset, meta in sorted(release.get("datasets", {}).items()):
         inputs = meta.get("inputs", {})
         index_path = out / timeline_rel(dataset) / "index.json"
-        index = json.loads(index_path.read_text()) if index_path.is_file() else {}
+        index = read_record(index_path, IndexRecord) if index_path.is_file() else {}
         lines += [f"## Dataset `{dataset}`", ""]
         if index:
             lines.append(
@@ -251,6 +252,16 @@ def verify_card(folder: Path) -> list[str]:
     return []
 
 
+def unlisted_members(folder: Path) -> list[str]:
+    """Failures for files of an extracted bundle that its ``release.json`` does not account for."""
+    try:
+        listed = {*bundle_members(folder, load_release(folder)), CARD_NAME}
+    except (InputError, KeyError, TypeError) as exc:
+        return [f"{RELEASE_FILE}: cannot list the bundle's members ({exc})"]
+    present = {p.relative_to(folder).as_posix() for p in folder.rglob("*") if p.is_file()}
+    return [f"{rel}: in the bundle but not listed in release.json" for rel in sorted(present - listed)]
+
+
 def verify_release(path: Path, rebuild: bool = False, roots: RootsLike = None, reindex: bool = False) -> VerifyReport:
     """``tsfreq verify``: every check on a manifest folder or a bundle, and with ``rebuild`` a rebuild.
 
@@ -264,6 +275,7 @@ def verify_release(path: Path, rebuild: bool = False, roots: RootsLike = None, r
         report.notes = notes
         if bundle:
             report.failures.extend(verify_card(folder))
+            report.failures.extend(unlisted_members(folder))
         if rebuild:
             again = verify_rebuild(folder, roots, reindex)
             report.checked += again.checked

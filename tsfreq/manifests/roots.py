@@ -11,12 +11,12 @@ dataset, then the recorded root, then the bundled sample the partition was built
 
 from __future__ import annotations
 
-import json
 from collections.abc import Mapping
 from pathlib import Path
 
 from tsfreq.errors import InputError, OptionError
 from tsfreq.manifests.layout import timeline_rel
+from tsfreq.records import BuildRecord, read_record
 from tsfreq.storage import is_url
 
 RootsLike = Path | str | Mapping[str, Path | str] | None
@@ -54,11 +54,7 @@ def recorded_build(out: Path, dataset: str) -> dict[str, object] | None:
     path = Path(out) / timeline_rel(dataset) / "build.json"
     if not path.is_file():
         return None
-    try:
-        record = json.loads(path.read_text())
-    except ValueError as exc:
-        raise InputError(f"{path}: unreadable build record ({exc})") from None
-    return record if isinstance(record, dict) else None
+    return read_record(path, BuildRecord)
 
 
 def dataset_root(out: Path | None, dataset: str, root: RootsLike = None, what: str = "") -> Path:

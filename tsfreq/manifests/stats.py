@@ -21,7 +21,6 @@ re-hash it would cost more than the statistics themselves.
 from __future__ import annotations
 
 import contextlib
-import json
 import math
 import re
 from collections.abc import Iterator
@@ -45,6 +44,7 @@ from tsfreq.manifests.layout import (
     list_partitions,
 )
 from tsfreq.manifests.verify import load_release
+from tsfreq.records import SidecarRecord, read_record
 from tsfreq.schema import DROPPED, MANIFEST, TIMELINE
 from tsfreq.timeline import timeline_dir
 
@@ -101,7 +101,7 @@ def load_folder(out: Path) -> ManifestFolder:
     if failures:
         shown = "; ".join(failures[:5]) + (f"; and {len(failures) - 5} more" if len(failures) > 5 else "")
         raise VerifyError(f"{out}: {len(failures)} partition file check(s) failed: {shown} (run `tsfreq verify`)")
-    sidecars = {rel: json.loads((out / rel / SIDECAR_FILE).read_text()) for rel in listed}
+    sidecars = {rel: read_record(out / rel / SIDECAR_FILE, SidecarRecord) for rel in listed}
     return ManifestFolder(out, release, sidecars)
 
 
@@ -125,7 +125,11 @@ def check_partition_files(out: Path, release: dict[str, Any]) -> list[str]:
         if file_sha256(sidecar_path) != entry["files"].get(SIDECAR_FILE):
             failures.append(f"{rel}: _manifest.json differs from the sha256 in release.json")
             continue
-        sidecar = json.loads(sidecar_path.read_text())
+        try:
+            sidecar = read_record(sidecar_path, SidecarRecord)
+        except InputError as exc:
+            failures.append(f"{rel}: {exc}")
+            continue
         for name in PARQUET_FILES:
             path = folder / name
             if not path.is_file():

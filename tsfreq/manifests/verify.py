@@ -55,6 +55,15 @@ from tsfreq.manifests.layout import (
 from tsfreq.manifests.publish import JOURNAL_NAME, lock_holder, locked, recover
 from tsfreq.manifests.roots import RootsLike, dataset_root
 from tsfreq.manifests.sampling import canonical_hz
+from tsfreq.records import (
+    BuildRecord,
+    IndexRecord,
+    ReleaseRecord,
+    SidecarRecord,
+    check_record,
+    load_json,
+    read_record,
+)
 from tsfreq.timeline import timeline_dir
 
 BUNDLE_OMITS = ("timeline.parquet", "poses.parquet")
@@ -78,13 +87,7 @@ def load_release(out: Path) -> dict[str, Any]:
     path = out / RELEASE_FILE
     if not path.is_file():
         raise InputError(f"{path}: no release.json (is {out} a tsfreq manifest folder?)")
-    try:
-        release = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise InputError(f"{path}: not valid JSON ({exc})") from exc
-    if not isinstance(release, dict) or not isinstance(release.get("partitions", []), list):
-        raise InputError(f"{path}: not a tsfreq release record")
-    return release
+    return read_record(path, ReleaseRecord)
 
 
 def recover_before_reading(out: Path) -> list[str]:
@@ -118,10 +121,9 @@ def _check_partition(out: Path, rel: str, entry: dict[str, Any], release: dict[s
     if file_sha256(sidecar_path) != entry.get("files", {}).get(SIDECAR_FILE):
         fail(f"{SIDECAR_FILE} differs from the sha256 in release.json")
     try:
-        sidecar = json.loads(sidecar_path.read_text())
-        assert isinstance(sidecar, dict)
-    except (ValueError, AssertionError):
-        fail(f"{SIDECAR_FILE} is not a JSON object")
+        sidecar = read_record(sidecar_path, SidecarRecord, SIDECAR_FILE)
+    except InputError as exc:
+        fail(str(exc))
         return
     keys = parse_partition(rel).as_record()
     part = sidecar.get("partition", {})
@@ -171,12 +173,17 @@ def _check_partition(out: Path, rel: str, entry: dict[str, Any], release: dict[s
         by_reason = reason_counts(dropped)
         if by_reason != sidecar.get("dropped_by_reason"):
             fail(f"dropped_by_reason {sidecar.get('dropped_by_reason')} in the sidecar, the rows give {by_reason}")
-    contract = sidecar.get("contract", {})
+    contract = sidecar.get("contract") or {}
     if contract.get("name") != keys["model"]:
         fail(f"the sidecar's contract is {contract.get('name')!r}, the partition's model is {keys['model']!r}")
     options = sidecar.get("options")
     if options is None:  # a sidecar not written by build-manifest records no options to check
         options = {"dataset": keys["dataset"], "hz": [keys["hz"]], "val_hz": keys["hz"], "models": None}
+    try:
+        check_record(BuildRecord, options, f"{SIDECAR_FILE}: options")
+    except InputError as exc:
+        fail(str(exc))
+        return
     hz_options = [options.get("val_hz") or max(options.get("hz", ["0"]), key=float)] if keys["split"] == VAL \
         else options.get("hz", [])
     if options.get("dataset") != keys["dataset"] or keys["hz"] not in hz_options:
@@ -205,16 +212,16 @@ def _check_timeline(out: Path, name: str, meta: dict[str, Any], bundle: bool,
             fail(f"{file} sha256 does not match release.json")
     if "build.json" in files:
         try:
-            if json.loads((folder / "build.json").read_text()) != meta.get("build"):
+            if read_record(folder / "build.json", BuildRecord, "build.json") != meta.get("build"):
                 fail("build.json differs from the build options in release.json")
-        except (OSError, ValueError) as exc:
-            fail(f"build.json unreadable ({exc})")
+        except InputError as exc:
+            fail(str(exc))
     if "index.json" not in files:  # not written by `tsfreq index` / build-manifest: nothing to compare
         return
     try:
-        index = json.loads((folder / "index.json").read_text())
-    except (OSError, ValueError) as exc:
-        fail(f"index.json unreadable ({exc})")
+        index = read_record(folder / "index.json", IndexRecord, "index.json")
+    except InputError as exc:
+        fail(str(exc))
         return
     inputs = meta.get("inputs", {})
     if index.get("content_hash_version", 1) != HASH_VERSION:
@@ -303,8 +310,8 @@ def verify_hashes(out: Path, bundle: bool | None = None) -> VerifyReport:
             report.failures.append(f"{path}: listed in release.json but missing")
             continue
         _check_partition(out, path, entry, release, failer(path))
-        with contextlib.suppress(ValueError, AttributeError):
-            version = json.loads((out / path / SIDECAR_FILE).read_text()).get("tsfreq_version")
+        with contextlib.suppress(InputError, AttributeError):
+            version = load_json(out / path / SIDECAR_FILE).get("tsfreq_version")
             if version is not None:
                 versions.add(str(version))
     for name, meta in sorted(release.get("datasets", {}).items()):
@@ -353,19 +360,26 @@ def verify_rebuild(out: Path, roots: RootsLike = None, reindex: bool = False) ->
     report = VerifyReport()
     groups: dict[bytes, list[str]] = {}
     sidecars: dict[str, dict[str, Any]] = {}
+    on_disk = set(list_partitions(out))
     for entry in release.get("partitions", []):
         rel = entry["path"]
-        sidecars[rel] = json.loads((out / rel / SIDECAR_FILE).read_text())
-        groups.setdefault(canonical_json(sidecars[rel]["options"]), []).append(rel)
+        if rel not in on_disk:
+            raise InputError(f"{out / RELEASE_FILE}: partition {rel!r} is not in the folder; run `tsfreq verify`")
+        sidecars[rel] = read_record(out / rel / SIDECAR_FILE, SidecarRecord)
+        options = sidecars[rel].get("options")
+        check_record(BuildRecord, options, f"{out / rel / SIDECAR_FILE}: options")
+        if not isinstance(sidecars[rel].get("contract"), dict):
+            raise InputError(f"{out / rel / SIDECAR_FILE}: field contract: expected an object, got nothing")
+        groups.setdefault(canonical_json(options), []).append(rel)
     for key, rels in sorted(groups.items()):
         record = json.loads(key)
         dataset = record["dataset"]
         stored = timeline_dir(out, dataset)
         from_timeline = not reindex and (stored / "timeline.parquet").is_file()
         root = None
-        if record["source"] != "bundled-sample" and not from_timeline:
+        if record.get("source") != "bundled-sample" and not from_timeline:
             root = dataset_root(out, dataset, roots, what="verify --rebuild")
-        split_file = record["index"].get("split_file")
+        split_file = (record.get("index") or {}).get("split_file")
         if split_file:
             raise InputError(f"dataset={dataset} used a split file ({split_file}); rebuild it with build-manifest")
         with tempfile.TemporaryDirectory(prefix="tsfreq-rebuild-") as scratch:
