@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Annotated, Any, TypeVar
 
 from pydantic import AfterValidator as After
-from pydantic import BaseModel, ConfigDict, Field, StrictFloat, StrictInt, StrictStr, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, StrictInt, StrictStr, ValidationError
 
 from tsfreq.errors import InputError
 from tsfreq.paths import SAFE_NAME
@@ -45,7 +45,7 @@ def _finite(value: float) -> float:
 Sha256 = Annotated[StrictStr, Field(pattern=r"^[0-9a-f]{64}$")]
 SafeName = Annotated[StrictStr, Field(pattern=SAFE_NAME.pattern)]
 Count = Annotated[StrictInt, Field(ge=0)]
-Number = Annotated[StrictInt | StrictFloat, After(_finite)]
+Number = Annotated[float, After(_finite)]  # strict: ints pass, bools and strings do not
 Text = Annotated[StrictStr, Field(max_length=4096)]
 Json = Any  # free-form values (fingerprints, options): bounded by the reader's depth and size only
 

@@ -165,7 +165,7 @@ def register(app: typer.Typer) -> None:
                 changes["noise"] = noise
             if raster is not None or m_per_px is not None:
                 size = raster or options.raster.size
-                scale = m_per_px or options.raster.m_per_px * options.raster.size / size
+                scale = m_per_px if m_per_px is not None else options.raster.m_per_px * options.raster.size / size
                 changes["raster"] = RasterSpec(size=size, m_per_px=scale, ego_row=0.75 * size)
             if scenario_count is not None:
                 changes["synthetic_count"] = scenario_count

@@ -59,12 +59,24 @@ from __future__ import annotations
 
 import fnmatch
 import math
+import re
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
+
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    ConfigDict,
+    Field,
+    StrictInt,
+    StrictStr,
+    ValidationError,
+)
 
 from tsfreq.errors import InputError, OptionError
 from tsfreq.manifests.sampling import canonical_hz
+from tsfreq.records import describe_validation
 from tsfreq.storage import is_url
 from tsfreq.training.harness import registry
 
@@ -85,6 +97,66 @@ HORIZONS_S = (3.0, 5.0)
 METRIC_COLUMNS = tuple(
     f"{prefix}{kind}_{h:g}s" for prefix in ("", "min_") for h in HORIZONS_S for kind in ("ade", "fde")
 )
+
+
+def _finite(value: float) -> float:
+    if isinstance(value, bool) or not math.isfinite(value):
+        raise ValueError("a finite number")
+    return value
+
+
+_Real = Annotated[float, AfterValidator(_finite)]  # strict: an int is a number, a bool or a string is not
+_Positive = Annotated[_Real, Field(gt=0, le=1e9)]
+_NonNegative = Annotated[_Real, Field(ge=0, le=1e9)]
+_Count = Annotated[StrictInt, Field(ge=1, le=10_000_000)]
+_Zero = Annotated[StrictInt, Field(ge=0, le=10_000_000)]
+
+
+class _GroupSpec(BaseModel):
+    model_config = ConfigDict(extra="allow", strict=True)
+    match: Annotated[StrictStr, Field(min_length=1, max_length=256)]
+    lr_mult: _Positive = 1.0
+    weight_decay: _NonNegative | None = None
+
+
+class _ProtocolSpec(BaseModel):
+    """The types and bounds of the ``[protocol]`` table, checked before a :class:`TrainProtocol` is made.
+
+    Nothing is coerced: ``batch_size = 1.5`` or ``lr_mult = "abc"`` is refused by name, never
+    rounded or left to fail later; every number is finite (``epochs = inf`` is refused).
+    """
+
+    model_config = ConfigDict(extra="allow", strict=True)
+    optimizer: StrictStr = "adamw"
+    lr: _Positive = 1e-3
+    weight_decay: _NonNegative = 0.0
+    batch_size: _Count = 32
+    epochs: _Positive = 1.0
+    steps: _Count | None = None
+    grad_clip: _NonNegative = 0.0
+    num_workers: Annotated[StrictInt, Field(ge=0, le=256)] = 0
+    eval_batch_size: _Count = 64
+    accumulate: _Count = 1
+    effective_batch_size: _Count | None = None
+    param_groups: Annotated[list[_GroupSpec], Field(max_length=256)] = []
+    precision: StrictStr = "fp32"
+    lr_schedule: StrictStr = "constant"
+    warmup_steps: _Zero = 0
+    max_loss: _Positive = DEFAULT_MAX_LOSS
+    early_stopping: _Zero = 0
+    eval_every: _Zero = 0
+
+
+DEVICE_PATTERN = re.compile(r"^(cpu|auto|cuda(:\d{1,3})?)$")
+"""The devices a sweep runs on: ``cpu``, ``cuda``, ``cuda:N`` or ``auto`` (others, such as ``mps``, are refused)."""
+
+
+def _check_protocol(proto: dict[str, Any], source: Path) -> None:
+    try:
+        _ProtocolSpec.model_validate(proto)
+    except ValidationError as exc:
+        message = describe_validation(str(source), exc).replace(": field ", ": field protocol.", 1)
+        raise OptionError(message) from None
 
 
 @dataclass(frozen=True)
@@ -360,15 +432,22 @@ def parse_config(data: dict[str, Any], base: Path, source: Path | str = "config"
         models.append(ModelEntry(str(item["name"]), item.get("preset"), dict(params), str(item.get("label", "")),
                                  None if item.get("contract") is None else str(item["contract"])))
     hz = data.get("hz")
-    if not isinstance(hz, list) or not hz or not all(isinstance(h, int | float) and h > 0 for h in hz):
-        raise OptionError(f"{source}: hz must be a non-empty list of positive frequencies")
+    if (not isinstance(hz, list) or not hz or len(hz) > 256
+            or not all(isinstance(h, int | float) and not isinstance(h, bool) and math.isfinite(h) and h > 0
+                       for h in hz)):
+        raise OptionError(f"{source}: hz must be a non-empty list of at most 256 positive, finite frequencies")
     seeds = data.get("seeds", [0])
-    if not isinstance(seeds, list) or not seeds or not all(isinstance(s, int) for s in seeds):
-        raise OptionError(f"{source}: seeds must be a non-empty list of integers")
+    if (not isinstance(seeds, list) or not seeds or len(seeds) > 10_000
+            or not all(isinstance(s, int) and not isinstance(s, bool) and 0 <= s < 2**32 for s in seeds)):
+        raise OptionError(f"{source}: seeds must be a non-empty list of integers in [0, 2**32)")
+    device = data.get("device", "cpu")
+    if not isinstance(device, str) or not DEVICE_PATTERN.match(device):
+        raise OptionError(f"{source}: device: expected cpu, cuda, cuda:N or auto, got {device!r}")
     proto = data.get("protocol", {})
     if not isinstance(proto, dict):
         raise OptionError(f"{source}: protocol must be a table")
     _check_keys(proto, {f.name for f in fields(TrainProtocol)}, "protocol", source)
+    _check_protocol(proto, source)
     try:
         values: dict[str, Any] = {k: tuple(v) if k == "param_groups" else v for k, v in proto.items()}
         protocol = TrainProtocol(**values)

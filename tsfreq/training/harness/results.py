@@ -26,7 +26,8 @@ import pyarrow.parquet as pq
 import torch
 
 from tsfreq import __version__
-from tsfreq.io import canonical_json, write_parquet
+from tsfreq.errors import InputError
+from tsfreq.io import canonical_json, file_lock, write_parquet
 from tsfreq.manifests.sampling import canonical_hz
 from tsfreq.storage import exists as storage_exists
 from tsfreq.storage import is_url, local_file_for, read_bytes
@@ -87,17 +88,35 @@ RESULTS = pa.schema(
 """One row per finished run (``min_*`` columns are null for models without modes)."""
 
 
+REQUIRED_COLUMNS = ("dataset", "model", "schedule", "hz", "seed", "run_id")
+"""Columns without which a file is not a results file (row_key and the run identity need them)."""
+
+
+def _table(source: Any, path: Path | str) -> pa.Table:
+    """A results table read from ``source``, or a named InputError (truncated, not Parquet, foreign)."""
+    try:
+        table = pq.read_table(source)
+    except (pa.ArrowException, OSError) as exc:
+        raise InputError(f"{path}: not a readable results file ({exc}); move it away or pass another "
+                         "--results") from None
+    missing = [c for c in REQUIRED_COLUMNS if c not in table.column_names]
+    if missing:
+        raise InputError(f"{path}: not a tsfreq results file (no column(s) {missing}); move it away or pass "
+                         "another --results")
+    return table
+
+
 def read_results(path: Path) -> list[dict[str, Any]]:
-    """The rows of a results file (empty if it does not exist)."""
+    """The rows of a results file (empty if it does not exist); a broken or foreign file is an InputError."""
     if is_url(path):  # a results file in object storage (tsfreq.storage)
         if not storage_exists(path):
             return []
-        remote: list[dict[str, Any]] = pq.read_table(pa.BufferReader(read_bytes(path))).to_pylist()
+        remote: list[dict[str, Any]] = _table(pa.BufferReader(read_bytes(path)), path).to_pylist()
         return remote
     path = Path(path)
     if not path.is_file():
         return []
-    rows: list[dict[str, Any]] = pq.read_table(path).to_pylist()
+    rows: list[dict[str, Any]] = _table(path, path).to_pylist()
     return rows
 
 
@@ -108,12 +127,26 @@ def row_key(row: dict[str, Any]) -> tuple[Any, ...]:
 
 
 def write_results(path: Path, rows: list[dict[str, Any]]) -> None:
-    """Write ``rows`` atomically with the :data:`RESULTS` schema, sorted for a stable file."""
-    ordered = sorted(rows, key=lambda r: (r["dataset"], r["model"], str(r.get("contract")), r["schedule"], r["hz"],
-                                          r["seed"]))
-    table = pa.Table.from_pylist([{f.name: r.get(f.name) for f in RESULTS} for r in ordered], schema=RESULTS)
-    with local_file_for(path) as target:  # a URL: written locally, then uploaded in one PUT (old or new, never part)
-        write_parquet(Path(target), table)
+    """Merge ``rows`` into the results file, atomically, with the :data:`RESULTS` schema, sorted for a stable file.
+
+    A local file is read again and rewritten under an exclusive lock (:func:`tsfreq.io.file_lock`),
+    so two sweeps writing one file at once never lose a run: rows of ``rows`` replace the rows
+    on disk with the same :func:`row_key`, every other row on disk is kept. (A file in object
+    storage has no lock: there the last writer wins.)
+    """
+    def merged(on_disk: list[dict[str, Any]]) -> pa.Table:
+        by_key = {row_key(r): r for r in on_disk}
+        by_key.update((row_key(r), r) for r in rows)
+        ordered = sorted(by_key.values(), key=lambda r: (r["dataset"], r["model"], str(r.get("contract")),
+                                                          r["schedule"], r["hz"], r["seed"]))
+        return pa.Table.from_pylist([{f.name: r.get(f.name) for f in RESULTS} for r in ordered], schema=RESULTS)
+
+    if is_url(path):
+        with local_file_for(path) as target:  # written locally, then uploaded in one PUT (old or new, never part)
+            write_parquet(Path(target), merged(read_results(path)))
+        return
+    with file_lock(Path(path)):
+        write_parquet(Path(path), merged(read_results(Path(path))))
 
 
 def config_record(plan: RunPlan, protocol: TrainProtocol, device: torch.device) -> dict[str, Any]:

@@ -43,7 +43,7 @@ from tsfreq.errors import InputError, OptionError
 from tsfreq.io import canonical_json, file_sha256
 from tsfreq.manifests.sampling import build_frame_index, canonical_hz, sample_anchors
 from tsfreq.training.data.sharding import epoch_order
-from tsfreq.training.harness.config import ModelEntry, TrainProtocol
+from tsfreq.training.harness.config import DEVICE_PATTERN, ModelEntry, TrainProtocol
 from tsfreq.training.harness.loop import RunData
 from tsfreq.training.harness.sweep import RunPlan, SweepSummary, execute
 from tsfreq.training.toy.raster import CHANNELS, MapSegments, RasterSpec, RenderNoise, rasterise
@@ -51,6 +51,8 @@ from tsfreq.training.toy.scenario import Scenario, read_scenarios
 from tsfreq.training.toy.synthetic import MOVING_VEHICLES, VEHICLE, generate_shard
 
 TOY_HZ = (2.0, 4.0, 6.0, 7.0, 8.0, 9.0, 10.0)
+NATIVE_TOY_HZ = 10.0
+"""The scenarios' native rate (Waymo Motion: 0.1 s steps); no toy frequency may exceed it."""
 TOY_MODEL = "toy-bev"
 PAPER_BEST_HZ = {16: 7.0, 48: 9.0, 64: 10.0}
 """The paper's toy result: the best frequency per width."""
@@ -96,6 +98,43 @@ class ToyOptions:
             raise OptionError("toy: val_fraction must be in (0, 1) and holdout_fraction in [0, 1)")
         if self.raster.size < 16:
             raise OptionError(f"toy: raster size {self.raster.size} is below 16 pixels")
+        self._check_bounds()
+
+    def _check_bounds(self) -> None:
+        """Values that would fail later, be silently ignored or mislabel a run are refused here.
+
+        The scenarios are sampled at their native ~10 Hz (:data:`NATIVE_TOY_HZ`): a frequency
+        above it would be recorded as a run it is not, so it is refused.
+        """
+        def finite(value: float) -> bool:
+            return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
+
+        def whole(value: object) -> bool:
+            return isinstance(value, int) and not isinstance(value, bool)
+
+        for name, values in (("hz", self.hz), ("val_hz", (self.val_hz,)), ("holdout_hz", (self.holdout_hz,))):
+            bad = [v for v in values if not finite(v) or not 0 < v <= NATIVE_TOY_HZ]
+            if bad or not values:
+                raise OptionError(f"toy: {name} {bad or list(values)}: frequencies must be finite, positive and at "
+                                  f"most the scenarios' native {NATIVE_TOY_HZ:g} Hz")
+        if not self.widths or any(not whole(w) or not 1 <= w <= 4096 for w in self.widths):
+            raise OptionError(f"toy: widths {list(self.widths)} must be whole numbers in 1..4096")
+        if not self.seeds or any(not whole(s) or not 0 <= s < 2**32 for s in self.seeds):
+            raise OptionError(f"toy: seeds {list(self.seeds)} must be whole numbers in [0, 2**32)")
+        if not finite(self.noise) or self.noise < 0:
+            raise OptionError(f"toy: noise {self.noise} must be a finite number >= 0")
+        if not finite(self.raster.m_per_px) or self.raster.m_per_px <= 0:
+            raise OptionError(f"toy: m_per_px {self.raster.m_per_px} must be a finite number > 0")
+        if not finite(self.epochs) or self.epochs <= 0:
+            raise OptionError(f"toy: epochs {self.epochs} must be a finite number > 0")
+        if self.threads is not None and (not whole(self.threads) or not 1 <= self.threads <= 1024):
+            raise OptionError(f"toy: threads {self.threads} must be a whole number in 1..1024")
+        if not whole(self.synthetic_count) or not 1 <= self.synthetic_count <= 100_000:
+            raise OptionError(f"toy: synthetic_count {self.synthetic_count} must be a whole number in 1..100000")
+        if not whole(self.synthetic_agents) or self.synthetic_agents < 0:
+            raise OptionError(f"toy: synthetic_agents {self.synthetic_agents} must be a whole number >= 0")
+        if not DEVICE_PATTERN.match(str(self.device)):
+            raise OptionError(f"toy: device {self.device!r}: expected cpu, cuda, cuda:N or auto")
 
     def data_record(self) -> dict[str, Any]:
         """The options that decide the samples (not the model, protocol or sweep lists)."""
