@@ -245,15 +245,13 @@ class PaveAdapter(Adapter):
         refused: set[str] = set()
         image_dir = base / "images"
         image_rel = Path(os.path.relpath(image_dir, root)).as_posix()
-        if not os.path.lexists(image_dir):  # every frame would be skipped as image_file_missing: not a PAVE root
-            raise InputError(f"{image_dir}: no images/ folder beside {data_path.name}; a PAVE root holds both "
-                             "(is this the right root?)")
-        with os.scandir(confinement.folder(image_rel)) as entries:
-            for e in entries:
-                if e.is_file(follow_symlinks=False):
-                    images.add(f"images/{e.name}")
-                elif e.is_symlink() or not e.is_dir(follow_symlinks=False):
-                    refused.add(f"images/{e.name}")
+        if os.path.lexists(image_dir):  # absent: refused by read(), after data.json's own errors
+            with os.scandir(confinement.folder(image_rel)) as entries:
+                for e in entries:
+                    if e.is_file(follow_symlinks=False):
+                        images.add(f"images/{e.name}")
+                    elif e.is_symlink() or not e.is_dir(follow_symlinks=False):
+                        refused.add(f"images/{e.name}")
         if options.follow_symlinks:
             for uri in sorted(refused):
                 with contextlib.suppress(InputError):
@@ -269,7 +267,12 @@ class PaveAdapter(Adapter):
         return {"data.json": digest, "images": _listing_fingerprint(inputs.base, sorted(inputs.images))}
 
     def read(self, inputs: PaveInputs, options: IndexOptions, settings: Any, skip: Skips) -> Frames:
-        return _read(inputs, settings.gap_s, skip)
+        frames = _read(inputs, settings.gap_s, skip)  # data.json's record errors first, named
+        image_dir = inputs.base / "images"
+        if not os.path.lexists(image_dir):  # every camera would be skipped as image_file_missing: not a PAVE root
+            raise InputError(f"{image_dir}: no images/ folder beside {inputs.data_path.name}; a PAVE root holds "
+                             "both (is this the right root?)")
+        return frames
 
 
 def _file_digest(path: Path) -> dict[str, Any]:

@@ -195,7 +195,8 @@ def query_command(
     sql: Annotated[str, typer.Argument(help="One SELECT over manifests, dropped, timeline, partitions, stat_* views")],
     as_json: JsonOpt = False,
     csv: CsvOpt = None,
-    max_rows: Annotated[int, typer.Option("--max-rows", help="Rows shown in the table (JSON/CSV get all)")] = 100,
+    max_rows: Annotated[int, typer.Option("--max-rows", min=0, max=1_000_000,
+                                          help="Rows shown in the table (JSON/CSV get all)")] = 100,
     allow_files: Annotated[bool, typer.Option("--allow-files", help="Let the SQL read files outside OUT")] = False,
 ) -> None:
     """Run your own read-only SQL against the manifest views and print the result.

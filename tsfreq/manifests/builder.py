@@ -92,6 +92,12 @@ class LowYieldError(InputError):
     """``strict``: a partition kept no anchor, or the build kept under MIN_KEPT_SHARE (exit 2)."""
 
 
+MIN_HZ = 1e-3
+"""The lowest frequency a build takes (one anchor per 1000 s; below it a partition name loses digits)."""
+MAX_HZ = 1e4
+"""The highest (no camera comes close; a bound, so a typo cannot ask for billions of anchors)."""
+
+
 def parse_hz(text: str) -> list[float]:
     """``2,4,8``, ``7.5`` and the range form ``2,4,...,20`` (step from the first two)."""
     parts = [p.strip() for p in text.split(",") if p.strip()]
@@ -157,6 +163,15 @@ class BuildOptions:
         for hz in [*self.hz, *([self.val_hz] if self.val_hz is not None else [])]:
             if isinstance(hz, bool) or not isinstance(hz, (int, float)) or not math.isfinite(hz) or hz <= 0:
                 raise OptionError(f"--hz/--val-hz: {hz!r} is not a positive finite frequency")
+            if not MIN_HZ <= hz <= MAX_HZ:
+                raise OptionError(f"--hz/--val-hz: {hz!r} is outside {MIN_HZ:g}..{MAX_HZ:g} Hz (a partition name "
+                                  "spells a frequency with at most 6 decimals)")
+        spelled: dict[str, float] = {}
+        for hz in self.hz:  # two frequencies one partition name stands for would overwrite each other
+            other = spelled.setdefault(canonical_hz(hz), hz)
+            if other != hz:
+                raise OptionError(f"--hz: {other!r} and {hz!r} name the same partition (hz={canonical_hz(hz)}); "
+                                  "give frequencies that differ in the first 6 decimals")
         checks = (
             ("--phase", self.phase_s, math.isfinite(self.phase_s) and self.phase_s >= 0),
             ("--tolerance", self.tolerance_factor, math.isfinite(self.tolerance_factor) and self.tolerance_factor > 0),

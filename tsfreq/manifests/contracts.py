@@ -33,6 +33,8 @@ from tsfreq.schema import CAMERA_ROLES, EGO_STATE_COLUMNS, TRAJECTORY_FIELDS
 MAX_STEPS = 1_000
 """Most history or future steps a contract may ask for (a 1,000-step 10 Hz window is 100 s)."""
 MAX_CONTEXT_OFFSETS = 64
+MAX_SPAN_S = 3600.0
+"""The farthest a contract may look back or ahead (offsets, history and future spans): an hour."""
 """Most context-frame offsets a contract may ask for."""
 POINT_FIELDS = TRAJECTORY_FIELDS[1:]
 """Trajectory fields a contract can consume (``dt_s`` is the grid itself, always finite)."""
@@ -132,6 +134,13 @@ def _build(name: str, spec: dict[str, Any]) -> Contract:
             raise ContractError(f"contract {name!r}: {key} = {values[key]} must be between 1 and {MAX_STEPS}")
     if values["history_step_s"] <= 0 or values["future_step_s"] <= 0:
         raise ContractError(f"contract {name!r}: step sizes must be positive")
+    far = [o for o in offsets if isinstance(o, bool) or abs(o) > MAX_SPAN_S]
+    if far:
+        raise ContractError(f"contract {name!r}: context_offsets_s {far} reach beyond {MAX_SPAN_S:g} s")
+    for key, steps in (("history_step_s", "history_steps"), ("future_step_s", "future_steps")):
+        if values[key] * values[steps] > MAX_SPAN_S:
+            raise ContractError(f"contract {name!r}: {steps} x {key} = {values[key] * values[steps]:g} s, more than "
+                                f"{MAX_SPAN_S:g} s")
     return Contract(
         name=name,
         description=values["description"],
