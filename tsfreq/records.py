@@ -174,6 +174,20 @@ class LockRecord(Record):
     argv: list[StrictStr] = []
 
 
+class CodebookHeader(Record):
+    """The JSON header of a trajectory codebook (``tsfreq.codebook`` in its Parquet metadata)."""
+
+    format: Text
+    tokens: Count
+    content_hash: Sha256
+    future_step_s: Number
+    sub_step_s: Number
+    box_m: Annotated[list[Number], Field(min_length=2, max_length=2)]
+    tokens_requested: Count | None = None
+    mode: Text | None = None
+    options: dict[str, Json] = {}
+
+
 # --------------------------------------------------------------------------- reading
 
 

@@ -39,7 +39,6 @@ over the token poses and the options that define them; :func:`load` checks it.
 from __future__ import annotations
 
 import hashlib
-import json
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -52,6 +51,7 @@ import pyarrow.parquet as pq
 
 from tsfreq.errors import InputError, OptionError
 from tsfreq.io import canonical_json, write_parquet
+from tsfreq.records import CodebookHeader, SidecarRecord, check_record, load_json, read_record
 
 FORMAT = "tsfreq-action-codebook/1"
 BOX_LENGTH_M = 4.8
@@ -281,13 +281,17 @@ def load(path: Path | str, expected_hash: str | None = None) -> Codebook:
     if meta is None:
         raise CodebookError(f"{path}: no tsfreq codebook header in the Parquet metadata")
     try:
-        header = json.loads(meta)
-    except (ValueError, UnicodeDecodeError) as exc:
-        raise CodebookError(f"{path}: the codebook header is not JSON ({exc})") from None
+        header = load_json(meta, f"{path}: the codebook header", max_bytes=1 << 20)
+    except InputError as exc:  # bounded: not JSON, too large or nested too deep
+        raise CodebookError(str(exc).replace("not valid JSON", "is not JSON")) from None
     if not isinstance(header, dict):
         raise CodebookError(f"{path}: the codebook header is a JSON {type(header).__name__}, not an object")
     if header.get("format") != FORMAT:
         raise CodebookError(f"{path}: format {header.get('format')!r}, expected {FORMAT!r}")
+    try:
+        check_record(CodebookHeader, header, f"{path}: codebook header")
+    except InputError as exc:
+        raise CodebookError(str(exc)) from None
     poses = _read_poses(path, table)
     _check_header(path, header, len(poses))
     actual = content_hash(poses)
@@ -537,10 +541,10 @@ def _sidecar(partition: Path) -> dict[str, Any]:
     from tsfreq.manifests.layout import SIDECAR_FILE
 
     try:
-        value = json.loads((partition / SIDECAR_FILE).read_text())
-    except (OSError, ValueError):
+        value = read_record(partition / SIDECAR_FILE, SidecarRecord)
+    except InputError:
         return {}
-    return value if isinstance(value, dict) else {}
+    return value
 
 
 def _partition_info(partition: Path) -> dict[str, Any]:
