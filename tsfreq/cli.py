@@ -20,6 +20,9 @@ from rich.table import Table
 from tsfreq import __version__
 from tsfreq.commands.process import _exit_status, guarded_entry, pyarrow_without_pandas, run_process
 from tsfreq.commands.shell import (
+    ExecutorOpt,
+    JsonOpt,
+    QuietOpt,
     build_progress,
     check_out_folder,
     console,
@@ -29,6 +32,7 @@ from tsfreq.commands.shell import (
     progress_enabled,
     run_guarded,
 )
+from tsfreq.manifests import DEFAULT_CHUNK_FRAMES
 
 __all__ = ["_exit_status", "app", "main", "pyarrow_without_pandas", "run"]
 
@@ -102,17 +106,12 @@ OptionOpt = Annotated[
     typer.Option("--option", "-o", help="Adapter option KEY=VALUE (e.g. nuScenes version=mini, command_horizon_s=3)"),
 ]
 CrcOpt = Annotated[str | None, typer.Option("--crc", help="Waymo: header (default; never reads JPEGs) or full")]
-JsonOpt = Annotated[bool, typer.Option("--json", help="Print machine-readable JSON")]
 OutOpt = Annotated[Path, typer.Option("--out", help="Output folder (default ./tsfreq-out)")]
 DEFAULT_OUT = Path("tsfreq-out")
 """Never the checkout's ``manifests/`` folder, which holds the committed golden cards."""
-QuietOpt = Annotated[bool, typer.Option("--quiet", "-q", help="No progress display")]
 WideOpt = Annotated[bool, typer.Option("--wide", help="All columns (the default view fits 80 columns)")]
 FollowSymlinksOpt = Annotated[
     bool, typer.Option("--follow-symlinks", help="Allow symbolic links below the root that stay inside it")
-]
-ExecutorOpt = Annotated[
-    str, typer.Option("--executor", help="local (default) or ray: shards/chunks as Ray tasks (RAY_ADDRESS, else a local Ray)")
 ]
 RayCpusOpt = Annotated[
     int | None, typer.Option("--ray-cpus", help="CPUs of a local Ray started for --executor ray (default: all)")
@@ -220,7 +219,7 @@ def build_manifest(
     clean: Annotated[bool, typer.Option("--clean", help="Remove this dataset's partitions the build does not produce")] = False,
     executor: ExecutorOpt = "local",
     ray_cpus: RayCpusOpt = None,
-    chunk_frames: Annotated[int, typer.Option("--chunk-frames", help="Frames per whole-scene chunk (one Ray task each): bounds the build's memory; never changes the output")] = 16_384,  # = builder.DEFAULT_CHUNK_FRAMES (checked by a test; not imported at start-up)
+    chunk_frames: Annotated[int, typer.Option("--chunk-frames", help="Frames per whole-scene chunk (one Ray task each): bounds the build's memory; never changes the output")] = DEFAULT_CHUNK_FRAMES,
     quiet: QuietOpt = False,
     wide: WideOpt = False,
     as_json: JsonOpt = False,

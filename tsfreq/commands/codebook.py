@@ -9,6 +9,8 @@ from typing import Annotated, Any
 
 import typer
 
+from tsfreq.commands.shell import JsonOpt
+
 
 def build_codebook(manifests: list[Path], to: Path, tokens: int, seed: int, iterations: int, hz: str,
                    max_primitives: int) -> dict[str, Any]:
@@ -58,7 +60,7 @@ def register(app: typer.Typer) -> None:
         hz: Annotated[str, typer.Option("--hz", help="'max': each dataset's densest train partition; 'all'")] = "max",
         max_primitives: Annotated[int, typer.Option("--max-primitives", help="Fit on a seeded subsample "
                                                                              "beyond this")] = 200_000,
-        as_json: Annotated[bool, typer.Option("--json", help="Print machine-readable JSON")] = False,
+        as_json: JsonOpt = False,
     ) -> None:
         """Cluster 0.5 s motion primitives of the train futures into action tokens."""
         from tsfreq.commands.shell import emit_json, out_console, run_guarded
@@ -81,7 +83,7 @@ def register(app: typer.Typer) -> None:
         manifests: Annotated[list[Path], typer.Argument(help="Manifest folders (or autovla partitions)")],
         split: Annotated[str, typer.Option("--split", help="Partitions of this split")] = "val",
         hz: Annotated[str, typer.Option("--hz", help="'max' (per dataset) or 'all'")] = "max",
-        as_json: Annotated[bool, typer.Option("--json", help="Print machine-readable JSON")] = False,
+        as_json: JsonOpt = False,
     ) -> None:
         """Encode then decode every future: reconstruction ADE/FDE at 3 s and 5 s per dataset."""
         from rich.table import Table

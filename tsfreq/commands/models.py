@@ -6,6 +6,8 @@ from typing import Annotated, Any
 
 import typer
 
+from tsfreq.commands.shell import JsonOpt
+
 
 def model_rows(preset: str | None = None) -> list[dict[str, Any]]:
     """One row per (model, preset): contract, parameter count, and the study's figure where there is one.
@@ -42,7 +44,7 @@ def register(app: typer.Typer) -> None:
     @app.command("models")
     def models(
         preset: Annotated[str | None, typer.Option("--preset", help="Only this preset (e.g. study, cpu)")] = None,
-        as_json: Annotated[bool, typer.Option("--json", help="Print machine-readable JSON")] = False,
+        as_json: JsonOpt = False,
         wide: Annotated[bool, typer.Option("--wide", help="Also each model's contract, options and description")] = False,
     ) -> None:
         """List the registered models with each preset's parameter count (and the study's figure)."""

@@ -16,7 +16,7 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Annotated, Any, TypeVar
 
 import typer
 from rich.console import Console
@@ -30,6 +30,15 @@ out_console = Console()
 """Results for people: standard output."""
 
 T = TypeVar("T")
+
+# --------------------------------------------------------------------------- options every command shares
+# Declared once here; cli.py and the command groups use these (tests/test_cli_feedback.py checks --json).
+
+JsonOpt = Annotated[bool, typer.Option("--json", help="Print machine-readable JSON (nothing else on stdout)")]
+QuietOpt = Annotated[bool, typer.Option("--quiet", "-q", help="No progress display")]
+ExecutorOpt = Annotated[str, typer.Option(
+    "--executor", help="local (default) or ray: the work as Ray tasks (RAY_ADDRESS, else a local Ray); "
+    "sweep: local runs data-parallel under torchrun")]
 
 OPTIONAL_EXTRAS: dict[str, str] = {
     "torch": "train",

@@ -17,8 +17,9 @@ import pyarrow as pa
 import typer
 from rich.table import Table
 
+from tsfreq.commands.shell import JsonOpt
+
 OutArg = Annotated[Path, typer.Argument(help="Manifest folder (or a release bundle .tar.gz)")]
-JsonOpt = Annotated[bool, typer.Option("--json", help="Print machine-readable JSON")]
 CsvOpt = Annotated[Path | None, typer.Option("--csv", help="Also write the table to this CSV file")]
 
 

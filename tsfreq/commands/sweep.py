@@ -8,7 +8,7 @@ from typing import Annotated, Any
 
 import typer
 
-JsonOpt = Annotated[bool, typer.Option("--json", help="Print machine-readable JSON (nothing else on stdout)")]
+from tsfreq.commands.shell import ExecutorOpt, JsonOpt, QuietOpt
 
 
 def _floats(text: str) -> tuple[float, ...]:
@@ -58,12 +58,10 @@ def register(app: typer.Typer) -> None:
     @app.command()
     def sweep(
         config: Annotated[Path, typer.Argument(help="Sweep config TOML (see tsfreq.training.harness.config)")],
-        quiet: Annotated[bool, typer.Option("--quiet", help="No progress bars")] = False,
+        quiet: QuietOpt = False,
         rerun_diverged: Annotated[bool, typer.Option(
             "--rerun-diverged", help="Run again the runs a previous call marked diverged")] = False,
-        executor: Annotated[str, typer.Option(
-            "--executor", help="local (default; data-parallel under torchrun) or ray: one Ray task per run "
-                               "(needs the 'scale' extra; RAY_ADDRESS or a local Ray)")] = "local",
+        executor: ExecutorOpt = "local",
         cpus_per_run: Annotated[float | None, typer.Option(
             "--cpus-per-run", help="Ray: CPUs each run requests (default: the config's threads, else 1)")] = None,
         gpus_per_run: Annotated[float | None, typer.Option(
@@ -141,7 +139,7 @@ def register(app: typer.Typer) -> None:
         lr: Annotated[float | None, typer.Option("--lr", help="Peak learning rate (default 5e-3)")] = None,
         threads: Annotated[int | None, typer.Option("--threads", help="torch threads (default 1)")] = None,
         device: Annotated[str, typer.Option("--device", help="cpu, cuda or auto")] = "cpu",
-        quiet: Annotated[bool, typer.Option("--quiet", help="No progress bars")] = False,
+        quiet: QuietOpt = False,
         as_json: JsonOpt = False,
     ) -> None:
         """The toy capacity study: noisy BEV, widths x frequencies x seeds, through the sweep harness."""

@@ -7,6 +7,8 @@ from typing import Annotated, Any
 
 import typer
 
+from tsfreq.commands.shell import JsonOpt
+
 
 def register(app: typer.Typer) -> None:
     """Add the ``export`` command group to ``app``."""
@@ -19,7 +21,7 @@ def register(app: typer.Typer) -> None:
         template: Annotated[Path | None, typer.Option("--template", help="TOML prompt template")] = None,
         root: Annotated[list[str] | None, typer.Option(
             "--root", help="DATASET=DIR (repeatable) or DIR: relocate dataset roots (default: the recorded ones)")] = None,
-        as_json: Annotated[bool, typer.Option("--json", help="Print machine-readable JSON")] = False,
+        as_json: JsonOpt = False,
     ) -> None:
         """One JSON per sample in the AutoVLA input contract, plus a chat-message form."""
         from tsfreq.commands.shell import emit_json, out_console, run_guarded

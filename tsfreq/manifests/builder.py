@@ -37,6 +37,7 @@ from tsfreq.errors import InputError, OptionError
 from tsfreq.executors import ExecutorSpec, current_executor, open_executor
 from tsfreq.hashing import HASH_VERSION, content_hash_parquet
 from tsfreq.io import PartitionWriter, atomic_write_json, close_writers, file_sha256, output_errors
+from tsfreq.manifests import DEFAULT_CHUNK_FRAMES  # declared once, where the CLI reads it without this module
 from tsfreq.manifests.assemble import assemble
 from tsfreq.manifests.contracts import Contract, resolve_contracts
 from tsfreq.manifests.layout import (
@@ -78,8 +79,6 @@ MAX_PHASES = 64
 """Most phase-shifted replicas (``phases``) of one build."""
 MAX_PARTITIONS = 2_048
 """Most partitions one build may write (each holds two open Parquet writers while building)."""
-DEFAULT_CHUNK_FRAMES = 16_384
-"""Frames per whole-scene chunk (about one timeline row group): a build's memory is bounded by a chunk."""
 MAX_CHUNK_FRAMES = 10_000_000
 """Largest ``--chunk-frames``."""
 MIN_KEPT_SHARE = 0.05
