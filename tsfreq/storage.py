@@ -54,6 +54,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from tsfreq import faults
 from tsfreq.errors import InjectedFault, InputError, OutputError, StorageError
 from tsfreq.io import file_sha256, pid_alive, temp_prefix
 from tsfreq.paths import check_out_rel
@@ -71,7 +72,7 @@ UPLOAD_PREFIX = ".tsfreq-upload-"
 """Staging prefix of one upload: ``OUT/.tsfreq-upload-<token>/<relative path>``."""
 REMOTE_READAHEAD = 256 * 1024
 """Smallest read window for a remote shard at indexing time: one request costs milliseconds."""
-FAULT_ENV = "TSFREQ_STORAGE_FAULT"
+FAULT_ENV = faults.FAULT_ENV  # the one fault-injection hook (tsfreq.faults): steps "staged", "copied"
 """Tests only: the upload step at which :func:`remote_out` raises (``staged``, ``copied``)."""
 RELEASE_FILE = "release.json"
 SIDECAR_FILE = "_manifest.json"
@@ -491,8 +492,7 @@ def _refuse_unfinished(fs: Any, root: str, url: str) -> None:
 
 
 def _fault(step: str) -> None:
-    if os.environ.get(FAULT_ENV) == step:
-        raise InjectedFault(f"injected storage fault at {step!r}")
+    faults.raise_at(step)
 
 
 def _copy_order(rel: str) -> tuple[int, str]:

@@ -32,7 +32,6 @@ import json
 import os
 import re
 import shutil
-import signal
 import socket
 import sys
 import tempfile
@@ -41,6 +40,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from tsfreq import faults
 from tsfreq.errors import InputError, OutputError
 from tsfreq.io import atomic_write_json, dir_mode, file_mode, output_errors, pid_alive
 from tsfreq.paths import check_out_rel, inside_out
@@ -50,16 +50,15 @@ LOCK_NAME = ".tsfreq.lock"
 JOURNAL_NAME = ".tsfreq-publish.json"
 STAGING_PREFIX = ".tsfreq-staging-"
 ASIDE_PREFIX = ".tsfreq-aside-"
-FAULT_ENV = "TSFREQ_FAULT_INJECT"
+FAULT_ENV = faults.FAULT_ENV  # the one fault-injection hook (tsfreq.faults)
 _TEMP_FOLDER = re.compile(r"^\.tsfreq-(?:staging|aside)-[A-Za-z0-9_]{1,64}$")
 """The names :func:`tempfile.mkdtemp` gives the stage and aside folders: a journal naming anything else is refused."""
 MAX_JOURNAL_ITEMS = 100_000
 
 
 def fault_point(step: str) -> None:
-    """SIGKILL this process if ``TSFREQ_FAULT_INJECT`` names ``step`` (fault tests only)."""
-    if os.environ.get(FAULT_ENV) == step:
-        os.kill(os.getpid(), signal.SIGKILL)
+    """SIGKILL this process if ``TSFREQ_FAULT_INJECT`` names ``step`` (fault tests only; :mod:`tsfreq.faults`)."""
+    faults.kill_at(step)
 
 
 # --------------------------------------------------------------------------- lock
