@@ -146,3 +146,39 @@ def test_verify_of_an_unusable_url_is_a_named_storage_error(tmp_path: Path) -> N
     result = tsfreq(tmp_path, "verify", "dir:///x")
     assert result.returncode == 2, result.stderr
     assert "cannot open the storage" in " ".join(result.stderr.split())
+
+
+def _can_mount() -> bool:
+    import shutil
+
+    if os.geteuid() != 0 or shutil.which("mount") is None:
+        return False
+    probe = tmp = Path(os.environ.get("TMPDIR", "/tmp")) / f"tsfreq-mount-probe-ep-{os.getpid()}"
+    tmp.mkdir(exist_ok=True)
+    try:
+        ok = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(probe)],
+                            capture_output=True).returncode == 0
+        if ok:
+            subprocess.run(["umount", str(probe)], check=True)
+        return ok
+    finally:
+        probe.rmdir()
+
+
+@pytest.mark.skipif(not _can_mount(), reason="needs root and tmpfs mounts")
+@pytest.mark.parametrize("options", ["size=64k", "ro,size=1m"])
+def test_index_and_sample_data_on_a_full_or_read_only_disk_are_one_named_line(tmp_path: Path, options: str) -> None:
+    mount = tmp_path / "fs"
+    mount.mkdir()
+    subprocess.run(["mount", "-t", "tmpfs", "-o", options, "tmpfs", str(mount)], check=True)
+    try:
+        for argv in (["index", "-d", "pave", "--out", str(mount / "out"), "--quiet"],
+                     ["sample-data", "-d", "pave", "--out", str(mount / "sample")]):
+            result = tsfreq(tmp_path, *argv)
+            assert result.returncode == 2, result.stderr
+            text = " ".join(result.stderr.split())
+            assert ("no space left" in text or "read-only" in text), text
+            assert "Traceback" not in result.stderr and "internal error" not in text
+        assert not [p for p in mount.rglob("*") if p.is_file() and not p.name.startswith(".tsfreq")]
+    finally:
+        subprocess.run(["umount", "-l", str(mount)], check=True)
