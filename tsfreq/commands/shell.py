@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Any, TypeVar
 
+import click
 import typer
 from rich.console import Console
 from rich.markup import escape
@@ -88,8 +89,8 @@ def run_guarded(fn: Callable[[], T]) -> T:
     except TsfreqError as exc:
         error_line(str(exc))
         raise typer.Exit(exc.exit_code) from None
-    except InjectedFault:  # a test's simulated crash: it must look like one
-        raise
+    except (InjectedFault, click.exceptions.Exit, click.exceptions.ClickException, click.exceptions.Abort):
+        raise  # a test's simulated crash must look like one; click's own exits and usage errors are click's
     except ModuleNotFoundError as exc:
         advice = missing_extra(exc)
         if advice is None:
