@@ -8,7 +8,6 @@ themselves from ``tsfreq.commands.<name>`` modules (see :data:`COMMAND_MODULES`)
 
 from __future__ import annotations
 
-import contextlib
 import importlib
 import sys
 from contextlib import nullcontext
@@ -19,19 +18,24 @@ import typer
 from rich.table import Table
 
 from tsfreq import __version__
+from tsfreq.commands.process import _exit_status, guarded_entry, pyarrow_without_pandas, run_process
 from tsfreq.commands.shell import (
+    ExecutorOpt,
+    JsonOpt,
+    QuietOpt,
     build_progress,
     check_out_folder,
     console,
     emit_json,
-    error_line,
-    missing_extra,
     out_console,
     parse_hz_text,
     progress_enabled,
     run_guarded,
 )
 from tsfreq.commands.typer_tweaks import install as _install_typer_tweaks
+from tsfreq.manifests import DEFAULT_CHUNK_FRAMES
+
+__all__ = ["_exit_status", "app", "main", "pyarrow_without_pandas", "run"]
 
 _install_typer_tweaks()  # plain values without pydantic (start-up time), list types in help: commands.typer_tweaks
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="Temporal sampling frequency for E2E driving data.")
@@ -104,17 +108,12 @@ OptionOpt = Annotated[
     typer.Option("--option", "-o", help="Adapter option KEY=VALUE (e.g. nuScenes version=mini, command_horizon_s=3)"),
 ]
 CrcOpt = Annotated[str | None, typer.Option("--crc", help="Waymo: header (default; never reads JPEGs) or full")]
-JsonOpt = Annotated[bool, typer.Option("--json", help="Print machine-readable JSON")]
 OutOpt = Annotated[Path, typer.Option("--out", help="Output folder (default ./tsfreq-out)")]
 DEFAULT_OUT = Path("tsfreq-out")
 """Never the checkout's ``manifests/`` folder, which holds the committed golden cards."""
-QuietOpt = Annotated[bool, typer.Option("--quiet", "-q", help="No progress display")]
 WideOpt = Annotated[bool, typer.Option("--wide", help="All columns (the default view fits 80 columns)")]
 FollowSymlinksOpt = Annotated[
     bool, typer.Option("--follow-symlinks", help="Allow symbolic links below the root that stay inside it")
-]
-ExecutorOpt = Annotated[
-    str, typer.Option("--executor", help="local (default) or ray: shards/chunks as Ray tasks (RAY_ADDRESS, else a local Ray)")
 ]
 RayCpusOpt = Annotated[
     int | None, typer.Option("--ray-cpus", help="CPUs of a local Ray started for --executor ray (default: all)")
@@ -159,16 +158,13 @@ def index(
 ) -> None:
     """Read a native dataset into OUT/timeline/dataset=<d>/ (timeline, poses, index.json)."""
 
-    def work() -> dict[str, Any]:
+    def work() -> Any:
         from tsfreq import storage
         from tsfreq.adapters import index_dataset
         from tsfreq.adapters.base import index_progress
         from tsfreq.executors import open_executor
-        from tsfreq.io import replace_dir, staging_dir
-        from tsfreq.manifests.builder import index_record_options
-        from tsfreq.manifests.publish import locked
+        from tsfreq.manifests.indexing import index_into
         from tsfreq.sample_data import bundled_root
-        from tsfreq.timeline import timeline_dir, write_index
 
         check_out_folder(out)
         options = _index_options(split_file, val_fraction, workers, on_corrupt, gap_s, crc, option)
@@ -180,13 +176,15 @@ def index(
                 open_executor(spec), _executor_chatter_to_stderr(spec):
             result = index_dataset(dataset, dataset_root, options)
         # a URL OUT: written in a local work folder, then uploaded; the same lock as build-manifest's
-        with storage.writable_out(out, "index", [dataset]) as target, locked(target.folder), \
-                staging_dir(target.folder) as stage:
-            record = write_index(result, stage / "timeline", index_record_options(options))
-            replace_dir(stage / "timeline", timeline_dir(target.folder, dataset))
-        return record
+        with storage.writable_out(out, "index", [dataset]) as target:
+            report = index_into(target.folder, result, options)
+            report.notes[:0] = target.notes
+        return report
 
-    record = run_guarded(work)
+    report = run_guarded(work)
+    for note in report.notes:
+        console.print(f"[bold]note:[/] {note}", highlight=False, soft_wrap=True)
+    record = report.record
     if as_json:
         emit_json(record)
         return
@@ -223,7 +221,7 @@ def build_manifest(
     clean: Annotated[bool, typer.Option("--clean", help="Remove this dataset's partitions the build does not produce")] = False,
     executor: ExecutorOpt = "local",
     ray_cpus: RayCpusOpt = None,
-    chunk_frames: Annotated[int, typer.Option("--chunk-frames", help="Frames per whole-scene chunk (one Ray task each): bounds the build's memory; never changes the output")] = 16_384,  # = builder.DEFAULT_CHUNK_FRAMES (checked by a test; not imported at start-up)
+    chunk_frames: Annotated[int, typer.Option("--chunk-frames", help="Frames per whole-scene chunk (one Ray task each): bounds the build's memory; never changes the output")] = DEFAULT_CHUNK_FRAMES,
     quiet: QuietOpt = False,
     wide: WideOpt = False,
     as_json: JsonOpt = False,
@@ -430,139 +428,11 @@ def _register_optional_commands() -> None:
 _register_optional_commands()
 
 
-def run() -> None:
-    """The console script (``tsfreq``, ``python -m tsfreq``): :func:`main` in a process of its own.
-
-    Two things only a process that is wholly the command may do, each worth 0.1-0.4 s a command
-    (measured on the 2-core VM):
-
-    - pyarrow imports pandas, where it is installed, the first time it builds an array from
-      NumPy (to check whether it was handed a pandas object): 0.25-0.4 s. No command hands
-      pyarrow pandas objects, so pyarrow is let decide once, with pandas hidden, that there is
-      none (``pyarrow_without_pandas``), right after pyarrow is first imported (a command
-      that never reads Arrow data, ``--help`` or ``--version``, never imports pyarrow).
-      pandas itself stays importable.
-    - after a command that returned normally (with any exit status), the process exits without
-      the interpreter's teardown of every module and object (0.1-0.3 s after indexing
-      trainval): ``atexit`` handlers run and the output streams (Python's and C's) are flushed
-      first, and the fast exit is taken only when no other thread is alive; a traceback exits
-      the ordinary way. Output that cannot be written (a full disk, a closed pipe) is an error
-      and exit status 120, as at Python's own exit.
-    """
-    _when_pyarrow_loads(pyarrow_without_pandas)
-    try:
-        main()
-    except SystemExit as exc:
-        code = exc.code
-    else:
-        code = 0
-    _fast_exit(_exit_status(code))
-
-
-def _exit_status(code: object) -> int:
-    """The process status for ``sys.exit(code)``, as Python computes it (None 0, an int its low byte,
-    anything else printed to stderr and 1)."""
-    if code is None:
-        return 0
-    if isinstance(code, int):
-        return code & 0xFF
-    with contextlib.suppress(OSError, ValueError):
-        print(code, file=sys.stderr)
-    return 1
-
-
-def pyarrow_without_pandas() -> None:
-    """Have pyarrow's pandas check run now with pandas hidden, so it never imports pandas later.
-
-    Only for a process that is wholly a tsfreq command (see :func:`run`). Afterwards pyarrow
-    takes a pandas object handed to ``pa.array`` for a plain sequence (NaN stays NaN rather
-    than null, a categorical becomes strings; tests/test_entry_point.py pins this);
-    ``to_pandas``, ``Table.from_pandas``, Polars' and DuckDB's pandas conversions still work.
-    """
-    if "pandas" in sys.modules:
-        return
-    import pyarrow as pa
-
-    class HidePandas:
-        @staticmethod
-        def find_spec(name: str, path: Any = None, target: Any = None) -> None:
-            if name == "pandas" or name.startswith("pandas."):
-                raise ModuleNotFoundError("hidden while pyarrow checks for it", name=name)
-
-    finder = HidePandas()
-    sys.meta_path.insert(0, finder)
-    try:
-        pa.array([0])  # the first array built runs pyarrow's one-time pandas check
-    finally:
-        sys.meta_path.remove(finder)
-
-
-class _AfterImport:
-    """A meta-path finder that runs ``hook`` once, right after ``name`` is first imported, then leaves."""
-
-    def __init__(self, name: str, hook: Any) -> None:
-        self.name, self.hook = name, hook
-
-    def find_spec(self, name: str, path: Any = None, target: Any = None) -> Any:
-        if name != self.name:
-            return None
-        import importlib.util
-
-        sys.meta_path.remove(self)
-        spec = importlib.util.find_spec(name)
-        loader = getattr(spec, "loader", None)
-        if loader is None or not hasattr(loader, "exec_module"):
-            return spec
-        exec_module, hook = loader.exec_module, self.hook
-
-        def exec_then_hook(module: Any) -> None:
-            exec_module(module)
-            hook()
-
-        loader.exec_module = exec_then_hook
-        return spec
-
-
-def _when_pyarrow_loads(hook: Any) -> None:
-    """``hook()`` now if pyarrow is imported already, else right after its first import."""
-    if "pyarrow" in sys.modules:
-        hook()
-    else:
-        sys.meta_path.insert(0, _AfterImport("pyarrow", hook))
-
-
-def _fast_exit(code: int) -> None:
-    import atexit
-    import os
-    import threading
-
-    if threading.active_count() > 1:  # a thread still running: let the interpreter join it
-        sys.exit(code)
-    atexit._run_exitfuncs()
-    lost = False
-    for stream in (sys.stdout, sys.stderr):
-        try:
-            stream.flush()
-        except (OSError, ValueError):  # a full disk, a closed pipe: the output is lost
-            lost = lost or stream is sys.stdout
-    with contextlib.suppress(OSError, AttributeError, TypeError):  # no C library by that name (Windows)
-        import ctypes
-
-        ctypes.CDLL(None).fflush(None)  # C stdio buffers of extension modules
-    if lost:
-        with contextlib.suppress(OSError, ValueError):
-            os.write(2, b"tsfreq: could not write all of the output (standard output)\n")
-        code = code or 120
-    os._exit(code)
-
-
 def main() -> None:
-    """The ``tsfreq`` entry point: a missing optional extra is one line and exit 2, never a traceback."""
-    try:
-        app()
-    except ModuleNotFoundError as exc:
-        advice = missing_extra(exc)
-        if advice is None:
-            raise
-        error_line(advice)
-        sys.exit(2)
+    """The ``tsfreq`` entry point: the one error policy of :func:`tsfreq.commands.process.guarded_entry`."""
+    guarded_entry(app)
+
+
+def run() -> None:
+    """The console script (``tsfreq``, ``python -m tsfreq``): :func:`main` in a process of its own."""
+    run_process(main)

@@ -16,6 +16,7 @@ from typing import TYPE_CHECKING, Annotated, Any
 import typer
 from rich.table import Table
 
+from tsfreq.commands.shell import JsonOpt
 from tsfreq.lazy import lazy_module
 
 if TYPE_CHECKING:
@@ -24,7 +25,6 @@ else:
     pa = lazy_module("pyarrow")  # imported on first use: --help and --version never need it
 
 OutArg = Annotated[Path, typer.Argument(help="Manifest folder (or a release bundle .tar.gz)")]
-JsonOpt = Annotated[bool, typer.Option("--json", help="Print machine-readable JSON")]
 CsvOpt = Annotated[Path | None, typer.Option("--csv", help="Also write the table to this CSV file")]
 
 
@@ -201,7 +201,8 @@ def query_command(
     sql: Annotated[str, typer.Argument(help="One SELECT over manifests, dropped, timeline, partitions, stat_* views")],
     as_json: JsonOpt = False,
     csv: CsvOpt = None,
-    max_rows: Annotated[int, typer.Option("--max-rows", help="Rows shown in the table (JSON/CSV get all)")] = 100,
+    max_rows: Annotated[int, typer.Option("--max-rows", min=0, max=1_000_000,
+                                          help="Rows shown in the table (JSON/CSV get all)")] = 100,
     allow_files: Annotated[bool, typer.Option("--allow-files", help="Let the SQL read files outside OUT")] = False,
 ) -> None:
     """Run your own read-only SQL against the manifest views and print the result.

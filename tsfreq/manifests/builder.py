@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import contextlib
 import gc
-import json
 import math
 import shutil
 import sys
@@ -42,6 +41,7 @@ from tsfreq.executors import ExecutorSpec, WorkerProcesses, current_executor, lo
 from tsfreq.hashing import HASH_VERSION, content_hash_parquet
 from tsfreq.io import PartitionWriter, atomic_write_json, close_writers, file_sha256, output_errors
 from tsfreq.lazy import lazy_module
+from tsfreq.manifests import DEFAULT_CHUNK_FRAMES  # declared once, where the CLI reads it without this module
 from tsfreq.manifests.assemble import assemble
 from tsfreq.manifests.contracts import Contract, resolve_contracts
 from tsfreq.manifests.layout import (
@@ -68,8 +68,9 @@ from tsfreq.manifests.sampling import (
     sample_anchors,
 )
 from tsfreq.manifests.validity import evaluate_frames
+from tsfreq.records import IndexRecord, SidecarRecord, load_json, read_record
 from tsfreq.schema import MANIFEST_SCHEMA_VERSION, POSES, TIMELINE, TIMELINE_SCHEMA_VERSION
-from tsfreq.timeline import native_rate_hz, timeline_dir, write_index
+from tsfreq.timeline import check_stored_timeline, native_rate_hz, timeline_dir, write_index
 
 if TYPE_CHECKING:
     import polars as pl
@@ -87,8 +88,6 @@ MAX_PHASES = 64
 """Most phase-shifted replicas (``phases``) of one build."""
 MAX_PARTITIONS = 2_048
 """Most partitions one build may write (each holds two open Parquet writers while building)."""
-DEFAULT_CHUNK_FRAMES = 16_384
-"""Frames per whole-scene chunk (about one timeline row group): a build's memory is bounded by a chunk."""
 MAX_CHUNK_FRAMES = 10_000_000
 """Largest ``--chunk-frames``."""
 MIN_PARALLEL_FRAMES = 8_192
@@ -102,6 +101,12 @@ SAMPLING_REASONS = frozenset({"no_native_frame", "duplicate_snap"})
 
 class LowYieldError(InputError):
     """``strict``: a partition kept no anchor, or the build kept under MIN_KEPT_SHARE (exit 2)."""
+
+
+MIN_HZ = 1e-3
+"""The lowest frequency a build takes (one anchor per 1000 s; below it a partition name loses digits)."""
+MAX_HZ = 1e4
+"""The highest (no camera comes close; a bound, so a typo cannot ask for billions of anchors)."""
 
 
 def parse_hz(text: str) -> list[float]:
@@ -169,6 +174,15 @@ class BuildOptions:
         for hz in [*self.hz, *([self.val_hz] if self.val_hz is not None else [])]:
             if isinstance(hz, bool) or not isinstance(hz, (int, float)) or not math.isfinite(hz) or hz <= 0:
                 raise OptionError(f"--hz/--val-hz: {hz!r} is not a positive finite frequency")
+            if not MIN_HZ <= hz <= MAX_HZ:
+                raise OptionError(f"--hz/--val-hz: {hz!r} is outside {MIN_HZ:g}..{MAX_HZ:g} Hz (a partition name "
+                                  "spells a frequency with at most 6 decimals)")
+        spelled: dict[str, float] = {}
+        for hz in self.hz:  # two frequencies one partition name stands for would overwrite each other
+            other = spelled.setdefault(canonical_hz(hz), hz)
+            if other != hz:
+                raise OptionError(f"--hz: {other!r} and {hz!r} name the same partition (hz={canonical_hz(hz)}); "
+                                  "give frequencies that differ in the first 6 decimals")
         checks = (
             ("--phase", self.phase_s, math.isfinite(self.phase_s) and self.phase_s >= 0),
             ("--tolerance", self.tolerance_factor, math.isfinite(self.tolerance_factor) and self.tolerance_factor > 0),
@@ -307,11 +321,9 @@ def stale_reason(folder: Path, options: BuildOptions, root: Path) -> str | None:
     recorded, naming the inputs that differ.
     """
     try:
-        record = json.loads((folder / "index.json").read_text())
-    except (OSError, ValueError) as exc:
-        return f"{timeline_rel(options.dataset)}/index.json is unreadable ({exc})"
-    if not isinstance(record, dict):
-        return "index.json is not a JSON object"
+        record = read_record(folder / "index.json", IndexRecord, f"{timeline_rel(options.dataset)}/index.json")
+    except InputError as exc:
+        return f"{exc}"
     if record.get("dataset") != options.dataset:
         return f"the timeline in OUT is of {record.get('dataset')!r}"
     if record.get("timeline_schema_version") != TIMELINE_SCHEMA_VERSION:
@@ -523,10 +535,7 @@ class TimelineSource:
         index_path, timeline_path = folder / "index.json", folder / "timeline.parquet"
         if not index_path.is_file() or not timeline_path.is_file():
             raise InputError(f"--timeline {folder}: no timeline.parquet and index.json here (run `tsfreq index`)")
-        try:
-            record = json.loads(index_path.read_text())
-        except ValueError as exc:
-            raise InputError(f"{index_path}: not valid JSON ({exc})") from None
+        record = read_record(index_path, IndexRecord)
         if record.get("dataset") != options.dataset:
             raise OptionError(f"--timeline {folder}: a timeline of {record.get('dataset')!r}, not {options.dataset!r}")
         if record.get("timeline_schema_version") != TIMELINE_SCHEMA_VERSION:
@@ -540,12 +549,9 @@ class TimelineSource:
         if differ:
             shown = ", ".join(f"{k}: indexed with {recorded.get(k)!r}, asked {wanted.get(k)!r}" for k in differ)
             raise OptionError(f"--timeline {folder}: indexed with other options ({shown}); index again or match them")
-        for name, digest in (record.get("files") or {}).items():
-            if not (folder / name).is_file() or file_sha256(folder / name) != digest:
-                raise InputError(f"{folder / name}: changed since it was indexed (sha256 differs from index.json); "
-                                 "index the inputs again")
+        rate = check_stored_timeline(folder, record)  # hashes, counts, dataset and rate from the rows, not trusted
         roles = record.get("camera_roles")  # poses are read per chunk (poses_for), never whole
-        return cls(options.dataset, record, None, float(record["native_rate_hz"]), dict(record.get("skipped", {})),
+        return cls(options.dataset, record, None, rate, dict(record.get("skipped", {})),
                    tuple(roles) if roles else None, _folder=folder)
 
     def poses_for(self, chunk: pa.Table) -> pa.Table | None:
@@ -765,12 +771,9 @@ def yield_warnings(summaries: list[PartitionSummary]) -> list[str]:
 
 def _read_sidecar(path: Path) -> dict[str, Any]:
     try:
-        value = json.loads(path.read_text())
-    except (OSError, ValueError) as exc:
-        raise InputError(f"{path}: unreadable partition sidecar ({exc}); run `tsfreq verify`") from None
-    if not isinstance(value, dict):
-        raise InputError(f"{path}: partition sidecar is not a JSON object; run `tsfreq verify`")
-    return value
+        return read_record(path, SidecarRecord)
+    except InputError as exc:
+        raise InputError(f"{exc}; run `tsfreq verify`") from None
 
 
 def _reconcile(
@@ -1015,7 +1018,7 @@ def release_record(sources: dict[str, Path], timelines: dict[str, Path]) -> dict
                         files[file] = file_sha256(folder / file)
             datasets[name] = {
                 "inputs": sidecar["inputs"],
-                "build": json.loads(build_path.read_text()) if build_path is not None and build_path.is_file()
+                "build": load_json(build_path) if build_path is not None and build_path.is_file()
                 else None,
                 "files": files,
             }
