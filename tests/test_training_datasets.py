@@ -237,7 +237,10 @@ def test_tiny_ssr_sample_has_both_context_frames_and_the_reconstruction_frame(pa
             assert np.abs(s["images"][t, c, :, :20, :26].permute(1, 2, 0).numpy().astype(int) - ref).max() <= 3
     recon_uris = [c["uri"] for c in row["recon_frame"]["cameras"]]
     assert row["recon_frame"]["offset_s"] == 0.5 and len(recon_uris) == v
-    assert s["ego_state"].tolist() == pytest.approx([row[k] for k in ("speed", "vx", "vy", "ax", "ay")], rel=1e-6)
+    vx, vy, ax, ay = (row[k] for k in ("vx", "vy", "ax", "ay"))
+    rate = (vx * ay - vy * ax) / (vx * vx + vy * vy)  # every sample anchor moves faster than 0.5 m/s
+    assert s["ego_state"].tolist() == pytest.approx([row[k] for k in ("speed", "vx", "vy", "ax", "ay")] + [rate],
+                                                    rel=1e-6, abs=1e-6)
     assert s["future"].shape == (6, 2) and s["intrinsics"].shape == (v, 3, 3) and s["extrinsics"].shape == (v, 4, 4)
     np.testing.assert_allclose(s["future"].numpy(), [[q["x"], q["y"]] for q in row["future"]], atol=1e-5)
 
@@ -575,3 +578,16 @@ def test_a_dataset_says_its_partition_contract_and_length(pave_out: Path, pave_r
     ds = ManifestDataset(pave_out / "dataset=pave/model=tiny-ssr/split=train/hz=10", pave_root)
     assert repr(ds) == (f"ManifestDataset('dataset=pave/model=tiny-ssr/split=train/hz=10', contract='tiny-ssr', "
                         f"builder='tiny-ssr', len={len(ds)})")
+
+
+def test_yaw_rate_is_the_turn_rate_of_the_direction_of_travel() -> None:
+    from tsfreq.training.data.samples import yaw_rate
+
+    # 10 m/s along x with 2 m/s^2 to the left: the direction of travel turns left at 0.2 rad/s
+    assert yaw_rate(10.0, 0.0, 0.0, 2.0) == pytest.approx(0.2)
+    # the same motion seen in a frame rotated by 30 degrees: the rate does not depend on the frame
+    c, s = math.cos(math.radians(30)), math.sin(math.radians(30))
+    assert yaw_rate(10 * c, 10 * s, -2 * s, 2 * c) == pytest.approx(0.2)
+    assert yaw_rate(10.0, 0.0, 1.5, 0.0) == 0.0  # braking or accelerating straight: no turn
+    assert yaw_rate(0.1, 0.0, 0.0, 2.0) == 0.0  # standing: no direction of travel to turn
+    assert math.isnan(yaw_rate(10.0, 0.0, float("nan"), 0.0))

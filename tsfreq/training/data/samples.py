@@ -29,7 +29,7 @@ bev-e2edriver      (e2edriver's keys) +
                    extrinsics                   [V, 4, 4] f32  camera-to-ego
 tiny-ssr           images                       [2, V, 3, H, W]  t-0.5 s, t
                    recon_images                 [V, 3, H, W]   the reconstruction frame (t + 0.5 s)
-                   ego_state                    [5] f32        speed, vx, vy, ax, ay at t
+                   ego_state                    [6] f32        speed, vx, vy, ax, ay, yaw rate at t
                    command                      [4] f32
                    future, future_mask          [6, 2] f32, [6] bool
                    intrinsics, extrinsics       [V, 3, 3], [V, 4, 4] f32
@@ -50,6 +50,7 @@ from __future__ import annotations
 
 import functools
 import logging
+import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, NamedTuple, overload
@@ -119,6 +120,26 @@ def _columns(values: np.ndarray, names: tuple[str, ...]) -> tuple[np.ndarray, np
     if not finite.all():
         picked[~finite] = 0.0
     return picked, np.asarray(finite.all(axis=1))
+
+
+YAW_RATE_MIN_SPEED = 0.5
+"""m/s: below it the direction of travel, and so the yaw rate from it, is noise (the rate is 0)."""
+
+
+def yaw_rate(vx: float, vy: float, ax: float, ay: float) -> float:
+    """The ego's yaw rate at t (rad/s, counter-clockwise positive) from its velocity and acceleration.
+
+    The rate at which the direction of travel turns, (v x a) / |v|^2, in the ego frame at t;
+    equal to the yaw rate when the vehicle does not slip sideways (what a kinematic model
+    assumes). The manifests carry no rate of their own, so it is derived here from the ego
+    state every contract already has; 0 below :data:`YAW_RATE_MIN_SPEED`, NaN if a value is.
+    """
+    speed2 = vx * vx + vy * vy
+    if not math.isfinite(speed2 + ax + ay):
+        return math.nan
+    if speed2 < YAW_RATE_MIN_SPEED * YAW_RATE_MIN_SPEED:
+        return 0.0
+    return (vx * ay - vy * ax) / speed2
 
 
 class SampleBuilder:
@@ -222,6 +243,7 @@ class TinySSRBuilder(SampleBuilder):
 
     def tensors(self, anchor: Anchor, geometries: dict[str, list[CameraGeometry]]) -> dict[str, np.ndarray | str]:
         state = [getattr(anchor, f) for f in EGO_STATE_FIELDS]
+        state.append(yaw_rate(*state[1:5]))  # vx, vy, ax, ay
         current = self._frames(anchor)[-1]
         return {
             "ego_state": np.nan_to_num(np.array(state, dtype=np.float64)).astype(np.float32),

@@ -59,7 +59,7 @@ class TinySSRConfig:
     world_blocks: int = 2  # residual 3x3 conv blocks of the world model
     future_steps: int = 6
     command_dim: int = 4
-    ego_state_dim: int = 5
+    ego_state_dim: int = 6  # speed, vx, vy, ax, ay, yaw rate (the sample's ego_state)
     position_scale: float = 5.0  # metres per unit of a waypoint displacement
     dropout: float = 0.0
     pretrained: str | bool | None = False  # a torchvision ResNet-18 state dict; None: required (study preset)
