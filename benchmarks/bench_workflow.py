@@ -2,7 +2,7 @@
 
 What a researcher runs first: index the inputs and write every partition of the study (all
 four contracts, the study's sweep: 2-12 Hz train plus 12 Hz val, 28 partitions). Tables come
-from ``tsfreq.adapters.nuscenes_fixture.generate`` exactly as ``bench_nuscenes_index.py``
+from ``tsfreq.sample_data.nuscenes.generate`` exactly as ``bench_nuscenes_index.py``
 makes them (850 scenes is trainval scale: 2.6 M sample_data, 1.9 GB of JSON) and are shared
 with it through ``--work``. Every side is a whole process, in paired rounds (order rotating
 each round, ``_common.paired_rounds``):

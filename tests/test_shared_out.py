@@ -19,12 +19,13 @@ from pathlib import Path
 
 import pytest
 
-from tsfreq.adapters import IndexOptions, index_dataset, nuscenes_fixture
+from tsfreq.adapters import IndexOptions, index_dataset
 from tsfreq.errors import InputError, OptionError
 from tsfreq.manifests.builder import BuildOptions, build_manifests
 from tsfreq.manifests.indexing import index_into
 from tsfreq.manifests.release_bundle import verify_release, write_bundle
 from tsfreq.sample_data import bundled_root
+from tsfreq.sample_data import nuscenes as nuscenes_fixture
 
 REPO = Path(__file__).resolve().parents[1]
 
