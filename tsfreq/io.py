@@ -398,7 +398,13 @@ def file_lock(path: Path) -> Iterator[None]:
         os.close(fd)  # releases the lock
 
 
+def sized_sha256(data: bytes) -> dict[str, int | str]:
+    """``{"bytes": n, "sha256": hex}`` of bytes already in memory (a file read for parsing anyway)."""
+    return {"bytes": len(data), "sha256": hashlib.sha256(data).hexdigest()}
+
+
 def file_sha256(path: Path) -> str:
+    """Hex SHA-256 of a file, read in 1 MiB blocks (outputs and records: the hash their readers check)."""
     digest = hashlib.sha256()
     with open(path, "rb") as handle:
         for block in iter(lambda: handle.read(1 << 20), b""):

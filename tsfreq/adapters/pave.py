@@ -40,6 +40,7 @@ from tsfreq.adapters import IndexOptions, IndexResult
 from tsfreq.adapters.base import Adapter, Frames, Skips
 from tsfreq.adapters.options import AdapterOptions, option
 from tsfreq.errors import InputError
+from tsfreq.io import sized_sha256
 from tsfreq.jpeg import jpeg_file_size
 from tsfreq.paths import Confinement
 from tsfreq.schema import CALIBRATION, CAMERA, TRAJECTORY_POINT
@@ -277,8 +278,7 @@ class PaveAdapter(Adapter):
 
 
 def _file_digest(path: Path) -> dict[str, Any]:
-    raw = path.read_bytes()
-    return {"bytes": len(raw), "sha256": hashlib.sha256(raw).hexdigest()}
+    return sized_sha256(path.read_bytes())
 
 
 ADAPTER = PaveAdapter()
@@ -457,7 +457,7 @@ def _read(inputs: PaveInputs, gap_s: float, skip: Skips) -> Frames:
         }
     ).filter(pa.array(keep))
     notes = [f"drives split where consecutive frame groups are more than {gap_s:g} s apart"]
-    digest = {"bytes": len(raw), "sha256": hashlib.sha256(raw).hexdigest()}
+    digest = sized_sha256(raw)
     return Frames(table, None, str(data_path), notes, state=digest)
 
 
