@@ -271,7 +271,7 @@ def test_the_plots_put_the_legend_outside_and_mark_the_optimum(tmp_path: Path, p
 def test_toy_and_its_json(tmp_path: Path) -> None:
     pytest.importorskip("torch")
     doc = _one_json(invoke("toy", "--out", str(tmp_path / "toy"), "--quick", "--widths", "16", "--hz", "2,5",
-                           "--seeds", "0", "--steps", "4", "--synthetic-scenarios", "1", "--json"))
+                           "--seeds", "0", "--schedule", "steps", "--steps", "4", "--synthetic-scenarios", "2", "--json"))
     assert doc["sweep"]["ran"] and Path(doc["report"]).is_file() and doc["val_anchors"] > 0
     assert [row["model"] for row in doc["best"]] == ["toy-bev@w16"] and doc["best"][0]["best_hz"] in (2.0, 5.0)
     result = invoke("toy", "--out", str(tmp_path / "toy"), "--quick", "--hz", "2-10")

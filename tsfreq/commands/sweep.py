@@ -124,18 +124,32 @@ def register(app: typer.Typer) -> None:
         out: Annotated[Path, typer.Option("--out", help="Output folder (results.parquet, report/)")] = Path("toy-study"),
         scenarios: Annotated[list[Path] | None, typer.Option(
             "--scenarios", help="Real Waymo Motion TFRecord shard(s) instead of the synthetic scenarios")] = None,
-        quick: Annotated[bool, typer.Option("--quick", help="A small study (under 3 minutes on 2 cores)")] = False,
+        config: Annotated[str | None, typer.Option(
+            "--config", help="Named study: quick (smoke), pilot (calibration) or full (the default study)")] = None,
+        quick: Annotated[bool, typer.Option("--quick", help="Same as --config quick (a smoke run, a few minutes)")] = False,
         widths: Annotated[str | None, typer.Option("--widths", help="Model widths W (default 16,48,64)")] = None,
         hz: Annotated[str | None, typer.Option("--hz", help="Training frequencies (default 2,4,6,7,8,9,10)")] = None,
         seeds: Annotated[str | None, typer.Option("--seeds", help="Seeds (default 0,1,2)")] = None,
         noise: Annotated[float | None, typer.Option(
             "--noise", help="Render-noise level (1: background std 0.5, jitter 1 m / 0.05 rad)")] = None,
-        raster: Annotated[int | None, typer.Option("--raster", help="BEV raster size in pixels (default 32)")] = None,
-        m_per_px: Annotated[float | None, typer.Option("--m-per-px", help="Metres per pixel (default 2)")] = None,
+        raster: Annotated[int | None, typer.Option("--raster", help="BEV raster size in pixels (default 64)")] = None,
+        m_per_px: Annotated[float | None, typer.Option("--m-per-px", help="Metres per pixel (default 1)")] = None,
         scenario_count: Annotated[int | None, typer.Option(
-            "--synthetic-scenarios", help="How many synthetic scenarios (default 4)")] = None,
+            "--synthetic-scenarios", help="How many synthetic scenarios (default 120)")] = None,
+        max_egos: Annotated[int | None, typer.Option(
+            "--max-egos", help="Egos per scenario, the SDC first (default 6; 0: every moving vehicle)")] = None,
         schedule: Annotated[str | None, typer.Option(
-            "--schedule", help="steps: the same update budget at every f (default); epochs: the same epochs")] = None,
+            "--schedule", help="epochs: the same epochs at every f (default, the paper's); steps: the same "
+                               "update budget (the iteration-matched control)")] = None,
+        early_stopping: Annotated[bool, typer.Option(
+            "--early-stopping", help="Stop on a holdout part of train (0.15 of the scenarios unless "
+                                     "--holdout-fraction); off unless given")] = False,
+        holdout_fraction: Annotated[float | None, typer.Option(
+            "--holdout-fraction", help="Share of scenarios held out of train for early stopping")] = None,
+        head: Annotated[str | None, typer.Option(
+            "--head", help="plain: regress positions (default); residual: correct constant velocity")] = None,
+        reference: Annotated[list[Path] | None, typer.Option(
+            "--reference", help="Real Waymo Motion shard(s) whose statistics the report compares with")] = None,
         steps: Annotated[int | None, typer.Option("--steps", help="Update budget per run (steps schedule)")] = None,
         epochs: Annotated[float | None, typer.Option("--epochs", help="Epochs per run (epochs schedule)")] = None,
         lr: Annotated[float | None, typer.Option("--lr", help="Peak learning rate (default 5e-3)")] = None,
@@ -148,11 +162,27 @@ def register(app: typer.Typer) -> None:
         from tsfreq.commands.shell import console, emit_json, out_console, run_guarded
 
         def work():
+            from tsfreq.errors import OptionError
             from tsfreq.training.toy.raster import RasterSpec
-            from tsfreq.training.toy.study import ToyOptions, quick_options, run_toy
+            from tsfreq.training.toy.study import config_options, run_toy
 
-            options = quick_options(out) if quick else ToyOptions(out=out)
+            if quick and config not in (None, "quick"):
+                raise OptionError(f"--quick contradicts --config {config}")
+            options = config_options("quick" if quick else config or "full", out)
             changes: dict[str, object] = {"device": device}
+            if max_egos is not None:
+                changes["max_egos"] = max_egos or None
+            if early_stopping:
+                changes["early_stopping"] = True
+                changes["holdout_fraction"] = holdout_fraction if holdout_fraction is not None else 0.15
+            elif holdout_fraction is not None:
+                changes["holdout_fraction"] = holdout_fraction
+            if head is not None:
+                if head not in ("plain", "residual"):
+                    raise OptionError(f"--head {head!r}: expected plain or residual")
+                changes["residual"] = head == "residual"
+            if reference:
+                changes["reference"] = tuple(reference)
             if scenarios:
                 changes["scenarios"] = tuple(scenarios)
             if widths:
@@ -189,13 +219,15 @@ def register(app: typer.Typer) -> None:
         if summary.rank:  # torchrun: rank 0 reports for all
             return
         if as_json:
-            emit_json({"dataset": data.dataset, "sequences": dict(data.sequences), "val_anchors": len(data.val),
+            emit_json({"dataset": data.dataset, "scenarios": dict(data.scenarios), "sequences": dict(data.sequences),
+                       "val_anchors": len(data.val),
                        "sweep": {**asdict(summary), "results": str(summary.results)},
                        "best": csv_rows(out / "report" / "best.csv"), "report": str(out / "report" / "report.md")})
             return
         best = (out / "report" / "best.csv").read_text().strip().splitlines()
-        out_console.print(f"{data.dataset}: {data.sequences['train']} train / {data.sequences['val']} val "
-                          f"sequences, {len(data.val)} val anchors at 10 Hz; {len(summary.ran)} run(s) done, "
+        out_console.print(f"{data.dataset}: {data.scenarios['train']} train / {data.scenarios['val']} val scenarios, "
+                          f"{data.sequences['train']} / {data.sequences['val']} ego sequences, {len(data.val)} val "
+                          f"anchors at {data.val_hz:g} Hz; {len(summary.ran)} run(s) done, "
                           f"{len(summary.skipped)} skipped, {len(summary.diverged)} diverged", highlight=False,
                           soft_wrap=True)
         out_console.print("best frequency per width (best.csv):\n" + "\n".join(best), highlight=False)

@@ -7,11 +7,12 @@ every weight scales with W^2, so parameters grow about quadratically with W (W =
 64 give 290,892, 2,577,516 and 4,573,308 parameters with 6 input channels, 11 history
 steps and 30 future steps, for any raster size; :func:`parameter_count` says exactly).
 
-With ``residual=True`` (the default) the network predicts a correction to the
-constant-velocity extrapolation of the ego's last history velocity (``v * k * 0.1 s``),
-and its last layer starts at zero, so an untrained model *is* constant velocity and
-every gain over that baseline is learned from the BEV frames and the history. This adds
-no parameter; ``residual=False`` regresses the positions directly.
+By default (``residual=False``, the paper's plain CNN + MLP) the head regresses the
+future positions directly, with PyTorch's default initialisation everywhere. With
+``residual=True`` (an option, recorded in the run's model parameters) the network
+predicts a correction to the constant-velocity extrapolation of the ego's last history
+velocity (``v * k * 0.1 s``) and its last layer starts at zero, so an untrained model *is*
+constant velocity. Either way the parameter count is the same.
 
 Batch keys (the toy's own contract, ``toy-bev``): ``bev`` [B, 2C, H, W] (frame at t - 0.5 s,
 then t), ``history`` [B, Th, 4] (x, y, vx, vy in the anchor ego frame, oldest first),
@@ -31,7 +32,7 @@ POSITION_SCALE = 10.0  # metres per unit of the network's output and history inp
 
 class ToyBEVNet(nn.Module):
     def __init__(self, width: int = 16, in_channels: int = 6, history_steps: int = 11, future_steps: int = 30,
-                 residual: bool = True, step_s: float = 0.1) -> None:
+                 residual: bool = False, step_s: float = 0.1) -> None:
         super().__init__()
         w = int(width)
         if w < 1:

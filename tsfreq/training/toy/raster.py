@@ -75,6 +75,15 @@ class MapSegments:
             ends[channel].append(pts[1:])
         self.starts = [np.concatenate(s) if s else np.zeros((0, 2)) for s in starts]
         self.ends = [np.concatenate(e) if e else np.zeros((0, 2)) for e in ends]
+        self.mids = [(a + b) / 2 for a, b in zip(self.starts, self.ends, strict=True)]
+        self.half = [np.linalg.norm(b - a, axis=1) / 2 for a, b in zip(self.starts, self.ends, strict=True)]
+        # every track's states stacked, for vectorised selection per rendered step
+        steps = max((len(t.valid) for t in scenario.tracks), default=0)
+        self.states = np.zeros((len(scenario.tracks), steps, 9))
+        self.valid = np.zeros((len(scenario.tracks), steps), dtype=bool)
+        for i, track in enumerate(scenario.tracks):
+            self.states[i, :len(track.valid)] = track.states[:, :9]
+            self.valid[i, :len(track.valid)] = track.valid
 
 
 def _to_pixels(xy_ego: np.ndarray, spec: RasterSpec) -> np.ndarray:
@@ -114,18 +123,25 @@ def _draw_segments(image: np.ndarray, a: np.ndarray, b: np.ndarray, spec: Raster
 
 def _draw_boxes(image: np.ndarray, centres: np.ndarray, headings: np.ndarray, sizes: np.ndarray,
                 spec: RasterSpec) -> None:
-    """Fill each oriented box (ego-frame centre, heading, (length, width)) and its centre pixel."""
+    """Fill each oriented box (ego-frame centre, heading, (length, width)) and its centre pixel.
+
+    Each box is tested only on the pixel window around its centre that can hold it."""
     if len(centres) == 0:
         return
-    rows = (np.arange(spec.size) + 0.5)[:, None]
-    cols = (np.arange(spec.size) + 0.5)[None, :]
-    px = (spec.ego_row - rows) * spec.m_per_px + 0 * cols  # [S, S] ego x of each pixel centre
-    py = (spec.size / 2 - cols) * spec.m_per_px + 0 * rows
-    for (cx, cy), h, (length, width) in zip(centres, headings, sizes, strict=True):
-        c, s = np.cos(h), np.sin(h)
-        dx, dy = px - cx, py - cy
-        u, v = c * dx + s * dy, -s * dx + c * dy
-        image[(np.abs(u) <= length / 2) & (np.abs(v) <= width / 2)] = 1.0
+    reach = int(np.ceil(float(np.hypot(sizes[:, 0], sizes[:, 1]).max()) / 2 / spec.m_per_px)) + 1
+    offsets = np.arange(-reach, reach + 1)
+    centre_rc = np.floor(_to_pixels(centres, spec)).astype(np.int64)  # [K, 2]
+    rows = centre_rc[:, 0, None, None] + offsets[None, :, None]  # [K, W, 1]
+    cols = centre_rc[:, 1, None, None] + offsets[None, None, :]  # [K, 1, W]
+    px = (spec.ego_row - (rows + 0.5)) * spec.m_per_px  # ego x of each window pixel's centre
+    py = (spec.size / 2 - (cols + 0.5)) * spec.m_per_px
+    c, s = np.cos(headings)[:, None, None], np.sin(headings)[:, None, None]
+    dx, dy = px - centres[:, 0, None, None], py - centres[:, 1, None, None]  # [K, W, W]
+    u, v = c * dx + s * dy, -s * dx + c * dy
+    inside_box = (np.abs(u) <= sizes[:, 0, None, None] / 2) & (np.abs(v) <= sizes[:, 1, None, None] / 2)
+    rr, cc = np.broadcast_to(rows, inside_box.shape), np.broadcast_to(cols, inside_box.shape)
+    keep = inside_box & (rr >= 0) & (rr < spec.size) & (cc >= 0) & (cc < spec.size)
+    image[rr[keep], cc[keep]] = 1.0
     rc = np.floor(_to_pixels(centres, spec)).astype(np.int64)
     inside = (rc[:, 0] >= 0) & (rc[:, 0] < spec.size) & (rc[:, 1] >= 0) & (rc[:, 1] < spec.size)
     image[rc[inside, 0], rc[inside, 1]] = 1.0
@@ -155,21 +171,15 @@ def rasterise(scenario: Scenario, segments: MapSegments, step: int, pose: tuple[
         a, b = segments.starts[channel], segments.ends[channel]
         if len(a) == 0:
             continue
-        near = _segment_distance(a, b, centre) < radius
+        near = np.linalg.norm(segments.mids[channel] - centre, axis=1) < radius + segments.half[channel]
         _draw_segments(image[channel], _world_to_ego(a[near], render_pose), _world_to_ego(b[near], render_pose), spec)
-    boxes, headings, sizes = [], [], []
-    for track in scenario.tracks:
-        if step >= len(track.valid) or not track.valid[step]:
-            continue
-        state = track.states[step]
-        if np.hypot(state[0] - x0, state[1] - y0) > radius:
-            continue
-        boxes.append(state[:2])
-        headings.append(state[6] - h0)
-        sizes.append(state[3:5])
-    if boxes:
-        _draw_boxes(image[len(CHANNELS) - 1], _world_to_ego(np.array(boxes), render_pose), np.array(headings),
-                    np.array(sizes), spec)
+    if step < segments.valid.shape[1]:
+        states = segments.states[:, step]
+        keep = segments.valid[:, step] & (np.hypot(states[:, 0] - x0, states[:, 1] - y0) <= radius)
+        if keep.any():
+            chosen = states[keep]
+            _draw_boxes(image[len(CHANNELS) - 1], _world_to_ego(chosen[:, :2], render_pose), chosen[:, 6] - h0,
+                        chosen[:, 3:5], spec)
     if noise.background > 0:
         if rng is None:
             raise ValueError("rasterise: noise needs an rng")
