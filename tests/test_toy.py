@@ -142,7 +142,9 @@ def test_render_noise_is_reproducible_and_moves_the_whole_world() -> None:
 
 def test_model_widths_have_the_studys_parameter_counts() -> None:
     counts = {w: parameter_count(w) for w in (16, 48, 64)}
-    assert counts == {16: 290_892, 48: 2_577_516, 64: 4_573_308}  # ~0.3 M, 2.6 M, 4.7 M
+    assert counts == {16: 292_428, 48: 2_582_124, 64: 4_579_452}  # ~0.3 M, 2.6 M, 4.7 M
+    assert {w: parameter_count(w, stem_stride=2) for w in (16, 48, 64)} == {16: 290_892, 48: 2_577_516,
+                                                                            64: 4_573_308}
     for size in (32, 64, 128):  # pooled to 2 x 2: the raster size does not change the count
         out = ToyBEVNet(16)({"bev": torch.zeros(1, 6, size, size), "history": torch.zeros(1, 11, 4)})
         assert out["trajectory"].shape == (1, 30, 2)

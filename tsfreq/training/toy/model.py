@@ -1,11 +1,16 @@
 """The toy temporal CNN + MLP: two BEV frames stacked on channels plus the ego history -> future ego positions.
 
-Width W sets capacity: the CNN has W, 2W, 4W, 8W, 8W channels (four stride-2 stages and
-one at the lowest resolution), pooled to 2 x 2; the ego history goes through a two-layer
-MLP of width 2W; a two-layer MLP of width 4W fuses both and regresses the future. Nearly
-every weight scales with W^2, so parameters grow about quadratically with W (W = 16, 48,
-64 give 290,892, 2,577,516 and 4,573,308 parameters with 6 input channels, 11 history
-steps and 30 future steps, for any raster size; :func:`parameter_count` says exactly).
+Width W sets capacity: the CNN has W, 2W, 4W, 8W, 8W channels (a stem of stride
+``stem_stride``, three stride-2 stages and one at the lowest resolution), pooled to
+2 x 2; the ego history goes through a two-layer MLP of width 2W; a two-layer MLP of
+width 4W fuses both and regresses the future. The default stem is a 5 x 5 convolution
+of stride 4, so a 64 px raster costs what a 32 px one costs with a stride-2 stem while
+the first layer still sees every pixel (``stem_stride=2`` is a 3 x 3 stride-2 stem).
+Nearly every weight scales with W^2, so parameters grow about quadratically with W
+(W = 16, 48, 64 give 292,428, 2,582,124 and 4,579,452 parameters with the default stem,
+290,892, 2,577,516 and 4,573,308 with the stride-2 one, with 6 input channels, 11
+history steps and 30 future steps, for any raster size; :func:`parameter_count` says
+exactly).
 
 By default (``residual=False``, the paper's plain CNN + MLP) the head regresses the
 future positions directly, with PyTorch's default initialisation everywhere. With
@@ -32,14 +37,18 @@ POSITION_SCALE = 10.0  # metres per unit of the network's output and history inp
 
 class ToyBEVNet(nn.Module):
     def __init__(self, width: int = 16, in_channels: int = 6, history_steps: int = 11, future_steps: int = 30,
-                 residual: bool = False, step_s: float = 0.1) -> None:
+                 residual: bool = False, step_s: float = 0.1, stem_stride: int = 4) -> None:
         super().__init__()
         w = int(width)
         if w < 1:
             raise ValueError(f"width must be >= 1, got {width}")
+        if stem_stride not in (2, 4):
+            raise ValueError(f"stem_stride must be 2 or 4, got {stem_stride}")
         chans = [in_channels, w, 2 * w, 4 * w, 8 * w]
-        layers: list[nn.Module] = []
-        for cin, cout in itertools.pairwise(chans):
+        kernel = 3 if stem_stride == 2 else 5
+        layers: list[nn.Module] = [nn.Conv2d(in_channels, w, kernel, stride=stem_stride, padding=kernel // 2),
+                                   nn.ReLU(inplace=True)]
+        for cin, cout in itertools.pairwise(chans[1:]):
             layers += [nn.Conv2d(cin, cout, 3, stride=2, padding=1), nn.ReLU(inplace=True)]
         layers += [nn.Conv2d(8 * w, 8 * w, 3, padding=1), nn.ReLU(inplace=True), nn.AdaptiveAvgPool2d(2),
                    nn.Flatten()]

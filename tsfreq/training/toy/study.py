@@ -67,7 +67,7 @@ STEP_BUDGET = 300
 """Updates per run in the ``steps`` schedule (the iteration-matched control), the same at every f."""
 EARLY_STOPPING_PATIENCE = 2
 """Holdout evaluations without improvement before a run stops, when early stopping is asked for."""
-DEFAULT_PROTOCOL = TrainProtocol(lr=2e-3, batch_size=32, steps=STEP_BUDGET, lr_schedule="cosine", warmup_steps=20,
+DEFAULT_PROTOCOL = TrainProtocol(lr=5e-3, batch_size=32, steps=STEP_BUDGET, lr_schedule="cosine", warmup_steps=20,
                                  eval_every=50, early_stopping=0, eval_batch_size=128, grad_clip=5.0)
 
 
@@ -77,7 +77,7 @@ class ToyOptions:
 
     out: Path
     scenarios: tuple[Path, ...] = ()  # Waymo Motion TFRecord shards; empty: generate synthetic ones
-    synthetic_count: int = 100
+    synthetic_count: int = 130
     synthetic_agents: int = MOVING_VEHICLES  # moving vehicles besides the SDC (parked ones: PARKED_VEHICLES)
     hz: tuple[float, ...] = TOY_HZ
     val_hz: float = 10.0
@@ -95,7 +95,7 @@ class ToyOptions:
     data_seed: int = 0  # the render noise
     protocol: TrainProtocol = DEFAULT_PROTOCOL
     schedule: str = "epochs"  # "epochs": the same epochs at every f (the paper's); "steps": the same updates
-    epochs: float = 4.0  # the "epochs" schedule's epochs per run
+    epochs: float = 6.0  # the "epochs" schedule's epochs per run
     early_stopping: bool = False  # stop on the holdout loss (either schedule); never unless asked
     residual: bool = False  # True: the model corrects a constant-velocity extrapolation (toy.model)
     reference: tuple[Path, ...] = ()  # real Waymo Motion shards whose statistics the report compares with
@@ -142,13 +142,13 @@ def quick_options(out: Path, **changes: Any) -> ToyOptions:
 
 CONFIGS: dict[str, dict[str, Any]] = {
     "quick": {},
-    "pilot": {"synthetic_count": 24, "hz": (2.0, 6.0, 10.0), "epochs": 2.0},
+    "pilot": {"synthetic_count": 24, "hz": (2.0, 6.0, 10.0), "epochs": 4.0},
     "full": {"threads": 2},
 }
 """Named studies for ``tsfreq toy --config NAME``: changes to :class:`ToyOptions`' defaults (``quick``:
-:func:`quick_options`). ``full`` is the defaults (100 synthetic scenarios, 2 egos each, 64 px at 1 m/px,
-widths 16/48/64, 2/4/6/7/8/9/10 Hz, seeds 0/1/2, 4 epochs per run, plain head, no early stopping) on two
-torch threads, for an idle 2-core machine; ``pilot`` is the same at 24 scenarios, 2/6/10 Hz and 2 epochs."""
+:func:`quick_options`). ``full`` is the defaults (130 synthetic scenarios, 2 egos each, 64 px at 1 m/px,
+widths 16/48/64, 2/4/6/7/8/9/10 Hz, seeds 0/1/2, 6 epochs per run, plain head, no early stopping) on two
+torch threads, for an idle 2-core machine; ``pilot`` is the same at 24 scenarios, 2/6/10 Hz and 4 epochs."""
 
 
 def config_options(name: str, out: Path, **changes: Any) -> ToyOptions:
