@@ -135,7 +135,7 @@ def register(app: typer.Typer) -> None:
         raster: Annotated[int | None, typer.Option("--raster", help="BEV raster size in pixels (default 64)")] = None,
         m_per_px: Annotated[float | None, typer.Option("--m-per-px", help="Metres per pixel (default 1)")] = None,
         scenario_count: Annotated[int | None, typer.Option(
-            "--synthetic-scenarios", help="How many synthetic scenarios (default 120)")] = None,
+            "--synthetic-scenarios", help="How many synthetic scenarios (default 130)")] = None,
         max_egos: Annotated[int | None, typer.Option(
             "--max-egos", help="Egos per scenario, the SDC first (default 6; 0: every moving vehicle)")] = None,
         schedule: Annotated[str | None, typer.Option(
@@ -153,7 +153,7 @@ def register(app: typer.Typer) -> None:
         steps: Annotated[int | None, typer.Option("--steps", help="Update budget per run (steps schedule)")] = None,
         epochs: Annotated[float | None, typer.Option("--epochs", help="Epochs per run (epochs schedule)")] = None,
         lr: Annotated[float | None, typer.Option("--lr", help="Peak learning rate (default 5e-3)")] = None,
-        threads: Annotated[int | None, typer.Option("--threads", help="torch threads (default 1)")] = None,
+        threads: Annotated[int | None, typer.Option("--threads", help="torch threads (default 1; --config full: 2)")] = None,
         device: Annotated[str, typer.Option("--device", help="cpu, cuda or auto")] = "cpu",
         quiet: Annotated[bool, typer.Option("--quiet", help="No progress bars")] = False,
         as_json: JsonOpt = False,
