@@ -114,3 +114,18 @@ def test_pyarrow_takes_pandas_objects_for_plain_sequences_after_the_check() -> N
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO, timeout=120)
     assert done.returncode == 0, done.stderr
     assert done.stdout.split() == ["0", "True", "2", "2"]
+
+
+def test_the_entry_point_needs_no_click_of_its_own(tmp_path: Path) -> None:
+    """typer >= 0.2x vendors click and no longer installs it: tsfreq must not import click itself
+    (a fresh set-up had no click and every command failed to start)."""
+    code = ("import sys\nsys.modules['click'] = None\nfrom tsfreq.cli import run\n"
+            "sys.argv = ['tsfreq', *sys.argv[1:]]\nrun()\n")
+    missing = tmp_path / "no-such-out"
+    done = subprocess.run([sys.executable, "-c", code, "verify", str(missing)], capture_output=True, text=True,
+                          timeout=120, cwd=tmp_path)
+    assert done.returncode == 2, done.stdout + done.stderr
+    assert "Traceback" not in done.stderr and str(missing) in done.stderr
+    help_ = subprocess.run([sys.executable, "-c", code, "--help"], capture_output=True, text=True, timeout=120,
+                           cwd=tmp_path)
+    assert help_.returncode == 0 and "build-manifest" in help_.stdout, help_.stderr

@@ -58,12 +58,9 @@ def write_traceback(command: str, exc: BaseException) -> Path | None:
 
 def command_name() -> str:
     """The running command's path (``tsfreq verify``), or the argv words when click has none."""
-    try:
-        import click
+    from tsfreq.commands.shell import current_context
 
-        ctx = click.get_current_context(silent=True)
-    except ImportError:  # pragma: no cover - click comes with typer
-        ctx = None
+    ctx = current_context()
     if ctx is not None and ctx.command_path:
         return ctx.command_path
     words = [a for a in sys.argv[1:3] if not a.startswith("-")]

@@ -18,7 +18,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Any, TypeVar
 
-import click
 import typer
 from rich.console import Console
 from rich.markup import escape
@@ -53,6 +52,26 @@ OPTIONAL_EXTRAS: dict[str, str] = {
     "ray": "scale",
 }
 """Top-level module -> the tsfreq extra that installs it."""
+
+# typer >= 0.2x runs on its own vendored copy of click (and no longer installs click);
+# older typer runs on click itself. Exits and usage errors come from whichever it uses.
+try:
+    from typer._click import exceptions as _click_exceptions
+    from typer._click.globals import get_current_context as _get_current_context
+except ImportError:  # pragma: no cover - typer before it vendored click
+    from click import exceptions as _click_exceptions  # type: ignore[no-redef]
+    from click import get_current_context as _get_current_context  # type: ignore[no-redef]
+
+CLI_EXITS: tuple[type[BaseException], ...] = (
+    typer.Exit, typer.Abort, _click_exceptions.ClickException,
+    *(getattr(_click_exceptions, name) for name in ("Exit", "Abort") if hasattr(_click_exceptions, name)))
+"""typer's and click's own exits and usage errors: what the error policy lets through untouched."""
+_PASS_THROUGH: tuple[type[BaseException], ...] = (InjectedFault, *CLI_EXITS)
+
+
+def current_context() -> Any:
+    """The running command's click context (typer's), or None outside a command."""
+    return _get_current_context(silent=True)
 
 
 def emit_json(value: Any) -> None:
@@ -89,7 +108,7 @@ def run_guarded(fn: Callable[[], T]) -> T:
     except TsfreqError as exc:
         error_line(str(exc))
         raise typer.Exit(exc.exit_code) from None
-    except (InjectedFault, click.exceptions.Exit, click.exceptions.ClickException, click.exceptions.Abort):
+    except _PASS_THROUGH:
         raise  # a test's simulated crash must look like one; click's own exits and usage errors are click's
     except ModuleNotFoundError as exc:
         advice = missing_extra(exc)
