@@ -8,6 +8,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
+from tsfreq.errors import OptionError
 from tsfreq.manifests.layout import (
     PARTITION_FILES,
     list_partitions,
@@ -17,8 +18,11 @@ from tsfreq.manifests.layout import (
     sort_key,
     timeline_rel,
 )
+from tsfreq.paths import SAFE_NAME
 
-names = st.text(st.characters(blacklist_characters="/\n\r", blacklist_categories=("Cs",)), min_size=1, max_size=12)
+names = st.from_regex(SAFE_NAME, fullmatch=True)
+"""Names that may become path parts (tsfreq.paths.SAFE_NAME: every other one is refused where it enters)."""
+any_names = st.text(st.characters(blacklist_characters="/\n\r", blacklist_categories=("Cs",)), min_size=1, max_size=12)
 
 
 @given(names, names, names, st.floats(min_value=0.01, max_value=1000, allow_nan=False))
@@ -27,6 +31,15 @@ def test_a_formatted_path_parses_back_to_its_keys(dataset: str, model: str, spli
     key = parse_partition(rel)
     assert (key.dataset, key.model, key.split) == (dataset, model, split)
     assert key.path == rel and abs(key.hz_value - hz) <= 1e-6 * max(1.0, hz)
+
+
+@given(any_names, st.floats(min_value=0.01, max_value=1000, allow_nan=False))
+def test_a_name_that_is_not_safe_never_becomes_a_partition_path(split: str, hz: float) -> None:
+    if SAFE_NAME.match(split):
+        assert parse_partition(partition_path("pave", "e2edriver", split, hz)).split == split
+    else:
+        with pytest.raises(OptionError, match="not a safe name"):
+            partition_path("pave", "e2edriver", split, hz)
 
 
 @pytest.mark.parametrize("rel", ["dataset=a/model=b/split=c", "dataset=a/model=b/split=c/hz=1/x", "a/b/c/d",
