@@ -75,7 +75,7 @@ def pave_build(pave_root: Path, tmp_path_factory: pytest.TempPathFactory):  # ty
 # by measured cost, so no test file has to remember them.
 
 DURATIONS = Path(__file__).with_name("durations.json")
-SLOW_S = 2.0
+SLOW_S = 1.0
 """A test whose recorded duration (tests/durations.json, refreshed by
 scripts/test_durations.py from a full run's JUnit XML) is at least this is marked ``slow``."""
 
