@@ -547,12 +547,7 @@ def plot_group(group: pl.DataFrame, best_row: dict[str, Any], path: Path) -> Pat
     ax.set_title(f"{best_row['dataset']} · {best_row['model']} · {best_row['schedule']}", fontsize=9)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0.0)  # outside the data
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp)
-    plt.close(fig)
-    tmp.replace(path)
+    _save_figure(fig, path)
     return path
 
 
@@ -582,12 +577,7 @@ def plot_capacity(best: pl.DataFrame, path: Path, title: str) -> Path:
     ax.set_ylabel("best training frequency (Hz)")
     ax.set_title(title, fontsize=9)
     ax.grid(alpha=0.3)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp)
-    plt.close(fig)
-    tmp.replace(path)
+    _save_figure(fig, path)
     return path
 
 
@@ -639,12 +629,7 @@ def plot_dataset(summary: pl.DataFrame, best: pl.DataFrame, dataset: str, schedu
     ax.set_title(f"{dataset} · {schedule}: frequency response (band: ± one seed std)", fontsize=9)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0.0)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp)
-    plt.close(fig)
-    tmp.replace(path)
+    _save_figure(fig, path)
     return path
 
 
@@ -793,3 +778,15 @@ def write_report(results: Path | list[Path], to: Path, metric: str | None = None
                                 evidence=evidence, notes=notes, markdown_text=text, plots=files.plots,
                                 layouts=layouts, iteration=iteration, compared=compared, baselines=baselines)
     return files
+
+
+def _save_figure(fig: Any, path: Path) -> None:
+    """Lay out ``fig``, write it to ``path`` through a temporary name (never a half-written PNG), close it."""
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp.png")
+    fig.savefig(tmp)
+    plt.close(fig)
+    tmp.replace(path)
